@@ -1,0 +1,230 @@
+"""The 8-DOF tractor-semitrailer model of MODEL.md §1–4.
+
+Coordinates q = [q1..q6, z, θ] (suspension extensions [m], heave [m], roll [rad]),
+wheels ordered steer L/R, drive L/R, trailer L/R; y to the left, θ > 0 lowers the
+right side (ISO 8855).
+
+Two implementations of the equations of motion, kept in agreement by the tests:
+
+* :func:`accelerations_reference` builds M(θ) and the generalised forces exactly as
+  MODEL.md §3 writes them and solves the 8×8 system with numpy (the reference);
+* :func:`derivatives` (numba) uses the structure of M(θ) = diag(0,…,0, Ms, Ix) +
+  Σ mu_i·J_iᵀJ_i: row q_i is the wheel's own Newton equation mu_i·z̈_w,i = Fs_i + ΔFt_i,
+  summing the rows gives Ms·z̈ = −Σ Fs_i and Ix·θ̈ = Mx − Σ y_i·cos θ·Fs_i, and then
+  q̈_i = z̈ + y_i·cos θ·θ̈ − y_i·sin θ·θ̇² − z̈_w,i. That is O(n), no solve.
+
+The same kernel serves the plant (with the refinements of :class:`PlantExtras`:
+progressive springs, bump and rebound stops, bound/rebound damping, tyre damping)
+and the onboard nominal model (all refinements off), so there is one code path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from service.params import N_GROUPS, N_WHEELS, Vehicle
+
+# Columns of the per-wheel parameter table.
+(Y, S, MU, KS, CS_BOUND, CS_REBOUND, KT, CT, FC, GEO, K3, BUMP, REBOUND, KSTOP, ARB,
+ PARTNER) = range(16)
+N_COLS = 16
+# Entries of the scalar table.
+MS, IX, MSHR, G = range(4)
+
+N_DOF = 8
+IZ, ITH = 6, 7  # indices of z and θ in q
+
+
+@dataclass(frozen=True)
+class ModelArrays:
+    """Packed parameters for the compiled kernels.
+
+    wheel: (6, 16) per-wheel table, columns named by the module constants
+    (y_i [m], s_i [-], mu_i [kg], ks [N/m], bound / rebound damping [N·s/m],
+    kt [N/m], ct [N·s/m], Fc [N], geometric transfer coefficient
+    (Ms_j·h_rc + mu_j·r_w)/T_j [kg], cubic spring coefficient [N/m³], bump and
+    rebound gaps [m], stop stiffness [N/m], Karb/T² [N/m], partner wheel index);
+    scalar: [Ms [kg], Ix [kg·m²], Ms·h_r [kg·m], g [m/s²]].
+    """
+
+    wheel: np.ndarray
+    scalar: np.ndarray
+
+    @property
+    def fc(self) -> np.ndarray:
+        """Static wheel loads Fc_i [N]."""
+        return self.wheel[:, FC]
+
+
+def model_arrays(v: Vehicle, *, plant: bool = False) -> ModelArrays:
+    """Pack a vehicle into kernel tables; ``plant=True`` switches the refinements on."""
+    w = np.zeros((N_WHEELS, N_COLS))
+    for j, ax in enumerate(v.axles):
+        for side in (0, 1):  # 0 left, 1 right
+            i = 2 * j + side
+            w[i, Y] = ax.track_m / 2 if side == 0 else -ax.track_m / 2
+            w[i, S] = -1.0 if side == 0 else 1.0
+            w[i, MU] = ax.mu_kg / 2
+            w[i, KS] = ax.ks
+            w[i, KT] = ax.kt
+            w[i, FC] = ax.load_kg * v.g / 2
+            w[i, GEO] = (ax.sprung_kg * v.h_rc + ax.mu_kg * v.r_w) / ax.track_m
+            w[i, ARB] = ax.karb / ax.track_m**2
+            w[i, PARTNER] = 2 * j + (1 - side)
+            if plant:
+                r = v.plant.rebound_ratio
+                w[i, CS_BOUND] = 2 * ax.cs / (1 + r)
+                w[i, CS_REBOUND] = 2 * ax.cs * r / (1 + r)
+                w[i, CT] = v.plant.ct[j]
+                w[i, K3] = ax.ks / (3 * v.plant.progressive_q_m[j] ** 2)
+                w[i, BUMP] = v.plant.bump_gap_m[j]
+                w[i, REBOUND] = v.plant.rebound_gap_m[j]
+                w[i, KSTOP] = v.plant.stop_k[j]
+            else:
+                w[i, CS_BOUND] = w[i, CS_REBOUND] = ax.cs
+                w[i, BUMP] = w[i, REBOUND] = 1.0  # unused: stop stiffness is zero
+    scalar = np.array([v.Ms, v.Ix, v.Ms * v.h_r, v.g])
+    return ModelArrays(w, scalar)
+
+
+@njit(cache=True, inline="always")
+def suspension_force(w: np.ndarray, i: int, qi: float, qdi: float, q_partner: float) -> float:
+    """Fs_i = fk(q) + fc(q̇) + Farb, upward on the wheel [N] (MODEL.md §2)."""
+    f = w[i, KS] * qi + w[i, K3] * qi * qi * qi
+    if qi < -w[i, BUMP]:
+        f += w[i, KSTOP] * (qi + w[i, BUMP])
+    elif qi > w[i, REBOUND]:
+        f += w[i, KSTOP] * (qi - w[i, REBOUND])
+    f += (w[i, CS_REBOUND] if qdi > 0.0 else w[i, CS_BOUND]) * qdi
+    # Farb_left = +Karb·(qL − qR)/T², Farb_right = −Farb_left: for either wheel
+    # that is Karb/T²·(q_self − q_partner).
+    f += w[i, ARB] * (qi - q_partner)
+    return f
+
+
+@njit(cache=True)
+def derivatives(
+    q: np.ndarray, qd: np.ndarray, u: np.ndarray, ud: np.ndarray, ay: float,
+    w: np.ndarray, sc: np.ndarray, qdd: np.ndarray, fn: np.ndarray,
+) -> None:
+    """Accelerations q̈ [m/s², rad/s²] and tyre loads Fn [N] of the model.
+
+    q, qd: state (8,); u, ud: road elevation [m] and its rate [m/s] under each wheel
+    (6,); ay: lateral (centripetal) acceleration [m/s²], positive to the left.
+    Writes qdd (8,) and fn (6,) in place.
+    """
+    th, thd = q[ITH], qd[ITH]
+    sth, cth = np.sin(th), np.cos(th)
+    sum_fs = 0.0
+    sum_fs_y = 0.0
+    zw_dd = np.empty(N_WHEELS)
+    for i in range(N_WHEELS):
+        y = w[i, Y]
+        zw = q[IZ] + y * sth - q[i]
+        zwd = qd[IZ] + y * cth * thd - qd[i]
+        geo = w[i, S] * w[i, GEO] * ay
+        f = w[i, FC] + geo + w[i, KT] * (u[i] - zw) + w[i, CT] * (ud[i] - zwd)
+        if f < 0.0:
+            f = 0.0
+        fn[i] = f
+        p = int(w[i, PARTNER])
+        fs = suspension_force(w, i, q[i], qd[i], q[p])
+        zw_dd[i] = (fs + f - w[i, FC] - geo) / w[i, MU]
+        sum_fs += fs
+        sum_fs_y += y * cth * fs
+    zdd = -sum_fs / sc[MS]
+    mx = sc[MSHR] * (ay * cth + sc[G] * sth)
+    thdd = (mx - sum_fs_y) / sc[IX]
+    for i in range(N_WHEELS):
+        y = w[i, Y]
+        qdd[i] = zdd + y * cth * thdd - y * sth * thd * thd - zw_dd[i]
+    qdd[IZ] = zdd
+    qdd[ITH] = thdd
+
+
+def accelerations(
+    q: np.ndarray, qd: np.ndarray, u: np.ndarray, ud: np.ndarray, ay: float, m: ModelArrays
+) -> tuple[np.ndarray, np.ndarray]:
+    """Convenience wrapper of :func:`derivatives`: returns (q̈ (8,), Fn (6,))."""
+    qdd = np.empty(N_DOF)
+    fn = np.empty(N_WHEELS)
+    derivatives(np.asarray(q, float), np.asarray(qd, float), np.asarray(u, float),
+                np.asarray(ud, float), float(ay), m.wheel, m.scalar, qdd, fn)
+    return qdd, fn
+
+
+def jacobian(theta: float, m: ModelArrays) -> np.ndarray:
+    """J (6, 8): row i maps q̇ to the wheel-centre velocity ż_w,i (MODEL.md §1)."""
+    j = np.zeros((N_WHEELS, N_DOF))
+    for i in range(N_WHEELS):
+        j[i, i] = -1.0
+        j[i, IZ] = 1.0
+        j[i, ITH] = m.wheel[i, Y] * np.cos(theta)
+    return j
+
+
+def mass_matrix(theta: float, m: ModelArrays) -> np.ndarray:
+    """M(θ) = diag(0,…,0, Ms, Ix) + Σ mu_i·J_iᵀJ_i [kg, kg·m, kg·m²] (MODEL.md §3)."""
+    jac = jacobian(theta, m)
+    mm = jac.T @ (m.wheel[:, MU, None] * jac)
+    mm[IZ, IZ] += m.scalar[MS]
+    mm[ITH, ITH] += m.scalar[IX]
+    return mm
+
+
+def accelerations_reference(
+    q: np.ndarray, qd: np.ndarray, u: np.ndarray, ud: np.ndarray, ay: float, m: ModelArrays
+) -> tuple[np.ndarray, np.ndarray]:
+    """MODEL.md §3 literally: solve M(θ)·q̈ = −ΣFs·e_q + ΣΔFt·J + Mx·e_θ + Coriolis.
+
+    Plain numpy, no structure used; the reference the fast kernel is tested against.
+    """
+    w = m.wheel
+    th, thd = q[ITH], qd[ITH]
+    jac = jacobian(th, m)
+    zw = q[IZ] + w[:, Y] * np.sin(th) - q[:N_WHEELS]
+    zwd = jac @ qd
+    geo = w[:, S] * w[:, GEO] * ay
+    fn = np.maximum(0.0, w[:, FC] + geo + w[:, KT] * (u - zw) + w[:, CT] * (ud - zwd))
+    dft = fn - w[:, FC] - geo
+    partner = w[:, PARTNER].astype(int)
+    fs = np.array([
+        suspension_force(w, i, q[i], qd[i], q[partner[i]]) for i in range(N_WHEELS)
+    ])
+    rhs = jac.T @ dft
+    rhs[:N_WHEELS] -= fs
+    rhs[ITH] += m.scalar[MSHR] * (ay * np.cos(th) + m.scalar[G] * np.sin(th))
+    rhs += jac.T @ (w[:, MU] * w[:, Y] * np.sin(th) * thd**2)
+    return np.linalg.solve(mass_matrix(th, m), rhs), fn
+
+
+def ltr(fn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Load transfer ratios from wheel loads (MODEL.md §4).
+
+    fn: (..., 6) wheel loads [N]. Returns (LTR per axle group (..., 3), LTR of the
+    vehicle (...,)), each (right − left)/(right + left) [-]; NaN where a group
+    carries no load at all (airborne), never a made-up number.
+    """
+    fn = np.asarray(fn, float)
+    left, right = fn[..., 0::2], fn[..., 1::2]
+    num, den = right - left, right + left
+    with np.errstate(invalid="ignore", divide="ignore"):
+        axles = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+        tot = den.sum(axis=-1)
+        veh = np.where(tot > 0, num.sum(axis=-1) / np.where(tot > 0, tot, 1.0), np.nan)
+    return axles, veh
+
+
+def wheel_positions(q: np.ndarray, m: ModelArrays) -> np.ndarray:
+    """Wheel-centre displacements z_w,i = z + y_i·sin θ − q_i [m], q: (..., 8)."""
+    q = np.asarray(q, float)
+    return q[..., IZ, None] + m.wheel[:, Y] * np.sin(q[..., ITH, None]) - q[..., :N_WHEELS]
+
+
+__all__ = [
+    "N_DOF", "N_GROUPS", "ModelArrays", "accelerations", "accelerations_reference",
+    "derivatives", "jacobian", "ltr", "mass_matrix", "model_arrays", "wheel_positions",
+]
