@@ -1,6 +1,8 @@
 """The plant: fixed-step RK4 integration of the 8-DOF model with its refinements.
 
-The integrator runs at ``dt`` (default 1 ms, 1 kHz) inside one compiled loop per
+The integrator runs at ``dt`` (default 0.5 ms, 2 kHz: tyre lift-off and the
+stops are kinks in the force law, and at 1 kHz RK4 loses 0.1 % of the energy
+over 10 s of violent free motion, at 2 kHz 0.03 %) inside one compiled loop per
 chunk; road and lateral inputs are given on the half-step grid so that RK4's
 midpoint stages see the inputs of their own instant. Tyre lift-off is part of the
 force law (Fn = max(0, …), :mod:`service.model`); the run stops cleanly with a
@@ -142,7 +144,7 @@ def _rk4_chunk(
 class Plant:
     """The simulated vehicle.
 
-    vehicle: the true parameter set; dt: integration step [s] (1 kHz default);
+    vehicle: the true parameter set; dt: integration step [s] (2 kHz default);
     sample_hz: output rate [Hz] (must divide 1/dt); refinements: use the plant-only
     refinements (False gives the nominal model the observer knows);
     rollover_limit_deg: |θ| that ends the run [deg]; arrays: override the packed
@@ -150,7 +152,7 @@ class Plant:
     """
 
     def __init__(
-        self, vehicle: Vehicle, *, dt: float = 1e-3, sample_hz: float = 100.0,
+        self, vehicle: Vehicle, *, dt: float = 5e-4, sample_hz: float = 100.0,
         refinements: bool = True, rollover_limit_deg: float = DEFAULT_ROLLOVER_LIMIT_DEG,
         arrays: ModelArrays | None = None,
     ) -> None:
