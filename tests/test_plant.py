@@ -32,6 +32,7 @@ def flat(ay_fn=lambda t: 0.0 * t, speed=20.0, road=None):
         n = len(t)
         u = np.zeros((n, 6)) if road is None else road(t)
         return DriveInputs(u, np.zeros((n, 6)), ay_fn(t), np.full(n, speed))
+
     return inputs
 
 
@@ -47,7 +48,8 @@ def test_static_equilibrium_stays_put(vehicle):
 def test_steady_turn_converges_to_quasi_static(vehicle, ay_g):
     ay = ay_g * vehicle.g
     run, _ = Plant(vehicle, refinements=False).simulate(
-        flat(lambda t: ay * np.clip(t / 3.0, 0, 1)), 25.0)
+        flat(lambda t: ay * np.clip(t / 3.0, 0, 1)), 25.0
+    )
     theta_ss, ltr_ss = quasi_static(vehicle, ay)
     axles, _ = ltr(run.fn[-1])
     assert run.q[-1, 7] == pytest.approx(theta_ss, rel=0.01)
@@ -86,7 +88,9 @@ def test_free_response_frequencies_agree_with_params(vehicle):
     ks = sum(2 * a.ks * a.kt / (a.ks + a.kt) for a in vehicle.axles)
     assert figs["bounce_hz"] == pytest.approx(math.sqrt(ks / vehicle.Ms) / (2 * math.pi), rel=0.03)
     for a, f in zip(vehicle.axles, figs["hop_hz"], strict=True):
-        assert f == pytest.approx(math.sqrt((a.ks + a.kt) / (a.mu_kg / 2)) / (2 * math.pi), rel=0.03)
+        assert f == pytest.approx(
+            math.sqrt((a.ks + a.kt) / (a.mu_kg / 2)) / (2 * math.pi), rel=0.03
+        )
 
 
 def energy(m, vehicle, q, qd):
@@ -96,10 +100,18 @@ def energy(m, vehicle, q, qd):
     zw = wheel_positions(q, m)
     th, thd = q[..., 7], qd[..., 7]
     zwd = qd[..., 6, None] + w[:, Y] * np.cos(th)[..., None] * thd[..., None] - qd[..., :6]
-    kin = 0.5 * vehicle.Ms * qd[..., 6] ** 2 + 0.5 * vehicle.Ix * thd**2 + 0.5 * (w[:, MU] * zwd**2).sum(-1)
+    kin = (
+        0.5 * vehicle.Ms * qd[..., 6] ** 2
+        + 0.5 * vehicle.Ix * thd**2
+        + 0.5 * (w[:, MU] * zwd**2).sum(-1)
+    )
     qs = q[..., :6]
     v_s = 0.5 * w[:, KS] * qs**2 + 0.25 * w[:, K3] * qs**4
-    v_s += 0.5 * w[:, KSTOP] * (np.minimum(qs + w[:, BUMP], 0) ** 2 + np.maximum(qs - w[:, REBOUND], 0) ** 2)
+    v_s += (
+        0.5
+        * w[:, KSTOP]
+        * (np.minimum(qs + w[:, BUMP], 0) ** 2 + np.maximum(qs - w[:, REBOUND], 0) ** 2)
+    )
     v_arb = 0.5 * w[0::2, ARB] * (qs[..., 0::2] - qs[..., 1::2]) ** 2
     lim = w[:, FC] / w[:, KT]  # beyond this the tyre has lifted: only gravity (Fc) acts
     v_t = np.where(zw <= lim, 0.5 * w[:, KT] * zw**2, w[:, FC] * zw - 0.5 * w[:, FC] * lim)
@@ -131,8 +143,10 @@ def test_damping_dissipates(vehicle):
 
 def test_tyre_loads_never_negative_on_violent_input(vehicle):
     rng = np.random.default_rng(3)
+
     def road(t):
         return 0.04 * np.sin(2 * np.pi * 9.5 * t[:, None] + rng.uniform(0, 6, 6))
+
     run, log = Plant(vehicle).simulate(flat(lambda t: 3.0 * np.sin(t), road=road), 10.0)
     assert (run.fn >= 0).all()
     assert run.lifted.any(), "the input must be violent enough to lift wheels"
