@@ -1,0 +1,88 @@
+"""The ``rollover`` console script as a real subprocess: exit codes, JSON, errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from service.drivelog import DriveLogReader
+
+ROLLOVER = [sys.executable, "-m", "service.cli"]
+
+
+def rollover(*args, check=True):
+    r = subprocess.run([*ROLLOVER, *map(str, args)], capture_output=True, text=True, timeout=300)
+    if check:
+        assert r.returncode == 0, r.stderr
+    return r
+
+
+def test_params_json_has_the_contract_keys():
+    out = json.loads(rollover("params", "--json").stdout)
+    assert [a["name"] for a in out["axles"]] == ["steer", "drive", "trailer"]
+    for key in ("name", "load_kg", "mu_kg", "track_m", "kt", "ks", "cs", "karb"):
+        assert key in out["axles"][0]
+    for key in ("Ix", "h_cg", "h_rc", "r_w"):
+        assert key in out
+    for key in ("Ms", "bounce_hz", "hop_hz", "roll_gain_deg_per_g", "srt_g"):
+        assert key in out["derived"]
+    assert len(out["derived"]["hop_hz"]) == 3
+
+
+def test_bad_vehicle_file_gives_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text((Path(__file__).parents[1] / "service" / "vehicle.toml").read_text()
+                   .replace("ks = 0.40e6", "ks = -0.40e6"))
+    r = rollover("params", "--vehicle", bad, check=False)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "axles[1].ks" in lines[0] and str(bad) in lines[0]
+
+
+def test_bad_scenario_gives_one_line_and_exit_2(tmp_path):
+    r = rollover("sim", "--scenario", "no-such-road", "--out", tmp_path / "x.mcap", check=False)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "unknown scenario 'no-such-road'" in lines[0]
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_bad_option_exit_2():
+    r = rollover("params", "--frobnicate", check=False)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_scenarios_lists_the_required_names():
+    names = {s["name"] for s in json.loads(rollover("scenarios", "--json").stdout)["scenarios"]}
+    assert {"straight-iso-c", "steady-turn", "ramp-turn", "j-turn", "lane-change",
+            "double-lane-change", "fishhook", "crossfall", "pothole", "measured-road",
+            "normal-mix"} <= names
+
+
+def test_sim_writes_truth(tmp_path):
+    out = tmp_path / "lc.mcap"
+    summary = json.loads(rollover("sim", "--scenario", "lane-change", "--duration", "5",
+                                  "--seed", "3", "--out", out, "--json").stdout)
+    assert summary["simulated_s"] == pytest.approx(5.0)
+    with DriveLogReader(out) as r:
+        msgs = [m for topic, _, m in r.messages(["/truth"])]
+        assert r.metadata()["scenario"]["seed"] == "3"
+    assert len(msgs) == 500
+    m = msgs[-1]
+    assert len(m["q"]) == 8 and len(m["fn"]) == 6 and len(m["lifted"]) == 6
+    assert m["t"] == pytest.approx(4.99)
+    assert sum(m["fn"]) == pytest.approx(40000 * 9.81, rel=0.05)
+
+
+def test_config_file_supplies_options_and_cli_wins(tmp_path):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(f'scenario = "pothole"\nduration = 2.0\nout = "{tmp_path / "a.mcap"}"\n')
+    s = json.loads(rollover("sim", "--config", cfg, "--json").stdout)
+    assert s["scenario"] == "pothole" and s["duration_s"] == 2.0
+    s = json.loads(rollover("sim", "--config", cfg, "--duration", "1", "--json").stdout)
+    assert s["duration_s"] == 1.0
+    cfg.write_text('scenarioo = "pothole"\n')
+    r = rollover("sim", "--config", cfg, check=False)
+    assert r.returncode == 2 and "unknown option 'scenarioo'" in r.stderr
