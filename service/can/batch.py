@@ -1,0 +1,219 @@
+"""The batch decode path: numpy over all frames of one message at once.
+
+For offline analysis of recorded drives. The layouts are the same compiled
+tables the live path uses, the "missing" rules are the same (raw outside the
+valid range -> NaN), and the E2E check is the vectorised twin of the live
+one (:func:`service.can.e2e.check_batch`), so that for every frame
+``BatchResult.held()`` equals what :class:`~service.can.parser.FrameParser`
+shows in ``values`` after that frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from service.errors import DecodeError
+
+from .database import CanDatabase, MessageLayout
+from .e2e import P01Status, check_batch
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class BatchResult:
+    """Decoded frames of one message, in reception order.
+
+    ``values`` holds every frame's decoded signals [DBC units] (NaN where
+    missing), rejected frames included; ``ok`` tells which frames pass every
+    check (DLC, E2E CRC and counter), i.e. which the live path would use.
+    """
+
+    name: str
+    values: dict[str, FloatArray]
+    ok: npt.NDArray[np.bool_]
+    timestamps_s: FloatArray | None = None
+    status: npt.NDArray[np.uint8] | None = None
+    """:class:`~service.can.e2e.P01Status` per frame (E2E messages; 255 = wrong DLC)."""
+    counter: npt.NDArray[np.uint8] | None = None
+    """E2E alive counter per frame (E2E messages)."""
+
+    def __len__(self) -> int:
+        return int(self.ok.size)
+
+    def accepted(self) -> dict[str, FloatArray]:
+        """The values of the frames that pass every check."""
+        return {k: v[self.ok] for k, v in self.values.items()}
+
+    def held(self) -> dict[str, FloatArray]:
+        """Per frame, the values of the latest accepted frame up to it (NaN before any).
+
+        This is the live parser's ``values[name]`` right after each frame.
+        """
+        n = self.ok.size
+        last = np.where(self.ok, np.arange(n), -1)
+        np.maximum.accumulate(last, out=last)
+        seen = last >= 0
+        index = np.where(seen, last, 0)
+        out = {}
+        for k, v in self.values.items():
+            h = v[index] if n else v.copy()
+            h[~seen] = np.nan
+            out[k] = h
+        return out
+
+
+WRONG_DLC_STATUS = 255
+
+
+class BatchDecoder:
+    """Vectorised decoder over the compiled layouts of a database.
+
+    ``timeout_cycles`` must equal the live parser's (it sets the silence
+    after which the E2E counter sequence restarts).
+    """
+
+    def __init__(self, database: CanDatabase, *, timeout_cycles: float = 3) -> None:
+        self.database = database
+        self.timeout_cycles = timeout_cycles
+
+    def decode(
+        self,
+        name: str,
+        payloads: npt.ArrayLike | Sequence[bytes],
+        timestamps_s: npt.ArrayLike | None = None,
+        *,
+        dlc: npt.ArrayLike | None = None,
+    ) -> BatchResult:
+        """Decode all frames of message ``name``.
+
+        ``payloads`` is an (n, 8) uint8 array, an (n,) uint64 array of
+        little-endian payloads, or a sequence of ``bytes``; ``timestamps_s``
+        [s] the reception times (needed for E2E messages with a cycle time,
+        to restart the counter check after a silence); ``dlc`` the received
+        lengths (default: all correct).
+        """
+        layout = self.database.message(name)
+        frames = _as_frames(payloads, layout.length)
+        n = frames.shape[0]
+        ts = None if timestamps_s is None else np.asarray(timestamps_s, dtype=np.float64)
+        if ts is not None and ts.shape != (n,):
+            raise DecodeError(f"{name}: {ts.shape} timestamps for {n} frames")
+        dlc_ok = np.ones(n, dtype=bool)
+        if dlc is not None:
+            dlc_ok = np.asarray(dlc) == layout.length
+            if dlc_ok.shape != (n,):
+                raise DecodeError(f"{name}: {dlc_ok.shape} DLCs for {n} frames")
+        raw = _as_uint64(frames)
+        values = decode_signals(layout, raw)
+        status = counter = None
+        if layout.e2e is not None:
+            reset_gap_s = None
+            if layout.cycle_time_s:
+                if ts is None:
+                    raise DecodeError(f"{name}: E2E batch check needs timestamps_s")
+                reset_gap_s = (self.timeout_cycles + 0.5) * layout.cycle_time_s
+            status = np.full(n, WRONG_DLC_STATUS, dtype=np.uint8)
+            sel = np.flatnonzero(dlc_ok)
+            status[sel] = check_batch(
+                layout.e2e.data_id,
+                frames[sel],
+                None if ts is None else ts[sel],
+                max_delta=layout.e2e.max_delta,
+                reset_gap_s=reset_gap_s,
+            )
+            ok = status <= P01Status.INITIAL
+            counter = frames[:, 1] & 0x0F
+        else:
+            ok = dlc_ok
+        return BatchResult(name, values, ok, ts, status, counter)
+
+    def decode_frames(
+        self,
+        timestamps_s: npt.ArrayLike,
+        arbitration_ids: npt.ArrayLike,
+        payloads: npt.ArrayLike,
+        *,
+        dlc: npt.ArrayLike | None = None,
+        messages: Sequence[str] | None = None,
+        source_addresses: Mapping[str, int | None] | None = None,
+    ) -> dict[str, BatchResult]:
+        """Split a mixed recording by message (J1939 matching) and decode each.
+
+        ``arbitration_ids`` are the 29-bit identifiers, ``payloads`` an (n, 8)
+        uint8 array (shorter frames padded, with their ``dlc``). Frames match
+        a message on its PGN and, unless ``source_addresses`` maps it to None,
+        on its expected source address (default the DBC's).
+        """
+        ids = np.asarray(arbitration_ids, dtype=np.uint32)
+        ts = np.asarray(timestamps_s, dtype=np.float64)
+        frames = np.asarray(payloads, dtype=np.uint8)
+        dlcs = None if dlc is None else np.asarray(dlc)
+        pgn = (ids >> 8) & 0x3FFFF
+        pdu1 = ((pgn >> 8) & 0xFF) < 240
+        pgn = np.where(pdu1, pgn & 0x3FF00, pgn)
+        sa = ids & 0xFF
+        source_addresses = source_addresses or {}
+        out = {}
+        names = messages if messages is not None else self.database.names
+        for name in names:
+            layout: MessageLayout = self.database.message(name)
+            expected = source_addresses.get(name, layout.source_address)
+            mask = pgn == layout.pgn
+            if expected is not None:
+                mask &= sa == expected
+            sel = np.flatnonzero(mask)
+            out[name] = self.decode(
+                name,
+                frames[sel, : layout.length],
+                ts[sel],
+                dlc=None if dlcs is None else dlcs[sel],
+            )
+        return out
+
+
+def decode_signals(layout: MessageLayout, raw: npt.NDArray[np.uint64]) -> dict[str, FloatArray]:
+    """Every data signal of ``layout`` from little-endian payload ints [DBC units]."""
+    out = {}
+    for s in layout.signals:
+        r = (raw >> np.uint64(s.start)) & np.uint64(s.mask)
+        if s.is_signed:
+            sign = np.int64(1 << (s.length - 1))
+            r = (r.astype(np.int64) ^ sign) - sign
+        valid = (r >= s.raw_min) & (r <= s.raw_max)
+        v = r.astype(np.float64) * s.scale + s.offset
+        v[~valid] = np.nan
+        out[s.name] = v
+    return out
+
+
+def _as_frames(payloads: npt.ArrayLike | Sequence[bytes], length: int) -> npt.NDArray[np.uint8]:
+    """Payloads as a C-contiguous (n, length) uint8 array."""
+    if isinstance(payloads, np.ndarray):
+        a = payloads
+    elif isinstance(payloads, Sequence) and payloads and isinstance(payloads[0], bytes | bytearray):
+        if any(len(p) != length for p in payloads):
+            raise DecodeError("payloads of different lengths: pass an (n, 8) array and dlc")
+        a = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(-1, length)
+    else:
+        a = np.asarray(payloads)
+        if a.size == 0:
+            a = a.reshape(0, length).astype(np.uint8)
+    if a.dtype == np.uint64 and a.ndim == 1:
+        a = a.astype("<u8").view(np.uint8).reshape(-1, 8)[:, :length]
+    if a.ndim != 2 or a.shape[1] != length:
+        raise DecodeError(f"payloads must be (n, {length}) bytes, got shape {a.shape}")
+    return np.ascontiguousarray(a, dtype=np.uint8)
+
+
+def _as_uint64(frames: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint64]:
+    n, length = frames.shape
+    if length == 8:
+        return frames.view("<u8").reshape(n).astype(np.uint64, copy=False)
+    padded = np.zeros((n, 8), dtype=np.uint8)
+    padded[:, :length] = frames
+    return padded.view("<u8").reshape(n).astype(np.uint64, copy=False)

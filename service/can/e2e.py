@@ -1,0 +1,283 @@
+"""AUTOSAR E2E Profile 1 (data ID mode BOTH) for 8-byte CAN frames.
+
+Layout (variant 1A, as ``../shared/docs/CAN.md`` fixes it): byte 0 is the CRC,
+the low nibble of byte 1 the alive counter 0..14, the data ID is 16 bits.
+
+The CRC is CRC-8 with polynomial 0x1D (SAE J1850), computed over the data
+ID's low byte, then its high byte, then bytes 1..n-1 of the frame. The
+effective register starts at 0x00 and has no final XOR: Profile 1 chains
+AUTOSAR's ``Crc_CalculateCRC8`` (start 0xFF, final XOR 0xFF) so that the two
+cancel. This agrees with the ``autosar-e2e`` package (``e2e.p01``); a
+textbook CRC-8/SAE-J1850 (start 0xFF, final XOR 0xFF) gives other values.
+
+The receiver (:class:`P01Receiver` one frame at a time, :func:`check_batch`
+over arrays) classifies every frame with a :class:`P01Status`; the two share
+these rules:
+
+* a frame whose CRC fails (``WRONG_CRC``) or whose counter is 15
+  (``BAD_COUNTER``) is not authentic and leaves the state alone;
+* the first authentic frame, or the first after a silence longer than
+  ``reset_gap_s`` since the previous authentic one, is ``INITIAL`` (accepted,
+  no sequence check: the sender kept counting while we heard nothing);
+* otherwise the counter step ``delta = (counter - previous) mod 15`` decides:
+  1 is ``OK``, 2..``max_delta`` is ``OK_SOME_LOST`` (both accepted), 0 is
+  ``REPEATED`` (rejected: a frozen sender) and more is ``WRONG_SEQUENCE``
+  (rejected, and the new counter becomes the reference so that the next step
+  is judged from it).
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable, Iterable
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+
+CRC8_POLY: Final = 0x1D
+"""CRC-8 SAE J1850 polynomial x^8 + x^4 + x^3 + x^2 + 1."""
+
+COUNTER_MODULO: Final = 15
+"""The alive counter runs 0..14 and wraps 14 -> 0 (15 is invalid)."""
+
+DEFAULT_MAX_DELTA: Final = 2
+"""Largest accepted counter step (a step of 2 means one frame was lost)."""
+
+
+def _make_table(poly: int) -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+CRC8_TABLE: Final[tuple[int, ...]] = _make_table(CRC8_POLY)
+"""The 256-entry table of the MSB-first CRC-8, polynomial 0x1D."""
+
+CRC8_TABLE_NP: Final[npt.NDArray[np.uint8]] = np.array(CRC8_TABLE, dtype=np.uint8)
+CRC8_TABLE_NP.setflags(write=False)
+
+
+class P01Status(enum.IntEnum):
+    """Outcome of the Profile 1 check of one frame."""
+
+    OK = 0
+    """Counter advanced by exactly 1."""
+    OK_SOME_LOST = 1
+    """Counter advanced by 2..max_delta: frames were lost, data accepted."""
+    INITIAL = 2
+    """First authentic frame (or first after a long silence): accepted."""
+    REPEATED = 3
+    """Same counter as the previous authentic frame: rejected."""
+    WRONG_SEQUENCE = 4
+    """Counter jumped by more than max_delta: rejected, reference resynchronised."""
+    WRONG_CRC = 5
+    """CRC mismatch: rejected, state unchanged."""
+    BAD_COUNTER = 6
+    """Counter value 15 (outside 0..14): rejected, state unchanged."""
+
+    @property
+    def accepted(self) -> bool:
+        """True when the frame's data may be used."""
+        return self <= P01Status.INITIAL
+
+
+def crc8(data: Iterable[int], crc: int = 0x00) -> int:
+    """CRC-8 (poly 0x1D, no reflection, no final XOR) of ``data`` from register ``crc``."""
+    table = CRC8_TABLE
+    for byte in data:
+        crc = table[crc ^ byte]
+    return crc
+
+
+def _check_data_id(data_id: int) -> None:
+    if not 0 <= data_id <= 0xFFFF:
+        raise ValueError(f"E2E data ID {data_id:#x} does not fit in 16 bits")
+
+
+def data_id_register(data_id: int) -> int:
+    """The CRC register after the data ID's low byte then high byte (mode BOTH)."""
+    _check_data_id(data_id)
+    return CRC8_TABLE[CRC8_TABLE[data_id & 0xFF] ^ (data_id >> 8)]
+
+
+def p01_crc(data: bytes | bytearray | memoryview, data_id: int) -> int:
+    """The Profile 1 CRC of a frame: data ID (low, high), then bytes 1..n-1."""
+    return crc8(data[1:], data_id_register(data_id))
+
+
+def p01_crc_ok(data: bytes | bytearray | memoryview, data_id: int) -> bool:
+    """True when byte 0 of ``data`` holds the Profile 1 CRC of the frame."""
+    return len(data) >= 2 and data[0] == p01_crc(data, data_id)
+
+
+def next_counter(counter: int) -> int:
+    """The alive counter after ``counter``: +1, wrapping 14 -> 0."""
+    return (counter + 1) % COUNTER_MODULO
+
+
+def p01_protect(data: bytearray, data_id: int, counter: int) -> None:
+    """Write ``counter`` into the low nibble of byte 1, then the CRC into byte 0.
+
+    ``data`` is modified in place; the high nibble of byte 1 is kept.
+    """
+    if not 0 <= counter < COUNTER_MODULO:
+        raise ValueError(f"E2E counter {counter} is outside 0..{COUNTER_MODULO - 1}")
+    if len(data) < 2:
+        raise ValueError("an E2E Profile 1 frame needs at least 2 bytes")
+    data[1] = (data[1] & 0xF0) | counter
+    data[0] = p01_crc(data, data_id)
+
+
+def crc_function(data_id: int, length: int = 8) -> Callable[[bytes], int]:
+    """A fast ``f(frame) -> crc`` for frames of ``length`` bytes and one data ID.
+
+    The data ID part of the register is precomputed and, for 8-byte frames,
+    the table walk over bytes 1..7 is unrolled (about 0.2 us a frame in
+    CPython instead of about 1 us for the loop). The caller guarantees
+    ``len(frame) == length``.
+    """
+    start = data_id_register(data_id)
+    t = CRC8_TABLE
+    if length == 8:
+
+        def crc_8(frame: bytes) -> int:
+            _, b1, b2, b3, b4, b5, b6, b7 = frame
+            return t[t[t[t[t[t[t[start ^ b1] ^ b2] ^ b3] ^ b4] ^ b5] ^ b6] ^ b7]
+
+        return crc_8
+
+    def crc_n(frame: bytes) -> int:
+        crc = start
+        for byte in frame[1:]:
+            crc = t[crc ^ byte]
+        return crc
+
+    return crc_n
+
+
+class P01Receiver:
+    """Profile 1 check of one message's frames, one at a time, with state.
+
+    Parameters
+    ----------
+    data_id:
+        The 16-bit data ID of the message.
+    max_delta:
+        Largest accepted counter step (default 2).
+    reset_gap_s:
+        Silence [s] after which the next authentic frame restarts the sequence
+        check (``INITIAL``); ``None`` never restarts.
+    length:
+        Frame length [bytes]; frames of another length must not be passed.
+    """
+
+    __slots__ = ("_crc", "data_id", "last_counter", "last_time_s", "max_delta", "reset_gap_s")
+
+    def __init__(
+        self,
+        data_id: int,
+        *,
+        max_delta: int = DEFAULT_MAX_DELTA,
+        reset_gap_s: float | None = None,
+        length: int = 8,
+    ) -> None:
+        if not 1 <= max_delta < COUNTER_MODULO:
+            raise ValueError(f"max_delta {max_delta} is outside 1..{COUNTER_MODULO - 1}")
+        self.data_id = data_id
+        self.max_delta = max_delta
+        self.reset_gap_s = reset_gap_s
+        self._crc = crc_function(data_id, length)
+        self.last_counter: int | None = None
+        """Counter of the last authentic frame (None before the first)."""
+        self.last_time_s: float = float("-inf")
+        """Time [s] of the last authentic frame."""
+
+    def reset(self) -> None:
+        """Forget the sequence: the next authentic frame is ``INITIAL``."""
+        self.last_counter = None
+        self.last_time_s = float("-inf")
+
+    def check(self, data: bytes, timestamp_s: float = 0.0) -> P01Status:
+        """Check one frame received at ``timestamp_s`` [s] and update the state."""
+        if self._crc(data) != data[0]:
+            return P01Status.WRONG_CRC
+        counter = data[1] & 0x0F
+        if counter >= COUNTER_MODULO:
+            return P01Status.BAD_COUNTER
+        previous = self.last_counter
+        gap = timestamp_s - self.last_time_s
+        self.last_counter = counter
+        self.last_time_s = timestamp_s
+        if previous is None or (self.reset_gap_s is not None and gap > self.reset_gap_s):
+            return P01Status.INITIAL
+        delta = (counter - previous) % COUNTER_MODULO
+        if delta == 1:
+            return P01Status.OK
+        if delta == 0:
+            return P01Status.REPEATED
+        if delta <= self.max_delta:
+            return P01Status.OK_SOME_LOST
+        return P01Status.WRONG_SEQUENCE
+
+
+def crc_batch(data_id: int, frames: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+    """Profile 1 CRCs of many frames at once: ``frames`` is (n, length) uint8."""
+    frames = np.asarray(frames, dtype=np.uint8)
+    if frames.ndim != 2 or frames.shape[1] < 2:
+        raise ValueError(f"frames must be an (n, length >= 2) uint8 array, got {frames.shape}")
+    crc = np.full(frames.shape[0], data_id_register(data_id), dtype=np.uint8)
+    for column in range(1, frames.shape[1]):
+        crc = CRC8_TABLE_NP[crc ^ frames[:, column]]
+    return crc
+
+
+def check_batch(
+    data_id: int,
+    frames: npt.NDArray[np.uint8],
+    timestamps_s: npt.NDArray[np.float64] | None = None,
+    *,
+    max_delta: int = DEFAULT_MAX_DELTA,
+    reset_gap_s: float | None = None,
+) -> npt.NDArray[np.uint8]:
+    """Vectorised :class:`P01Receiver` over a whole recording of one message.
+
+    ``frames`` is (n, length) uint8 in reception order, ``timestamps_s`` [s]
+    their reception times (needed only with ``reset_gap_s``). Returns the
+    :class:`P01Status` of every frame as uint8, the same as a fresh
+    :class:`P01Receiver` fed the frames in order would give.
+    """
+    frames = np.asarray(frames, dtype=np.uint8)
+    n = frames.shape[0]
+    status = np.empty(n, dtype=np.uint8)
+    crc_ok = crc_batch(data_id, frames) == frames[:, 0]
+    counter = (frames[:, 1] & 0x0F).astype(np.int16)
+    counter_ok = counter < COUNTER_MODULO
+    status[~crc_ok] = P01Status.WRONG_CRC
+    status[crc_ok & ~counter_ok] = P01Status.BAD_COUNTER
+    authentic = crc_ok & counter_ok
+    index = np.flatnonzero(authentic)
+    if index.size == 0:
+        return status
+    c = counter[index]
+    delta = np.empty(index.size, dtype=np.int16)
+    delta[0] = -1
+    delta[1:] = (c[1:] - c[:-1]) % COUNTER_MODULO
+    initial = np.zeros(index.size, dtype=bool)
+    initial[0] = True
+    if reset_gap_s is not None:
+        if timestamps_s is None:
+            raise ValueError("check_batch needs timestamps_s when reset_gap_s is set")
+        t = np.asarray(timestamps_s, dtype=np.float64)[index]
+        initial[1:] |= (t[1:] - t[:-1]) > reset_gap_s
+    s = np.full(index.size, P01Status.WRONG_SEQUENCE, dtype=np.uint8)
+    s[delta == 0] = P01Status.REPEATED
+    s[(delta >= 2) & (delta <= max_delta)] = P01Status.OK_SOME_LOST
+    s[delta == 1] = P01Status.OK
+    s[initial] = P01Status.INITIAL
+    status[index] = s
+    return status
