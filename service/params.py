@@ -119,7 +119,7 @@ _PLANT_KEYS: dict[str, str] = {
     "ct": _NONNEG, "progressive_q_m": _POSITIVE, "bump_gap_m": _POSITIVE,
     "rebound_gap_m": _POSITIVE, "stop_k": _NONNEG,
 }
-_FREE_SECTIONS = ("observer", "warning")
+_FREE_SECTIONS = ("observer", "warning", "ukf")
 """Tables owned by other modules; kept raw here and validated where used."""
 
 
