@@ -106,6 +106,36 @@ def suspension_force(w: np.ndarray, i: int, qi: float, qdi: float, q_partner: fl
 
 
 @njit(cache=True)
+def assemble_accelerations(
+    q: np.ndarray, qd: np.ndarray, dft: np.ndarray, mx: float,
+    w: np.ndarray, sc: np.ndarray, qdd: np.ndarray, fs: np.ndarray,
+) -> None:
+    """q̈ from the tyre force deviations ΔFt (6,) [N] and the roll moment Mx [N·m].
+
+    The structured solution of M(θ)·q̈ = Q: mu_i·z̈_w,i = Fs_i + ΔFt_i,
+    Ms·z̈ = −Σ Fs_i, Ix·θ̈ = Mx − Σ y_i·cos θ·Fs_i,
+    q̈_i = z̈ + y_i·cos θ·θ̈ − y_i·sin θ·θ̇² − z̈_w,i. Writes qdd (8,) and the
+    suspension forces fs (6,) [N] in place.
+    """
+    th, thd = q[ITH], qd[ITH]
+    sth, cth = np.sin(th), np.cos(th)
+    sum_fs = 0.0
+    sum_fs_y = 0.0
+    for i in range(N_WHEELS):
+        f = suspension_force(w, i, q[i], qd[i], q[int(w[i, PARTNER])])
+        fs[i] = f
+        sum_fs += f
+        sum_fs_y += w[i, Y] * cth * f
+    zdd = -sum_fs / sc[MS]
+    thdd = (mx - sum_fs_y) / sc[IX]
+    for i in range(N_WHEELS):
+        y = w[i, Y]
+        qdd[i] = zdd + y * cth * thdd - y * sth * thd * thd - (fs[i] + dft[i]) / w[i, MU]
+    qdd[IZ] = zdd
+    qdd[ITH] = thdd
+
+
+@njit(cache=True)
 def derivatives(
     q: np.ndarray, qd: np.ndarray, u: np.ndarray, ud: np.ndarray, ay: float,
     w: np.ndarray, sc: np.ndarray, qdd: np.ndarray, fn: np.ndarray,
@@ -118,9 +148,7 @@ def derivatives(
     """
     th, thd = q[ITH], qd[ITH]
     sth, cth = np.sin(th), np.cos(th)
-    sum_fs = 0.0
-    sum_fs_y = 0.0
-    zw_dd = np.empty(N_WHEELS)
+    dft = np.empty(N_WHEELS)
     for i in range(N_WHEELS):
         y = w[i, Y]
         zw = q[IZ] + y * sth - q[i]
@@ -130,19 +158,9 @@ def derivatives(
         if f < 0.0:
             f = 0.0
         fn[i] = f
-        p = int(w[i, PARTNER])
-        fs = suspension_force(w, i, q[i], qd[i], q[p])
-        zw_dd[i] = (fs + f - w[i, FC] - geo) / w[i, MU]
-        sum_fs += fs
-        sum_fs_y += y * cth * fs
-    zdd = -sum_fs / sc[MS]
-    mx = sc[MSHR] * (ay * cth + sc[G] * sth)
-    thdd = (mx - sum_fs_y) / sc[IX]
-    for i in range(N_WHEELS):
-        y = w[i, Y]
-        qdd[i] = zdd + y * cth * thdd - y * sth * thd * thd - zw_dd[i]
-    qdd[IZ] = zdd
-    qdd[ITH] = thdd
+        dft[i] = f - w[i, FC] - geo
+    fs = np.empty(N_WHEELS)
+    assemble_accelerations(q, qd, dft, sc[MSHR] * (ay * cth + sc[G] * sth), w, sc, qdd, fs)
 
 
 def accelerations(
