@@ -57,6 +57,12 @@ class RateLimitedLog:
 
     def warning(self, key: Any, msg: str, *args: Any) -> None:
         """Log ``msg % args`` as a warning unless ``key`` was logged recently."""
+        self.log(logging.WARNING, key, msg, *args)
+
+    def log(self, level: int, key: Any, msg: str, *args: Any) -> None:
+        """Log ``msg % args`` at ``level`` unless ``key`` was logged recently."""
+        if not self._logger.isEnabledFor(level):
+            return
         now = time.monotonic()
         last = self._last.get(key)
         if last is not None and now - last < self._interval_s:
@@ -65,9 +71,9 @@ class RateLimitedLog:
         self._last[key] = now
         n = self._suppressed.pop(key, 0)
         if n:
-            self._logger.warning(msg + " (%d more since last report)", *args, n)
+            self._logger.log(level, msg + " (%d more since last report)", *args, n)
         else:
-            self._logger.warning(msg, *args)
+            self._logger.log(level, msg, *args)
 
 
 @dataclass(slots=True)
@@ -88,7 +94,6 @@ class MessageHealth:
     """No good frame for more than the timeout (True until the first one)."""
     timestamp_s: float | None = None
     """Reception time [s] of the last good frame."""
-    frames: int = 0
     good_frames: int = 0
     wrong_dlc: int = 0
     crc_errors: int = 0
@@ -102,10 +107,15 @@ class MessageHealth:
     last_authentic_s: float = -math.inf
     """Reception time [s] of the last authentic frame."""
 
+    @property
+    def frames(self) -> int:
+        """Frames of this message received (good or not)."""
+        return self.good_frames + self.wrong_dlc + self.crc_errors + self.counter_errors
 
-@dataclass(slots=True)
+
+@dataclass(frozen=True, slots=True)
 class ParserStats:
-    """Counters over all frames given to :meth:`FrameParser.update`."""
+    """Counters over all frames given to :meth:`FrameParser.update` (a snapshot)."""
 
     frames: int = 0
     decoded: int = 0
@@ -132,8 +142,10 @@ class _Rx:
     layout: MessageLayout
     health: MessageHealth
     expected_sa: int | None
-    table: tuple[tuple[str, int, int, float, float, int, int], ...]
-    signed: tuple[tuple[str, int, int, float, float, int, int, int], ...]
+    table: tuple[tuple[str, int, int, float, float, int], ...]
+    """(name, start, mask, scale, offset, raw_max) of unsigned signals with raw_min 0."""
+    general: tuple[tuple[str, int, int, float, float, int, int, int], ...]
+    """(name, start, mask, scale, offset, raw_min, raw_max, sign bit or 0) of the rest."""
     crc: Any
     e2e: bool
     max_delta: int
@@ -192,11 +204,10 @@ class FrameParser:
         unknown = set(source_addresses) - set(names)
         if unknown:
             raise DatabaseError(f"source_addresses for untracked messages: {sorted(unknown)}")
-        self.stats = ParserStats()
+        self._unknown = 0
+        self._ignored = 0
         self.health: dict[str, MessageHealth] = {}
         """Message name -> its health and latest values."""
-        self.values: dict[str, dict[str, float]] = {}
-        """Message name -> signal name -> latest good value [DBC unit] (NaN missing)."""
         self._by_pgn: dict[int, _Rx] = {}
         self._by_id: dict[int, _Rx | None] = {}
         self._rx: list[_Rx] = []
@@ -206,7 +217,6 @@ class FrameParser:
             self._rx.append(rx)
             self._by_pgn[layout.pgn] = rx
             self.health[name] = rx.health
-            self.values[name] = rx.health.values
         cycles = [rx.layout.cycle_time_s for rx in self._rx if rx.layout.cycle_time_s]
         self._check_period_s = min(cycles) / 2 if cycles else math.inf
         self._next_check_s = -math.inf
@@ -214,13 +224,15 @@ class FrameParser:
 
     def _compile(self, layout: MessageLayout, expected_sa: int | None) -> _Rx:
         table = []
-        signed = []
+        general = []
         for s in layout.signals:
-            row = (s.name, s.start, s.mask, s.scale, s.offset, s.raw_min, s.raw_max)
-            if s.is_signed:
-                signed.append((*row, 1 << (s.length - 1)))
+            if s.is_signed or s.raw_min != 0:
+                sign = 1 << (s.length - 1) if s.is_signed else 0
+                general.append(
+                    (s.name, s.start, s.mask, s.scale, s.offset, s.raw_min, s.raw_max, sign)
+                )
             else:
-                table.append(row)
+                table.append((s.name, s.start, s.mask, s.scale, s.offset, s.raw_max))
         cycle = layout.cycle_time_s
         timeout_s = (self.timeout_cycles + 0.5) * cycle if cycle else math.inf
         names = layout.signal_names
@@ -229,7 +241,7 @@ class FrameParser:
             health=MessageHealth(name=layout.name, values=dict.fromkeys(names, _NAN)),
             expected_sa=expected_sa,
             table=tuple(table),
-            signed=tuple(signed),
+            general=tuple(general),
             crc=crc_function(layout.e2e.data_id, layout.length) if layout.e2e else None,
             e2e=layout.e2e is not None,
             max_delta=layout.e2e.max_delta if layout.e2e else 0,
@@ -245,6 +257,31 @@ class FrameParser:
     def valid(self) -> bool:
         """True when every tracked message is valid (opendbc's ``can_valid``)."""
         return all(rx.health.valid for rx in self._rx)
+
+    @property
+    def values(self) -> dict[str, dict[str, float]]:
+        """Message name -> signal name -> latest good value [DBC unit] (NaN if missing).
+
+        Each message's dict is replaced, never modified, by a good frame.
+        """
+        return {rx.layout.name: rx.health.values for rx in self._rx}
+
+    @property
+    def stats(self) -> ParserStats:
+        """Counters over all frames so far."""
+        hs = [rx.health for rx in self._rx]
+        decoded = sum(h.good_frames for h in hs)
+        dropped = sum(h.wrong_dlc + h.crc_errors + h.counter_errors for h in hs)
+        return ParserStats(
+            frames=decoded + dropped + self._unknown + self._ignored,
+            decoded=decoded,
+            unknown_id=self._unknown,
+            wrong_dlc=sum(h.wrong_dlc for h in hs),
+            crc_errors=sum(h.crc_errors for h in hs),
+            counter_errors=sum(h.counter_errors for h in hs),
+            timeouts=sum(h.timeouts for h in hs),
+            ignored=self._ignored,
+        )
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -290,32 +327,26 @@ class FrameParser:
         Frames of untracked messages, with a wrong DLC, a failed CRC or a bad
         counter are counted and dropped (None).
         """
-        stats = self.stats
-        stats.frames += 1
         if timestamp_s >= self._next_check_s:
             self.check_timeouts(timestamp_s)
         rx = self._by_id.get(arbitration_id, _MISS)
         if rx is _MISS:
             rx = self._resolve(arbitration_id)
         if rx is None or not is_extended:
-            stats.unknown_id += 1
+            self._unknown += 1
             return None
         h = rx.health
-        h.frames += 1
         if len(data) != rx.length:
-            stats.wrong_dlc += 1
             h.wrong_dlc += 1
             self._fail(rx, "wrong DLC %d", len(data))
             return None
         if rx.e2e:
             if rx.crc(data) != data[0]:
-                stats.crc_errors += 1
                 h.crc_errors += 1
                 self._fail(rx, "E2E CRC error")
                 return None
             counter = data[1] & 0x0F
             if counter >= COUNTER_MODULO:
-                stats.counter_errors += 1
                 h.counter_errors += 1
                 self._fail(rx, "E2E counter %d invalid", counter)
                 return None
@@ -326,37 +357,33 @@ class FrameParser:
             if previous is not None and gap <= rx.reset_gap_s:
                 delta = (counter - previous) % COUNTER_MODULO
                 if delta == 0 or delta > rx.max_delta:
-                    stats.counter_errors += 1
                     h.counter_errors += 1
                     self._fail(rx, "E2E counter %d after %d", counter, previous)
                     return None
         raw = int.from_bytes(data, "little")
         values = {}
-        for name, start, mask, scale, offset, lo, hi in rx.table:
+        for name, start, mask, scale, offset, hi in rx.table:
             r = (raw >> start) & mask
-            values[name] = r * scale + offset if lo <= r <= hi else _NAN
-        if rx.signed:
-            for name, start, mask, scale, offset, lo, hi, sign in rx.signed:
+            values[name] = r * scale + offset if r <= hi else _NAN
+        if rx.general:
+            for name, start, mask, scale, offset, lo, hi, sign in rx.general:
                 r = (((raw >> start) & mask) ^ sign) - sign
                 values[name] = r * scale + offset if lo <= r <= hi else _NAN
         h.values = values
-        self.values[h.name] = values
         h.timestamp_s = timestamp_s
         h.good_frames += 1
-        h.timed_out = False
-        stats.decoded += 1
         if not h.valid:
+            h.timed_out = False
             h.ok_run += 1
             if h.ok_run >= self.recovery_frames:
                 h.valid = True
-                log.info("%s valid after %d good frames", h.name, h.ok_run)
+                self._log.log(logging.INFO, (h.name, "valid"), "%s valid again", h.name)
         return h.name
 
     def update_message(self, msg: can.Message) -> str | None:
         """:meth:`update` for a python-can message (remote and error frames ignored)."""
         if msg.is_error_frame or msg.is_remote_frame:
-            self.stats.frames += 1
-            self.stats.ignored += 1
+            self._ignored += 1
             return None
         return self.update(msg.timestamp, msg.arbitration_id, msg.data, msg.is_extended_id)
 
@@ -384,7 +411,6 @@ class FrameParser:
                 h.valid = False
                 h.ok_run = 0
                 h.timeouts += 1
-                self.stats.timeouts += 1
                 expired.append(h.name)
                 self._log.warning(
                     (h.name, "timeout"),
@@ -397,9 +423,9 @@ class FrameParser:
 
     def reset(self) -> None:
         """Forget all state and counters, as if freshly constructed."""
-        self.stats = ParserStats()
+        self._unknown = 0
+        self._ignored = 0
         self._next_check_s = -math.inf
         for rx in self._rx:
             rx.health = MessageHealth(name=rx.layout.name, values=dict.fromkeys(rx.names, _NAN))
             self.health[rx.layout.name] = rx.health
-            self.values[rx.layout.name] = rx.health.values
