@@ -41,16 +41,18 @@ class SensorSpec:
     Units: level [mm], roll angle [deg], roll rate [deg/s], heave [mm], vertical
     acceleration [m/s²], lateral acceleration [m/s²], yaw rate [rad/s], steer
     angle [rad], speed [km/h], latency [s], dropout probability per frame [-].
-    Defaults are those of automotive-grade parts: Hall-effect ride-height
-    sensors, a MEMS IMU with roll from a fused tilt estimate.
+    Defaults are those of automotive-grade parts, a few LSB of the CAN
+    resolution: contactless (Hall/inductive) ride-height sensors (σ 0.2 mm at
+    0.05 mm resolution), a MEMS IMU with roll from a fused tilt estimate (σ 0.02°)
+    and heave from integrated vertical acceleration (σ 0.5 mm, no static part).
     """
 
-    level_noise_mm: float = 0.5
+    level_noise_mm: float = 0.2
     level_bias_mm: float = 0.3
-    roll_noise_deg: float = 0.05
+    roll_noise_deg: float = 0.02
     roll_bias_deg: float = 0.03
     roll_rate_noise_dps: float = 0.2
-    heave_noise_mm: float = 1.0
+    heave_noise_mm: float = 0.5
     vert_accel_noise: float = 0.05
     ay_noise: float = 0.05
     ay_bias: float = 0.02
