@@ -13,6 +13,7 @@ import platform
 import time
 from typing import Any
 
+from service.can import bench_decode
 from service.params import load_vehicle
 from sim.offline import simulate_scenario
 from sim.scenarios import get_scenario
@@ -47,10 +48,15 @@ def bench_sim(quick: bool = False) -> dict[str, float]:
             * 3600.0 / summary.simulated_s}
 
 
+def bench_can(quick: bool = False) -> dict[str, float]:
+    """The live and batch decoders against plain cantools, same frames, same run."""
+    return bench_decode(n_frames=20_000 if quick else 50_000, repeat=3 if quick else 5)
+
+
 def run_all(quick: bool = False) -> dict[str, Any]:
     """Every benchmark, in one dict."""
     out: dict[str, Any] = {"machine": machine()}
-    for bench in (bench_sim,):
+    for bench in (bench_can, bench_sim):
         log.info("bench: %s", bench.__name__)
         out.update(bench(quick))
     return out
