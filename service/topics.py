@@ -1,0 +1,231 @@
+"""The drive log's topics and their JSON Schemas: the contract of CLI.md.
+
+Every topic carries JSON messages (message encoding ``json``) described by a
+JSON Schema (schema encoding ``jsonschema``, draft 2020-12) so that Foxglove
+can plot them. Field names are part of the contract; times are seconds on the
+service's monotonic timebase, forces in N, displacements in m.
+
+Raw CAN frames go on ``/can/rx`` and ``/can/tx`` as records made by
+:func:`frame_to_record`; :func:`record_to_frame` turns them back into the exact
+bytes that were on the bus.
+"""
+
+import base64
+import binascii
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+from service.errors import LogError
+
+SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "json"
+JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
+
+WARNING_NAMES = ("None", "Caution", "Warning", "Critical")
+"""Names of warning levels 0..3, as in the VAL_ table of ``RolloverWarning`` (CAN.md)."""
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One drive-log topic: its name, the name of its schema and the schema itself."""
+
+    name: str
+    schema_name: str
+    schema: dict[str, Any]
+
+
+def _number(description: str) -> dict[str, Any]:
+    return {"type": "number", "description": description}
+
+
+def _vector(length: int, items: dict[str, Any], description: str) -> dict[str, Any]:
+    return {
+        "type": "array",
+        "items": items,
+        "minItems": length,
+        "maxItems": length,
+        "description": description,
+    }
+
+
+def _message(title: str, description: str, properties: dict[str, Any]) -> dict[str, Any]:
+    """An object schema whose every listed property is required (extra ones are allowed)."""
+    return {
+        "$schema": JSON_SCHEMA_DIALECT,
+        "title": title,
+        "description": description,
+        "type": "object",
+        "properties": properties,
+        "required": list(properties),
+    }
+
+
+_T = _number("time [s], monotonic")
+_TTR = {
+    "type": ["number", "null"],
+    "minimum": 0,
+    "description": "time to rollover [s]; null when none is predicted within the horizon",
+}
+_WHEELS = "per wheel, MODEL.md order: steer L/R, drive L/R, trailer L/R"
+_AXLES = "per axle group: steer, drive, trailer"
+
+_CAN_FRAME = _message(
+    "rollover.CanFrame",
+    "One CAN frame as seen on the bus, bit-exact",
+    {
+        "timestamp": _number("reception or transmission time [s]"),
+        "id": {
+            "type": "integer",
+            "minimum": 0,
+            "maximum": 0x1FFFFFFF,
+            "description": "arbitration ID (11 or 29 bit)",
+        },
+        "is_extended": {"type": "boolean", "description": "29-bit identifier"},
+        "is_error": {"type": "boolean", "description": "error frame"},
+        "dlc": {
+            "type": "integer",
+            "minimum": 0,
+            "maximum": 64,
+            "description": "data length [bytes]",
+        },
+        "data": {"type": "string", "contentEncoding": "base64", "description": "payload, base64"},
+    },
+)
+
+TOPICS: dict[str, Topic] = {
+    topic.name: topic
+    for topic in (
+        Topic("/can/rx", "rollover.CanFrame", _CAN_FRAME),
+        Topic("/can/tx", "rollover.CanFrame", _CAN_FRAME),
+        Topic(
+            "/truth",
+            "rollover.Truth",
+            _message(
+                "rollover.Truth",
+                "Ground truth of the simulated plant at each sensor sample (100 Hz)",
+                {
+                    "t": _T,
+                    "q": _vector(8, {"type": "number"}, "q1..q6 [m], z [m], θ [rad] (MODEL.md)"),
+                    "qd": _vector(8, {"type": "number"}, "time derivative of q [m/s, rad/s]"),
+                    "fn": _vector(6, {"type": "number"}, f"tyre normal force [N], {_WHEELS}"),
+                    "ltr_axles": _vector(3, {"type": "number"}, f"load transfer ratio, {_AXLES}"),
+                    "ltr_vehicle": _number("load transfer ratio of the whole vehicle [-]"),
+                    "u": _vector(6, {"type": "number"}, f"road elevation [m], {_WHEELS}"),
+                    "ay": _number("lateral acceleration [m/s²]"),
+                    "speed": _number("forward speed [m/s]"),
+                    "lifted": _vector(6, {"type": "boolean"}, f"wheel lifted (Fn = 0), {_WHEELS}"),
+                },
+            ),
+        ),
+        Topic(
+            "/estimate",
+            "rollover.Estimate",
+            _message(
+                "rollover.Estimate",
+                "Observer output, every observer cycle",
+                {
+                    "t": _T,
+                    "qd": _vector(8, {"type": "number"}, "estimated q̇ [m/s, rad/s]"),
+                    "fn": _vector(6, {"type": "number"}, f"estimated tyre force [N], {_WHEELS}"),
+                    "ltr_axles": _vector(3, {"type": "number"}, f"load transfer ratio, {_AXLES}"),
+                    "ltr_vehicle": _number("load transfer ratio of the whole vehicle [-]"),
+                    "ttr": _TTR,
+                    "valid": {"type": "boolean", "description": "inputs fresh and observer sane"},
+                },
+            ),
+        ),
+        Topic(
+            "/warning",
+            "rollover.Warning",
+            _message(
+                "rollover.Warning",
+                "A change of the rollover warning level",
+                {
+                    "t": _T,
+                    "level": {
+                        "type": "integer",
+                        "minimum": 0,
+                        "maximum": 3,
+                        "description": "0 None, 1 Caution, 2 Warning, 3 Critical",
+                    },
+                    "name": {"type": "string", "enum": list(WARNING_NAMES)},
+                    "ltr": _number("signed LTR of the critical axle group [-]"),
+                    "ttr": _TTR,
+                    "axle": {
+                        "type": "integer",
+                        "minimum": 0,
+                        "maximum": 3,
+                        "description": "critical axle group: 0 steer, 1 drive, 2 trailer, 3 none",
+                    },
+                },
+            ),
+        ),
+        Topic(
+            "/status",
+            "rollover.Status",
+            _message(
+                "rollover.Status",
+                "Service health (10 Hz)",
+                {
+                    "t": _T,
+                    "state": {"type": "string", "description": "service state"},
+                    "inputs_fresh": {
+                        "type": "boolean",
+                        "description": "every input frame arrived within its timeout",
+                    },
+                    "counters": {
+                        "type": "object",
+                        "description": "named event counters (frames, errors, …); open set",
+                    },
+                },
+            ),
+        ),
+    )
+}
+
+
+class Frame(NamedTuple):
+    """A CAN frame as :func:`record_to_frame` returns it."""
+
+    timestamp_s: float
+    arbitration_id: int
+    is_extended: bool
+    is_error: bool
+    data: bytes
+
+
+def frame_to_record(
+    timestamp_s: float, arbitration_id: int, is_extended: bool, is_error: bool, data: bytes
+) -> dict[str, Any]:
+    """The ``/can/rx`` or ``/can/tx`` message of one frame; ``dlc`` is ``len(data)`` [bytes]."""
+    return {
+        "timestamp": float(timestamp_s),
+        "id": int(arbitration_id),
+        "is_extended": bool(is_extended),
+        "is_error": bool(is_error),
+        "dlc": len(data),
+        "data": base64.b64encode(data).decode("ascii"),
+    }
+
+
+def record_to_frame(record: dict[str, Any]) -> Frame:
+    """The frame of a ``/can/rx`` or ``/can/tx`` message, bit-exact.
+
+    Raises :class:`LogError` for a record with missing fields, bad base64 or a
+    ``dlc`` that does not match the payload length.
+    """
+    try:
+        data = base64.b64decode(record["data"], validate=True)
+        frame = Frame(
+            float(record["timestamp"]),
+            int(record["id"]),
+            bool(record["is_extended"]),
+            bool(record["is_error"]),
+            data,
+        )
+        dlc = record["dlc"]
+    except (KeyError, TypeError, binascii.Error) as exc:
+        raise LogError(f"not a CAN frame record ({exc!r}): {record!r}") from exc
+    if dlc != len(data):
+        raise LogError(f"CAN frame record has dlc {dlc} but {len(data)} data bytes: {record!r}")
+    return frame

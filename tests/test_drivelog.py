@@ -1,0 +1,645 @@
+"""The drive log: round trips, schemas, crash safety, salvage of damaged files.
+
+Every test writes and reads real files; mcap's own reader serves as the
+independent reference for what a file holds.
+"""
+
+import json
+import logging
+import math
+import os
+import random
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import CRCValidationError, breakup_chunk
+
+from service.drivelog import DriveLogReader, DriveLogWriter, read_topic_arrays
+from service.errors import LogError
+from service.topics import (
+    JSON_SCHEMA_DIALECT,
+    TOPICS,
+    WARNING_NAMES,
+    frame_to_record,
+    record_to_frame,
+)
+
+REPO = Path(__file__).parent.parent
+COMPRESSIONS = ["zstd", "lz4", "none"]
+SCENARIO = {"name": "fishhook", "seed": "7", "vehicle": "tractor-semitrailer-40t"}
+
+
+def sample_messages(cycles: int, seed: int = 7) -> list[tuple[str, int, dict[str, Any]]]:
+    """A plausible drive: every topic in each 10 ms cycle, seeded."""
+    rng = random.Random(seed)
+    out: list[tuple[str, int, dict[str, Any]]] = []
+    for i in range(cycles):
+        t = i * 0.01
+        ns = i * 10_000_000
+        fn = [rng.uniform(0.0, 80e3) for _ in range(6)]
+        out.append(
+            (
+                "/truth",
+                ns,
+                {
+                    "t": t,
+                    "q": [rng.gauss(0, 0.01) for _ in range(8)],
+                    "qd": [rng.gauss(0, 0.1) for _ in range(8)],
+                    "fn": fn,
+                    "ltr_axles": [rng.uniform(-1, 1) for _ in range(3)],
+                    "ltr_vehicle": rng.uniform(-1, 1),
+                    "u": [rng.gauss(0, 0.005) for _ in range(6)],
+                    "ay": rng.gauss(0, 2),
+                    "speed": 22.2 + rng.random(),
+                    "lifted": [f == 0.0 for f in fn],
+                },
+            )
+        )
+        out.append(
+            (
+                "/estimate",
+                ns + 1,
+                {
+                    "t": t,
+                    "qd": [rng.gauss(0, 0.1) for _ in range(8)],
+                    "fn": [rng.uniform(0.0, 80e3) for _ in range(6)],
+                    "ltr_axles": [rng.uniform(-1, 1) for _ in range(3)],
+                    "ltr_vehicle": rng.uniform(-1, 1),
+                    "ttr": None if i % 3 else rng.uniform(0, 3),
+                    "valid": i % 5 != 0,
+                },
+            )
+        )
+        frame = bytes(rng.getrandbits(8) for _ in range(8))
+        out.append(("/can/rx", ns + 2, frame_to_record(t, 0x0CFF102F, True, False, frame)))
+        out.append(("/can/tx", ns + 3, frame_to_record(t, 0x08FF202A, True, False, frame[:4])))
+        if i % 10 == 0:
+            level = rng.randrange(4)
+            out.append(
+                (
+                    "/warning",
+                    ns + 4,
+                    {
+                        "t": t,
+                        "level": level,
+                        "name": WARNING_NAMES[level],
+                        "ltr": rng.uniform(-1, 1),
+                        "ttr": None if level == 0 else rng.uniform(0, 3),
+                        "axle": rng.randrange(4),
+                    },
+                )
+            )
+            out.append(
+                (
+                    "/status",
+                    ns + 5,
+                    {"t": t, "state": "running", "inputs_fresh": True, "counters": {"rx": i}},
+                )
+            )
+    return out
+
+
+def write_log(path: Path, messages, **options: Any) -> None:
+    with DriveLogWriter(path, **options) as log:
+        log.write_metadata("scenario", SCENARIO)
+        for topic, log_time, message in messages:
+            log.write(topic, log_time, message)
+
+
+def chunk_layout(path: Path) -> list[tuple[int, int, list[int]]]:
+    """Per chunk, by mcap's own reader: (start, end offset [bytes], log times of its messages)."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        assert summary is not None
+        layout = []
+        for index in sorted(summary.chunk_indexes, key=lambda i: i.chunk_start_offset):
+            f.seek(index.chunk_start_offset + 9)
+            chunk = Chunk.read(ReadDataStream(f))
+            times = [r.log_time for r in breakup_chunk(chunk) if isinstance(r, Message)]
+            start = index.chunk_start_offset
+            layout.append((start, start + index.chunk_length, times))
+    return layout
+
+
+def read_all(path: Path) -> list[tuple[str, int, dict[str, Any]]]:
+    with DriveLogReader(path) as log:
+        return list(log.messages())
+
+
+# --- JSON Schema, checked by hand (no validator dependency) --------------------
+
+_KEYWORDS = {
+    "$schema",
+    "title",
+    "description",
+    "type",
+    "properties",
+    "required",
+    "items",
+    "minItems",
+    "maxItems",
+    "minimum",
+    "maximum",
+    "enum",
+    "contentEncoding",
+}
+_JSON_TYPES = {"object", "array", "string", "number", "integer", "boolean", "null"}
+
+
+def schema_problems(schema: dict[str, Any], where: str = "#") -> list[str]:
+    """Keywords and types that are not JSON Schema, and inconsistent required lists."""
+    problems = [f"{where}: unknown keyword {k!r}" for k in schema if k not in _KEYWORDS]
+    types = schema.get("type")
+    types = types if isinstance(types, list) else [types]
+    problems += [f"{where}: bad type {t!r}" for t in types if t not in _JSON_TYPES]
+    properties = schema.get("properties", {})
+    problems += [
+        f"{where}: required {r!r} undefined"
+        for r in schema.get("required", [])
+        if r not in properties
+    ]
+    for name, sub in properties.items():
+        problems += schema_problems(sub, f"{where}/properties/{name}")
+    if "items" in schema:
+        problems += schema_problems(schema["items"], f"{where}/items")
+    return problems
+
+
+def _has_type(value: Any, name: str) -> bool:
+    if name == "integer":
+        return isinstance(value, int) and not isinstance(value, bool)
+    if name == "number":
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    kinds = {"object": dict, "array": list, "string": str, "boolean": bool, "null": type(None)}
+    return isinstance(value, kinds[name])
+
+
+def validation_errors(value: Any, schema: dict[str, Any], where: str = "$") -> list[str]:
+    """The subset of JSON Schema validation that the drive-log schemas use."""
+    types = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
+    if not any(_has_type(value, t) for t in types):
+        return [f"{where}: {value!r} is not of type {types}"]
+    errors = []
+    if "enum" in schema and value not in schema["enum"]:
+        errors.append(f"{where}: {value!r} not in {schema['enum']}")
+    low, high = schema.get("minimum", -math.inf), schema.get("maximum", math.inf)
+    if _has_type(value, "number") and not low <= value <= high:
+        errors.append(f"{where}: {value!r} out of range")
+    if isinstance(value, dict):
+        errors += [f"{where}: missing {r!r}" for r in schema.get("required", []) if r not in value]
+        for name, sub in schema.get("properties", {}).items():
+            if name in value:
+                errors += validation_errors(value[name], sub, f"{where}.{name}")
+    if isinstance(value, list):
+        if not schema.get("minItems", 0) <= len(value) <= schema.get("maxItems", math.inf):
+            errors.append(f"{where}: {len(value)} items")
+        for i, item in enumerate(value):
+            errors += validation_errors(item, schema["items"], f"{where}[{i}]")
+    return errors
+
+
+def test_schemas_are_json_schema_objects() -> None:
+    for topic in TOPICS.values():
+        assert topic.schema["$schema"] == JSON_SCHEMA_DIALECT
+        assert topic.schema["type"] == "object"
+        assert topic.schema["title"] == topic.schema_name
+        assert schema_problems(topic.schema) == [], topic.name
+        assert set(topic.schema["required"]) == set(topic.schema["properties"])
+    assert set(TOPICS) == {"/can/rx", "/can/tx", "/truth", "/estimate", "/warning", "/status"}
+
+
+def test_sample_messages_validate_and_broken_ones_do_not() -> None:
+    samples = sample_messages(30)
+    assert {topic for topic, _, _ in samples} == set(TOPICS)
+    for topic, _, message in samples:
+        assert validation_errors(message, TOPICS[topic].schema) == [], (topic, message)
+    truth = next(m for t, _, m in samples if t == "/truth")
+    schema = TOPICS["/truth"].schema
+    assert validation_errors({**truth, "q": truth["q"][:7]}, schema)
+    assert validation_errors({**truth, "speed": "fast"}, schema)
+    assert validation_errors({**truth, "lifted": [0] * 6}, schema)
+    assert validation_errors({k: v for k, v in truth.items() if k != "ay"}, schema)
+    warning = next(m for t, _, m in samples if t == "/warning")
+    assert validation_errors({**warning, "level": 4}, TOPICS["/warning"].schema)
+    assert validation_errors({**warning, "name": "Danger"}, TOPICS["/warning"].schema)
+
+
+def test_file_carries_schemas_and_channels_for_foxglove(tmp_path: Path) -> None:
+    path = tmp_path / "drive.mcap"
+    write_log(path, sample_messages(20))
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == "rollover"
+        summary = reader.get_summary()
+        assert summary is not None
+        channels = {ch.topic: ch for ch in summary.channels.values()}
+        assert set(channels) == set(TOPICS)
+        for topic, channel in channels.items():
+            schema = summary.schemas[channel.schema_id]
+            assert channel.message_encoding == "json"
+            assert schema.encoding == "jsonschema"
+            assert schema.name == TOPICS[topic].schema_name
+            assert json.loads(schema.data) == TOPICS[topic].schema
+        assert channels["/can/rx"].schema_id == channels["/can/tx"].schema_id
+        assert len(summary.schemas) == 5
+        f.seek(0)
+        count = sum(1 for _ in make_reader(f).iter_messages(log_time_order=False))
+    assert count == len(sample_messages(20))
+
+
+# --- round trips ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("compression", COMPRESSIONS)
+def test_round_trip_every_topic(
+    tmp_path: Path, compression: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "drive.mcap"
+    messages = sample_messages(200)
+    write_log(path, messages, compression=compression, chunk_size=16 * 1024)
+    with caplog.at_level(logging.WARNING), DriveLogReader(path) as log:
+        assert log.finished
+        assert list(log.messages()) == messages
+        assert list(log.messages(["/warning"])) == [m for m in messages if m[0] == "/warning"]
+        expected_counts = {t: sum(1 for m in messages if m[0] == t) for t in TOPICS}
+        assert log.topics() == expected_counts
+        assert log.metadata() == {"scenario": SCENARIO}
+    assert caplog.records == []
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) > 5
+    expected = "" if compression == "none" else compression
+    assert {index.compression for index in summary.chunk_indexes} == {expected}
+
+
+def test_compression_shrinks_the_file(tmp_path: Path) -> None:
+    sizes = {}
+    for compression in COMPRESSIONS:
+        path = tmp_path / f"{compression}.mcap"
+        write_log(path, sample_messages(300), compression=compression)
+        sizes[compression] = path.stat().st_size
+    assert sizes["zstd"] < sizes["lz4"] < sizes["none"]
+
+
+def test_numpy_values_are_written_as_json(tmp_path: Path) -> None:
+    path = tmp_path / "drive.mcap"
+    q = np.linspace(-0.01, 0.01, 8)
+    with DriveLogWriter(path) as log:
+        counters = {"rx": np.int64(3), "q": q}
+        log.write(
+            "/status", 5, {"t": np.float64(0.5), "inputs_fresh": np.bool_(1), "counters": counters}
+        )
+    [(_, _, message)] = read_all(path)
+    assert message == {"t": 0.5, "inputs_fresh": True, "counters": {"rx": 3, "q": q.tolist()}}
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    timestamp=st.floats(allow_nan=False, allow_infinity=False),
+    arbitration_id=st.integers(0, 0x1FFFFFFF),
+    is_extended=st.booleans(),
+    is_error=st.booleans(),
+    data=st.binary(max_size=64),
+)
+def test_frame_record_round_trip_is_bit_exact(
+    timestamp: float, arbitration_id: int, is_extended: bool, is_error: bool, data: bytes
+) -> None:
+    record = frame_to_record(timestamp, arbitration_id, is_extended, is_error, data)
+    record = json.loads(json.dumps(record))
+    assert record["dlc"] == len(data)
+    assert validation_errors(record, TOPICS["/can/rx"].schema) == []
+    frame = record_to_frame(record)
+    assert frame == (timestamp, arbitration_id, is_extended, is_error, data)
+    assert math.copysign(1, frame.timestamp_s) == math.copysign(1, timestamp)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(0, 1e9), st.integers(0, 0x1FFFFFFF), st.booleans(), st.binary(max_size=64)
+        ),
+        max_size=50,
+    )
+)
+def test_frames_survive_the_file(frames: list[tuple[float, int, bool, bytes]]) -> None:
+    with tempfile.TemporaryDirectory() as directory:
+        path = Path(directory) / "frames.mcap"
+        with DriveLogWriter(path, compression="lz4") as log:
+            for i, (t, can_id, extended, data) in enumerate(frames):
+                log.write("/can/rx", i, frame_to_record(t, can_id, extended, False, data))
+        back = [record_to_frame(message) for _, _, message in read_all(path)]
+    assert back == [(t, can_id, extended, False, data) for t, can_id, extended, data in frames]
+
+
+def test_record_to_frame_rejects_bad_records() -> None:
+    record = frame_to_record(1.0, 0x123, False, False, b"\x01\x02")
+    with pytest.raises(LogError, match="dlc 3"):
+        record_to_frame({**record, "dlc": 3})
+    with pytest.raises(LogError, match="not a CAN frame"):
+        record_to_frame({**record, "data": "AQ!="})
+    with pytest.raises(LogError, match="not a CAN frame"):
+        record_to_frame({k: v for k, v in record.items() if k != "id"})
+
+
+# --- bulk arrays ------------------------------------------------------------------
+
+
+def test_topic_arrays_match_messages(tmp_path: Path) -> None:
+    path = tmp_path / "drive.mcap"
+    messages = sample_messages(150)
+    write_log(path, messages, chunk_size=8 * 1024)
+    truth = [(ns, m) for topic, ns, m in messages if topic == "/truth"]
+    fields = ["t", "q", "fn", "ltr_vehicle", "lifted"]
+    arrays = read_topic_arrays(path, "/truth", fields)
+    np.testing.assert_array_equal(arrays["log_time_ns"], [ns for ns, _ in truth])
+    for field in fields:
+        np.testing.assert_array_equal(arrays[field], [m[field] for _, m in truth])
+    assert arrays["q"].shape == (150, 8) and arrays["q"].dtype == np.float64
+    assert arrays["lifted"].dtype == np.bool_
+    estimate = read_topic_arrays(path, "/estimate", ["ttr", "valid"])
+    ttr = [m["ttr"] for topic, _, m in messages if topic == "/estimate"]
+    assert np.isnan(estimate["ttr"]).tolist() == [v is None for v in ttr]
+    warning = read_topic_arrays(path, "/warning", ["level", "name"])
+    assert warning["level"].dtype == np.int64
+    assert set(warning["name"].tolist()) <= set(WARNING_NAMES)
+
+
+def test_topic_arrays_reject_unknown_and_object_fields(tmp_path: Path) -> None:
+    path = tmp_path / "drive.mcap"
+    write_log(path, sample_messages(10))
+    with pytest.raises(LogError, match="no field 'x'"):
+        read_topic_arrays(path, "/truth", ["x"])
+    with pytest.raises(LogError, match="counters"):
+        read_topic_arrays(path, "/status", ["counters"])
+    with pytest.raises(LogError, match="/nope"):
+        read_topic_arrays(path, "/nope", ["t"])
+
+
+def test_topic_arrays_of_an_absent_topic_are_empty_with_their_shape(tmp_path: Path) -> None:
+    path = tmp_path / "drive.mcap"
+    write_log(path, [m for m in sample_messages(10) if m[0] == "/status"])
+    empty = read_topic_arrays(path, "/truth", ["q", "lifted"])
+    assert empty["q"].shape == (0, 8) and empty["q"].dtype == np.float64
+    assert empty["lifted"].shape == (0, 6) and empty["log_time_ns"].shape == (0,)
+
+
+# --- errors -----------------------------------------------------------------------
+
+
+def test_unknown_topic_is_a_log_error(tmp_path: Path) -> None:
+    with DriveLogWriter(tmp_path / "drive.mcap") as log, pytest.raises(LogError, match="/can/rxx"):
+        log.write("/can/rxx", 0, {})
+
+
+def test_values_json_cannot_hold_are_log_errors(tmp_path: Path) -> None:
+    with DriveLogWriter(tmp_path / "drive.mcap") as log:
+        with pytest.raises(LogError, match="/truth"):
+            log.write("/truth", 0, {"t": math.nan})
+        with pytest.raises(LogError, match="/status"):
+            log.write("/status", 0, {"t": object()})
+        with pytest.raises(LogError, match="out of range"):
+            log.write("/status", -1, {"t": 0.0})
+        with pytest.raises(LogError, match="str to str"):
+            log.write_metadata("vehicle", {"mass_kg": 40000})  # type: ignore[dict-item]
+    with pytest.raises(LogError, match="finished"):
+        log.write("/status", 0, {"t": 0.0})
+
+
+def test_bad_magic_is_a_log_error(tmp_path: Path) -> None:
+    path = tmp_path / "notes.mcap"
+    path.write_bytes(b"candump -L is not MCAP\n" * 10)
+    with pytest.raises(LogError, match=r"notes\.mcap.*bad magic"):
+        DriveLogReader(path)
+
+
+def test_missing_file_is_a_log_error(tmp_path: Path) -> None:
+    with pytest.raises(LogError, match=r"absent\.mcap"):
+        DriveLogReader(tmp_path / "absent.mcap")
+    with pytest.raises(LogError, match=r"absent\.mcap"):
+        read_topic_arrays(tmp_path / "absent.mcap", "/truth", ["t"])
+
+
+def test_unwritable_path_is_a_log_error(tmp_path: Path) -> None:
+    with pytest.raises(LogError, match="no_such_dir"):
+        DriveLogWriter(tmp_path / "no_such_dir" / "drive.mcap")
+
+
+# --- salvage ----------------------------------------------------------------------
+
+
+def test_truncated_file_is_salvaged_to_its_last_complete_chunk(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "drive.mcap"
+    messages = sample_messages(200)
+    write_log(path, messages, chunk_size=4 * 1024)
+    data = path.read_bytes()
+    layout = chunk_layout(path)
+    assert len(layout) > 20
+    rng = random.Random(1906)
+    offsets = [rng.randrange(len(data)) for _ in range(150)]
+    offsets += [end + d for _, end, _ in layout[:5] for d in (-1, 0, 1)]
+    offsets += [0, 3, 8, len(data) - 1]
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    [metadata_index] = summary.metadata_indexes
+    metadata_end = metadata_index.offset + metadata_index.length
+    cut = tmp_path / "cut.mcap"
+    for offset in offsets:
+        cut.write_bytes(data[:offset])
+        caplog.clear()
+        with caplog.at_level(logging.WARNING), DriveLogReader(cut) as log:
+            assert not log.finished
+            salvaged = list(log.messages())
+            metadata = log.metadata()
+        expected = sum(len(times) for _, end, times in layout if end <= offset)
+        assert salvaged == messages[:expected], offset
+        assert metadata == ({"scenario": SCENARIO} if offset >= metadata_end else {}), offset
+        assert "salvaged" in caplog.text and "0 corrupt chunks skipped" in caplog.text, offset
+
+
+@pytest.mark.parametrize("compression", COMPRESSIONS)
+def test_corrupt_chunk_is_skipped_with_a_warning(
+    tmp_path: Path, compression: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "drive.mcap"
+    messages = sample_messages(100)
+    write_log(path, messages, compression=compression, chunk_size=4 * 1024)
+    layout = chunk_layout(path)
+    bad = len(layout) // 2
+    data = bytearray(path.read_bytes())
+    start, end, lost_times = layout[bad]
+    for i in range((start + end) // 2, (start + end) // 2 + 4):
+        data[i] ^= 0x5A
+    path.write_bytes(bytes(data))
+    with open(path, "rb") as f, pytest.raises(CRCValidationError):
+        list(make_reader(f, validate_crcs=True).iter_messages())  # mcap sees it too
+
+    lost = set(lost_times)
+    kept = [m for m in messages if m[1] not in lost]
+    with caplog.at_level(logging.WARNING), DriveLogReader(path) as log:
+        assert log.finished
+        assert list(log.messages()) == kept
+    assert any("corrupt" in r.getMessage() for r in caplog.records)
+
+    # The same damage in a file that was never finished: the sequential scan skips it too.
+    cut_at = layout[bad + 3][1]
+    path.write_bytes(bytes(data[:cut_at]))
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), DriveLogReader(path) as log:
+        assert not log.finished
+        until = {t for _, _, times in layout[: bad + 4] for t in times} - lost
+        assert list(log.messages()) == [m for m in messages if m[1] in until]
+    text = " ".join(r.getMessage() for r in caplog.records)
+    assert "corrupt" in text and "1 corrupt chunks skipped" in text
+
+
+def test_corrupt_summary_falls_back_to_the_sequential_scan(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "drive.mcap"
+    messages = sample_messages(50)
+    write_log(path, messages, chunk_size=4 * 1024)
+    data = bytearray(path.read_bytes())
+    (summary_start,) = struct.unpack_from("<Q", data, len(data) - 8 - 20)
+    pos = summary_start
+    while data[pos] != Opcode.CHUNK_INDEX:  # walk the summary records to the first chunk index
+        pos += 9 + struct.unpack_from("<Q", data, pos + 1)[0]
+    data[pos + 9 + 16] ^= 0x01  # its chunk_start_offset field
+    path.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING), DriveLogReader(path) as log:
+        assert not log.finished
+        assert list(log.messages()) == messages
+        assert log.metadata() == {"scenario": SCENARIO}
+    assert "summary fails its CRC" in caplog.text
+
+
+def test_unfinished_file_with_its_first_chunk_corrupt_reports_the_loss(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The channel records live in the first chunk: without a summary, later messages
+    cannot be attributed to a topic. They are dropped and counted, never guessed."""
+    path = tmp_path / "drive.mcap"
+    write_log(path, sample_messages(60), chunk_size=4 * 1024)
+    layout = chunk_layout(path)
+    data = bytearray(path.read_bytes()[: layout[5][1]])
+    data[layout[0][1] - 100] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING), DriveLogReader(path) as log:
+        assert list(log.messages()) == []
+    dropped = sum(len(times) for _, _, times in layout[1:6])
+    assert f"{dropped} messages of lost channels dropped" in caplog.text
+
+
+def test_empty_and_header_only_files_are_salvaged_empty(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "drive.mcap"
+    path.write_bytes(b"")
+    with caplog.at_level(logging.WARNING), DriveLogReader(path) as log:
+        assert list(log.messages()) == [] and log.topics() == {} and log.metadata() == {}
+    assert "salvaged 0 messages" in caplog.text
+    log_writer = DriveLogWriter(tmp_path / "started.mcap")  # header written, never finished
+    with DriveLogReader(tmp_path / "started.mcap") as log:
+        assert not log.finished and list(log.messages()) == []
+    log_writer.finish()
+    with DriveLogReader(tmp_path / "started.mcap") as log:
+        assert log.finished and list(log.messages()) == []
+
+
+# --- crash safety: a writer killed with SIGKILL ------------------------------------
+
+_CHILD = """
+import sys, time
+from service.drivelog import DriveLogWriter
+
+path, interval, chunk_size, count = sys.argv[1], float(sys.argv[2]), *map(int, sys.argv[3:])
+log = DriveLogWriter(path, flush_interval_s=interval, chunk_size=chunk_size)
+log.write_metadata("scenario", {"name": "kill-test"})
+for i in range(count):
+    status = {"t": i * 1e-3, "state": "run", "inputs_fresh": True, "counters": {"i": i}}
+    log.write("/status", i, status)
+    if (i + 1) % 10 == 0:
+        print(i + 1, time.monotonic(), flush=True)
+    time.sleep(0.001)
+print("idle", count, time.monotonic(), flush=True)
+time.sleep(3600)
+"""
+
+
+def _run_and_kill(path: Path, interval: float, chunk_size: int, count: int, run_s: float):
+    """Start the writer child, SIGKILL it after ``run_s``; return its lines and the kill time."""
+    child = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(path), str(interval), str(chunk_size), str(count)],
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert child.stdout is not None
+    lines = [child.stdout.readline().split()]
+    started = time.monotonic()
+    while time.monotonic() - started < run_s and lines[-1][:1] != ["idle"]:
+        lines.append(child.stdout.readline().split())
+    if lines[-1][:1] == ["idle"]:
+        time.sleep(run_s)  # the child is idle now: only the sync thread can save its data
+    killed_at = time.monotonic()
+    os.kill(child.pid, signal.SIGKILL)
+    rest, _ = child.communicate(timeout=10)
+    lines += [line.split() for line in rest.splitlines()]
+    assert child.returncode == -signal.SIGKILL
+    return [line for line in lines if line], killed_at
+
+
+def _salvaged_counters(path: Path) -> list[int]:
+    with DriveLogReader(path) as log:
+        assert not log.finished
+        assert log.metadata() == {"scenario": {"name": "kill-test"}}
+        return [message["counters"]["i"] for _, _, message in log.messages()]
+
+
+def test_killed_writer_loses_at_most_the_flush_interval(tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    interval = 0.2
+    lines, killed_at = _run_and_kill(path, interval, 1024 * 1024, 10**9, run_s=2.5)
+    written = [(int(n), float(t)) for n, t in lines]
+    salvaged = _salvaged_counters(path)
+    assert salvaged == list(range(len(salvaged)))  # a prefix, in order, no gaps
+    required = max(n for n, t in written if t <= killed_at - 1.0)
+    assert required > 100
+    assert required <= len(salvaged) <= written[-1][0] + 10
+    # stricter, with the interval set here: nothing older than interval + 0.5 s is lost
+    assert len(salvaged) >= max(n for n, t in written if t <= killed_at - interval - 0.5)
+
+
+def test_killed_writer_loses_at_most_one_chunk_when_chunks_fill_fast(tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    lines, _ = _run_and_kill(path, 3600.0, 2048, 10**9, run_s=1.5)
+    salvaged = _salvaged_counters(path)
+    last_printed = int(lines[-1][0])
+    per_chunk = 2048 // 90 + 1  # a /status message here is about 90 B
+    assert salvaged == list(range(len(salvaged)))
+    assert last_printed - per_chunk - 10 <= len(salvaged) <= last_printed + 10
+
+
+def test_killed_idle_writer_has_synced_everything(tmp_path: Path) -> None:
+    path = tmp_path / "idle.mcap"
+    lines, _ = _run_and_kill(path, 0.2, 1024 * 1024, 50, run_s=0.8)
+    assert lines[-1][:2] == ["idle", "50"]
+    assert _salvaged_counters(path) == list(range(50))
