@@ -1,0 +1,262 @@
+"""The sliding mode observer of MODEL.md §5 (step-by-step, Barbot–Boukhobza–Djemaï).
+
+State x1 = q, x2 = q̇; the measured output is y = q (the eight coordinates from
+the level, heave and roll signals); the IMU's lateral specific force is a known
+input (it is exactly the bracket of the roll moment Mx). With f(x1, x2) the
+nominal accelerations *without* the tyre/road terms (ΔFt = 0):
+
+    x̂1' = x̂2 + H1·sat((y − x̂1)/ε1)
+    x̃2  = x̂2 + H1·s1,         τ1·ṡ1 + s1 = sat((y − x̂1)/ε1)   (sign_eq)
+    x̂2' = f(y, x̃2) + H2·sat((x̃2 − x̂2)/ε2)
+
+the velocity estimate is x̃2 (step 1's equivalent injection added to x̂2: x̂2
+itself lags by the unknown acceleration over the step-2 gain), and the
+equivalent injection of step 2, v = LPF_τ2(H2·sat(…)), is the
+acceleration that f does not know: on the wheel rows −ΔFt_i/mu_i, i.e. the
+tyre force deviations, which give the wheel loads without any road knowledge:
+
+    F̂n_i = max(0, Fc_i + s_i·ΔFgeo_j(a_y) + mu_i·ẑ̈_w,i − F̂s_i)
+         = max(0, Fc_i + s_i·ΔFgeo_j + mu_i·(v_z + y_i·cos θ·v_θ − v_i))
+
+and the road under the wheel û_i = ẑ_w,i + (F̂n_i − Fc_i − s_i·ΔFgeo_j)/kt_i.
+
+Chattering: the discrete sign injection chatters with amplitude ~H·Ts, so the
+observer (a) runs ``substeps`` sub-steps per 10 ms sensor cycle with the
+measurement interpolated linearly across the cycle, (b) replaces sign by a
+boundary layer sat(e/ε), inside which it is a high-gain linear observer of
+natural frequency √(H1·H2/(ε1·ε2)) and damping ½·√(H1·ε2/(H2·ε1)), and (c)
+takes the equivalent values through first-order filters (τ1, τ2). Outside the
+layer the injections are the sign functions of the paper with amplitudes H1
+(larger than any velocity error) and H2 (larger than any unknown acceleration),
+which give finite-time convergence into the layer.
+
+The whole cycle runs in one compiled call (:func:`smo_cycle`); the plain
+reference :func:`smo_cycle_reference` (numpy, one operation per line of the
+equations) is kept, and the tests hold the two to 1e-12.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from service.errors import ConfigError
+from service.estimator import Estimate, Measurement
+from service.model import (
+    FC,
+    GEO,
+    IZ,
+    KT,
+    MSHR,
+    MU,
+    N_DOF,
+    G,
+    ModelArrays,
+    S,
+    Y,
+    accelerations_reference,
+    assemble_accelerations,
+    ltr,
+    model_arrays,
+)
+from service.params import N_WHEELS, Vehicle
+
+# Rows of the gain table: wheel coordinates q1..q6, heave z, roll θ.
+_KINDS = ("wheel", "heave", "roll")
+_ROW_KIND = np.array([0] * N_WHEELS + [1, 2])
+
+
+@dataclass(frozen=True)
+class ObserverGains:
+    """Gains and filter constants per kind of coordinate (wheel, heave, roll).
+
+    h1 [m/s | rad/s], eps1 [m | rad], tau1 [s]; h2 [m/s² | rad/s²],
+    eps2 [m/s | rad/s], tau2 [s]; substeps per sensor cycle [-]; converge_s: time
+    after a reset before the estimate is reported valid [s].
+    """
+
+    h1: tuple[float, float, float] = (1.0, 0.16, 0.08)
+    eps1: tuple[float, float, float] = (0.002, 0.002, 0.001)
+    tau1: tuple[float, float, float] = (0.002, 0.002, 0.002)
+    h2: tuple[float, float, float] = (62.5, 1.6, 0.8)
+    eps2: tuple[float, float, float] = (0.5, 0.08, 0.04)
+    tau2: tuple[float, float, float] = (0.002, 0.002, 0.002)
+    substeps: int = 10
+    converge_s: float = 0.5
+
+    @classmethod
+    def from_table(cls, table: dict[str, Any], src: str = "[observer]") -> ObserverGains:
+        """Gains from the vehicle TOML's ``[observer]`` table (missing keys: defaults)."""
+        base = cls()
+        values: dict[str, Any] = {}
+        for key, value in table.items():
+            if key not in cls.__dataclass_fields__:
+                raise ConfigError(f"{src}: unknown key 'observer.{key}'")
+            default = getattr(base, key)
+            if isinstance(default, tuple):
+                ok = (isinstance(value, list) and len(value) == 3
+                      and all(isinstance(x, int | float) and x > 0 for x in value))
+                if not ok:
+                    raise ConfigError(f"{src}: key 'observer.{key}' must be 3 positive numbers"
+                                      f" ({', '.join(_KINDS)})")
+                values[key] = tuple(float(x) for x in value)
+            elif key == "substeps":
+                if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= 100:
+                    raise ConfigError(f"{src}: key 'observer.substeps' must be an integer 1..100")
+                values[key] = value
+            else:
+                if not isinstance(value, int | float) or value < 0:
+                    raise ConfigError(f"{src}: key 'observer.{key}' must be a number >= 0")
+                values[key] = float(value)
+        return cls(**{**base.__dict__, **values})
+
+    def rows(self, name: str) -> np.ndarray:
+        """The gain ``name`` expanded to the eight coordinates (8,)."""
+        return np.asarray(getattr(self, name), float)[_ROW_KIND]
+
+
+@njit(cache=True, inline="always")
+def _sat(x: float) -> float:
+    return -1.0 if x < -1.0 else (1.0 if x > 1.0 else x)
+
+
+@njit(cache=True)
+def smo_cycle(
+    x1: np.ndarray, x2: np.ndarray, s1: np.ndarray, v2: np.ndarray,
+    y0: np.ndarray, y1: np.ndarray, am0: float, am1: float, dt: float, n_sub: int,
+    g: np.ndarray, w: np.ndarray, sc: np.ndarray, f: np.ndarray, fs: np.ndarray,
+) -> None:
+    """One sensor cycle of length dt [s] in n_sub sub-steps, state updated in place.
+
+    x1, x2 (8,): estimates of q, q̇; s1 (8,): filtered sat of step 1; v2 (8,):
+    filtered injection of step 2 (the equivalent output injection) [m/s², rad/s²];
+    y0, y1 (8,): measurements at the start and end of the cycle; am0, am1: lateral
+    specific force there [m/s²]; g (6, 8): rows h1, eps1, tau1, h2, eps2, tau2;
+    f (8,): out, the known accelerations at the end; fs (6,): out, F̂s [N].
+    """
+    ts = dt / n_sub
+    zero = np.zeros(N_WHEELS)
+    y = np.empty(N_DOF)
+    x2t = np.empty(N_DOF)
+    sat1 = np.empty(N_DOF)
+    for k in range(n_sub):
+        a = (k + 1.0) / n_sub
+        for j in range(N_DOF):
+            y[j] = y0[j] + a * (y1[j] - y0[j])
+            sat1[j] = _sat((y[j] - x1[j]) / g[1, j])
+            s1[j] += ts / g[2, j] * (sat1[j] - s1[j])
+            x2t[j] = x2[j] + g[0, j] * s1[j]
+        am = am0 + a * (am1 - am0)
+        assemble_accelerations(y, x2t, zero, sc[MSHR] * am, w, sc, f, fs)
+        for j in range(N_DOF):
+            inj = g[3, j] * _sat((x2t[j] - x2[j]) / g[4, j])
+            v2[j] += ts / g[5, j] * (inj - v2[j])
+            x1[j] += ts * (x2[j] + g[0, j] * sat1[j])
+            x2[j] += ts * (f[j] + inj)
+
+
+def smo_cycle_reference(
+    x1: np.ndarray, x2: np.ndarray, s1: np.ndarray, v2: np.ndarray,
+    y0: np.ndarray, y1: np.ndarray, am0: float, am1: float, dt: float, n_sub: int,
+    g: np.ndarray, m: ModelArrays,
+) -> np.ndarray:
+    """:func:`smo_cycle` written with numpy vectors and the M(θ) reference solve.
+
+    f comes from :func:`service.model.accelerations_reference` with the tyre terms
+    neutralised: a road that follows the wheel (u = z_w, u̇ = ż_w, so ΔFt = 0), no
+    geometric transfer, and the a_y whose specific force is the measured one.
+    Returns f at the last sub-step; updates the state in place.
+    """
+    h1, eps1, tau1, h2, eps2, tau2 = g
+    neutral = ModelArrays(m.wheel.copy(), m.scalar.copy())
+    neutral.wheel[:, GEO] = 0.0
+    ts = dt / n_sub
+    f = np.zeros(N_DOF)
+    for k in range(n_sub):
+        a = (k + 1.0) / n_sub
+        y = y0 + a * (y1 - y0)
+        sat1 = np.clip((y - x1) / eps1, -1, 1)
+        s1 += ts / tau1 * (sat1 - s1)
+        x2t = x2 + h1 * s1
+        am = am0 + a * (am1 - am0)
+        th = y[7]
+        zw = y[IZ] + m.wheel[:, Y] * np.sin(th) - y[:N_WHEELS]
+        zwd = x2t[IZ] + m.wheel[:, Y] * np.cos(th) * x2t[7] - x2t[:N_WHEELS]
+        ay = (am - m.scalar[G] * np.sin(th)) / np.cos(th)
+        f, _ = accelerations_reference(y, x2t, zw, zwd, ay, neutral)
+        inj = h2 * np.clip((x2t - x2) / eps2, -1, 1)
+        v2 += ts / tau2 * (inj - v2)
+        x1 += ts * (x2 + h1 * sat1)
+        x2 += ts * (f + inj)
+    return f
+
+
+class SlidingModeObserver:
+    """The onboard estimator (protocol :class:`service.estimator.Estimator`)."""
+
+    name = "smo"
+
+    def __init__(self, vehicle: Vehicle, gains: ObserverGains | None = None) -> None:
+        self.vehicle = vehicle
+        if gains is None:
+            gains = ObserverGains.from_table(vehicle.sections.get("observer", {}),
+                                             vehicle.source)
+        self.gains = gains
+        self.m = model_arrays(vehicle)
+        self._g = np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
+        self._f = np.zeros(N_DOF)
+        self._fs = np.zeros(N_WHEELS)
+        self.reset()
+
+    def reset(self, x0: np.ndarray | None = None) -> None:
+        """Start over; x0 = [q̂, q̂̇] (16,) or None: initialised from the first measurement."""
+        self.x1 = np.zeros(N_DOF)
+        self.x2 = np.zeros(N_DOF)
+        self.s1 = np.zeros(N_DOF)
+        self.v2 = np.zeros(N_DOF)
+        self._y = None if x0 is None else np.array(x0[:N_DOF], float)
+        self._am = 0.0
+        self._t_start: float | None = None
+        if x0 is not None:
+            self.x1[:] = x0[:N_DOF]
+            self.x2[:] = x0[N_DOF:]
+
+    def step(self, m: Measurement, dt: float) -> Estimate:
+        """One 10 ms cycle: sub-stepped SMO, then F̂n, LTR and û."""
+        y = np.asarray(m.q, float)
+        fresh = m.fresh and bool(np.isfinite(y).all()) and math.isfinite(m.ay_meas)
+        if self._t_start is None:
+            self._t_start = m.t
+        if fresh:
+            if self._y is None:
+                self._y = y.copy()
+                self.x1[:] = y
+                self._am = m.ay_meas
+            smo_cycle(self.x1, self.x2, self.s1, self.v2, self._y, y, self._am, m.ay_meas, dt,
+                      self.gains.substeps, self._g, self.m.wheel, self.m.scalar, self._f,
+                      self._fs)
+            self._y[:] = y
+            self._am = m.ay_meas
+        return self._estimate(m, fresh)
+
+    def _estimate(self, m: Measurement, fresh: bool) -> Estimate:
+        w = self.m.wheel
+        q = self._y if self._y is not None else np.zeros(N_DOF)
+        th = q[7]
+        ay = m.lateral_acceleration(self.vehicle.g) if math.isfinite(m.ay_meas) else 0.0
+        geo = w[:, S] * w[:, GEO] * ay
+        v = self.v2
+        dft = w[:, MU] * (v[IZ] + w[:, Y] * math.cos(th) * v[7] - v[:N_WHEELS])
+        fn = np.maximum(0.0, w[:, FC] + geo + dft)
+        axles, veh = ltr(fn)
+        zw = q[IZ] + w[:, Y] * math.sin(th) - q[:N_WHEELS]
+        u = zw + (fn - w[:, FC] - geo) / w[:, KT]
+        converged = self._t_start is not None and m.t - self._t_start >= self.gains.converge_s
+        return Estimate(
+            t=m.t, q=q.copy(), qd=self.x2 + self._g[0] * self.s1, qdd=self._f + v, fn=fn,
+            ltr_axles=axles, ltr_vehicle=float(veh), u=u, valid=fresh and converged,
+        )

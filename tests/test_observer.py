@@ -1,0 +1,117 @@
+"""The sliding mode observer: fast kernel vs reference, finite-time convergence,
+bounded errors under noise, road reconstruction, wheel loads against the plant."""
+
+import numpy as np
+import pytest
+from estimation_data import fn_nrmse, ltr_rmse, run_estimator, simulate
+
+from service.errors import ConfigError
+from service.estimator import Measurement, make_estimator
+from service.model import ltr
+from service.observer import ObserverGains, SlidingModeObserver, smo_cycle, smo_cycle_reference
+from sim.sensors import SensorSpec
+
+NOISELESS = SensorSpec.noiseless()
+
+
+def test_compiled_cycle_matches_the_reference(vehicle):
+    obs = SlidingModeObserver(vehicle)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        state = [rng.normal(0, s, 8) for s in (0.01, 0.1, 0.5, 2.0)]
+        y0, y1 = rng.normal(0, 0.01, 8), rng.normal(0, 0.01, 8)
+        am0, am1 = rng.normal(0, 2, 2)
+        fast = [x.copy() for x in state]
+        ref = [x.copy() for x in state]
+        f, fs = np.zeros(8), np.zeros(6)
+        smo_cycle(*fast, y0, y1, am0, am1, 0.01, 10, obs._g, obs.m.wheel, obs.m.scalar, f, fs)
+        f_ref = smo_cycle_reference(*ref, y0, y1, am0, am1, 0.01, 10, obs._g, obs.m)
+        for a, b in zip(fast, ref, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(f, f_ref, rtol=1e-9, atol=1e-9)
+
+
+def test_velocities_converge_in_finite_time_without_noise(vehicle):
+    data = simulate("lane-change", seed=2, spec=NOISELESS)
+    obs = SlidingModeObserver(vehicle)
+    x0 = np.concatenate([data.measurements[0].q, np.full(8, 0.05)])  # 5 cm/s wrong everywhere
+    obs.reset(x0)
+    est = run_estimator(obs, data)
+    err = np.abs(est.qd - data.truth.qd)
+    body = err[:, 6:]
+    t = data.truth.t
+    assert body[0].min() > 0.02, "starts wrong"
+    assert body[(t > 0.5)].max() < 0.01, "heave and roll rates converge within 0.5 s"
+    wheel_rms = np.sqrt((err[t > 0.5, :6] ** 2).mean(0))
+    assert (wheel_rms < 0.3 * data.truth.qd[t > 0.5, :6].std(0)).all()
+
+
+def test_errors_stay_bounded_with_noise(vehicle):
+    data = simulate("straight-iso-c", seed=3)
+    est = run_estimator(SlidingModeObserver(vehicle), data)
+    err = est.fn - data.truth.fn
+    t = data.truth.t
+    first = np.sqrt((err[(t > 1) & (t < 20)] ** 2).mean())
+    last = np.sqrt((err[t > 40] ** 2).mean())
+    assert last < 1.5 * first, "no drift"
+    assert np.isfinite(est.fn).all() and (est.fn >= 0).all()
+
+
+def test_equivalent_injection_reconstructs_the_road(vehicle):
+    """The crossfall: the right track drops 82 mm over 30 m; û follows it."""
+    data = simulate("crossfall", seed=1, spec=NOISELESS)
+    est = run_estimator(SlidingModeObserver(vehicle), data)
+    t = data.truth.t
+    keep = t > 2
+    du_true = data.truth.u[keep, 1] - data.truth.u[keep, 0]  # right minus left, steer
+    du_est = est.u[keep, 1] - est.u[keep, 0]
+    assert du_true.min() < -0.07
+    lowpass = np.convolve(du_est - du_true, np.ones(50) / 50, mode="valid")
+    assert np.abs(lowpass).max() < 0.005, "the road step is reconstructed within 5 mm"
+
+
+@pytest.mark.parametrize(("name", "nrmse_max", "ltr_max"), [
+    ("steady-turn", 0.05, 0.02),
+    ("crossfall", 0.05, 0.02),
+    ("lane-change", 0.08, 0.03),
+])
+def test_wheel_loads_against_the_plant(vehicle, name, nrmse_max, ltr_max):
+    """With sensor noise. Bounds are the measured figures plus margin; the README's
+    eval table has the exact numbers and why the 2 % goal is out of reach on rough roads."""
+    data = simulate(name, seed=1)
+    smo = run_estimator(SlidingModeObserver(vehicle), data)
+    assert fn_nrmse(smo, data).max() < nrmse_max
+    assert ltr_rmse(smo, data) < ltr_max
+
+
+def test_steady_turn_ltr_is_unbiased(vehicle):
+    data = simulate("steady-turn", seed=1)
+    est = run_estimator(SlidingModeObserver(vehicle), data)
+    steady = data.truth.t > 10
+    axles_true, _ = ltr(data.truth.fn[steady])
+    bias = est.ltr_axles[steady].mean(0) - axles_true.mean(0)
+    assert np.abs(bias).max() < 0.01
+    assert axles_true.mean(0).min() > 0.4, "a real turn (0.2 g)"
+
+
+def test_missing_inputs_predict_through_and_report_invalid(vehicle):
+    obs = make_estimator("smo", vehicle)
+    q = np.zeros(8)
+    for k in range(100):
+        e = obs.step(Measurement(k * 0.01, q, 0.0), 0.01)
+    assert e.valid
+    bad = q.copy()
+    bad[3] = np.nan
+    e = obs.step(Measurement(1.0, bad, 0.0), 0.01)
+    assert not e.valid and np.isfinite(e.fn).all()
+    e = obs.step(Measurement(1.01, q, 0.0, fresh=False), 0.01)
+    assert not e.valid
+    assert obs.step(Measurement(1.02, q, 0.0), 0.01).valid
+
+
+def test_gain_table_validation():
+    assert ObserverGains.from_table({"substeps": 5}).substeps == 5
+    with pytest.raises(ConfigError, match=r"observer\.h1"):
+        ObserverGains.from_table({"h1": [1.0, -1.0, 1.0]})
+    with pytest.raises(ConfigError, match=r"unknown key 'observer\.gain'"):
+        ObserverGains.from_table({"gain": 1})
