@@ -44,8 +44,10 @@ def bench_sim(quick: bool = False) -> dict[str, float]:
     t0 = time.perf_counter()
     summary = simulate_scenario(scenario.build(0, duration), vehicle, [])
     elapsed = time.perf_counter() - t0  # includes building the road and the manoeuvre
-    return {"sim_realtime_factor": summary.simulated_s / elapsed, "sim_hour_s": elapsed
-            * 3600.0 / summary.simulated_s}
+    return {
+        "sim_realtime_factor": summary.simulated_s / elapsed,
+        "sim_hour_s": elapsed * 3600.0 / summary.simulated_s,
+    }
 
 
 def bench_can(quick: bool = False) -> dict[str, float]:

@@ -28,8 +28,9 @@ from numba import njit
 from service.params import N_GROUPS, N_WHEELS, Vehicle
 
 # Columns of the per-wheel parameter table.
-(Y, S, MU, KS, CS_BOUND, CS_REBOUND, KT, CT, FC, GEO, K3, BUMP, REBOUND, KSTOP, ARB,
- PARTNER) = range(16)
+(Y, S, MU, KS, CS_BOUND, CS_REBOUND, KT, CT, FC, GEO, K3, BUMP, REBOUND, KSTOP, ARB, PARTNER) = (
+    range(16)
+)
 N_COLS = 16
 # Entries of the scalar table.
 MS, IX, MSHR, G = range(4)
@@ -107,8 +108,14 @@ def suspension_force(w: np.ndarray, i: int, qi: float, qdi: float, q_partner: fl
 
 @njit(cache=True)
 def assemble_accelerations(
-    q: np.ndarray, qd: np.ndarray, dft: np.ndarray, mx: float,
-    w: np.ndarray, sc: np.ndarray, qdd: np.ndarray, fs: np.ndarray,
+    q: np.ndarray,
+    qd: np.ndarray,
+    dft: np.ndarray,
+    mx: float,
+    w: np.ndarray,
+    sc: np.ndarray,
+    qdd: np.ndarray,
+    fs: np.ndarray,
 ) -> None:
     """q̈ from the tyre force deviations ΔFt (6,) [N] and the roll moment Mx [N·m].
 
@@ -137,8 +144,15 @@ def assemble_accelerations(
 
 @njit(cache=True)
 def derivatives(
-    q: np.ndarray, qd: np.ndarray, u: np.ndarray, ud: np.ndarray, ay: float,
-    w: np.ndarray, sc: np.ndarray, qdd: np.ndarray, fn: np.ndarray,
+    q: np.ndarray,
+    qd: np.ndarray,
+    u: np.ndarray,
+    ud: np.ndarray,
+    ay: float,
+    w: np.ndarray,
+    sc: np.ndarray,
+    qdd: np.ndarray,
+    fn: np.ndarray,
 ) -> None:
     """Accelerations q̈ [m/s², rad/s²] and tyre loads Fn [N] of the model.
 
@@ -169,8 +183,17 @@ def accelerations(
     """Convenience wrapper of :func:`derivatives`: returns (q̈ (8,), Fn (6,))."""
     qdd = np.empty(N_DOF)
     fn = np.empty(N_WHEELS)
-    derivatives(np.asarray(q, float), np.asarray(qd, float), np.asarray(u, float),
-                np.asarray(ud, float), float(ay), m.wheel, m.scalar, qdd, fn)
+    derivatives(
+        np.asarray(q, float),
+        np.asarray(qd, float),
+        np.asarray(u, float),
+        np.asarray(ud, float),
+        float(ay),
+        m.wheel,
+        m.scalar,
+        qdd,
+        fn,
+    )
     return qdd, fn
 
 
@@ -209,9 +232,7 @@ def accelerations_reference(
     fn = np.maximum(0.0, w[:, FC] + geo + w[:, KT] * (u - zw) + w[:, CT] * (ud - zwd))
     dft = fn - w[:, FC] - geo
     partner = w[:, PARTNER].astype(int)
-    fs = np.array([
-        suspension_force(w, i, q[i], qd[i], q[partner[i]]) for i in range(N_WHEELS)
-    ])
+    fs = np.array([suspension_force(w, i, q[i], qd[i], q[partner[i]]) for i in range(N_WHEELS)])
     rhs = jac.T @ dft
     rhs[:N_WHEELS] -= fs
     rhs[ITH] += m.scalar[MSHR] * (ay * np.cos(th) + m.scalar[G] * np.sin(th))
@@ -243,6 +264,15 @@ def wheel_positions(q: np.ndarray, m: ModelArrays) -> np.ndarray:
 
 
 __all__ = [
-    "N_DOF", "N_GROUPS", "ModelArrays", "accelerations", "accelerations_reference",
-    "derivatives", "jacobian", "ltr", "mass_matrix", "model_arrays", "wheel_positions",
+    "N_DOF",
+    "N_GROUPS",
+    "ModelArrays",
+    "accelerations",
+    "accelerations_reference",
+    "derivatives",
+    "jacobian",
+    "ltr",
+    "mass_matrix",
+    "model_arrays",
+    "wheel_positions",
 ]

@@ -98,11 +98,16 @@ class ObserverGains:
                 raise ConfigError(f"{src}: unknown key 'observer.{key}'")
             default = getattr(base, key)
             if isinstance(default, tuple):
-                ok = (isinstance(value, list) and len(value) == 3
-                      and all(isinstance(x, int | float) and x > 0 for x in value))
+                ok = (
+                    isinstance(value, list)
+                    and len(value) == 3
+                    and all(isinstance(x, int | float) and x > 0 for x in value)
+                )
                 if not ok:
-                    raise ConfigError(f"{src}: key 'observer.{key}' must be 3 positive numbers"
-                                      f" ({', '.join(_KINDS)})")
+                    raise ConfigError(
+                        f"{src}: key 'observer.{key}' must be 3 positive numbers"
+                        f" ({', '.join(_KINDS)})"
+                    )
                 values[key] = tuple(float(x) for x in value)
             elif key == "substeps":
                 if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= 100:
@@ -126,9 +131,21 @@ def _sat(x: float) -> float:
 
 @njit(cache=True)
 def smo_cycle(
-    x1: np.ndarray, x2: np.ndarray, s1: np.ndarray, v2: np.ndarray,
-    y0: np.ndarray, y1: np.ndarray, am0: float, am1: float, dt: float, n_sub: int,
-    g: np.ndarray, w: np.ndarray, sc: np.ndarray, f: np.ndarray, fs: np.ndarray,
+    x1: np.ndarray,
+    x2: np.ndarray,
+    s1: np.ndarray,
+    v2: np.ndarray,
+    y0: np.ndarray,
+    y1: np.ndarray,
+    am0: float,
+    am1: float,
+    dt: float,
+    n_sub: int,
+    g: np.ndarray,
+    w: np.ndarray,
+    sc: np.ndarray,
+    f: np.ndarray,
+    fs: np.ndarray,
 ) -> None:
     """One sensor cycle of length dt [s] in n_sub sub-steps, state updated in place.
 
@@ -160,9 +177,18 @@ def smo_cycle(
 
 
 def smo_cycle_reference(
-    x1: np.ndarray, x2: np.ndarray, s1: np.ndarray, v2: np.ndarray,
-    y0: np.ndarray, y1: np.ndarray, am0: float, am1: float, dt: float, n_sub: int,
-    g: np.ndarray, m: ModelArrays,
+    x1: np.ndarray,
+    x2: np.ndarray,
+    s1: np.ndarray,
+    v2: np.ndarray,
+    y0: np.ndarray,
+    y1: np.ndarray,
+    am0: float,
+    am1: float,
+    dt: float,
+    n_sub: int,
+    g: np.ndarray,
+    m: ModelArrays,
 ) -> np.ndarray:
     """:func:`smo_cycle` written with numpy vectors and the M(θ) reference solve.
 
@@ -203,8 +229,7 @@ class SlidingModeObserver:
     def __init__(self, vehicle: Vehicle, gains: ObserverGains | None = None) -> None:
         self.vehicle = vehicle
         if gains is None:
-            gains = ObserverGains.from_table(vehicle.sections.get("observer", {}),
-                                             vehicle.source)
+            gains = ObserverGains.from_table(vehicle.sections.get("observer", {}), vehicle.source)
         self.gains = gains
         self.m = model_arrays(vehicle)
         self._g = np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
@@ -236,9 +261,23 @@ class SlidingModeObserver:
                 self._y = y.copy()
                 self.x1[:] = y
                 self._am = m.ay_meas
-            smo_cycle(self.x1, self.x2, self.s1, self.v2, self._y, y, self._am, m.ay_meas, dt,
-                      self.gains.substeps, self._g, self.m.wheel, self.m.scalar, self._f,
-                      self._fs)
+            smo_cycle(
+                self.x1,
+                self.x2,
+                self.s1,
+                self.v2,
+                self._y,
+                y,
+                self._am,
+                m.ay_meas,
+                dt,
+                self.gains.substeps,
+                self._g,
+                self.m.wheel,
+                self.m.scalar,
+                self._f,
+                self._fs,
+            )
             self._y[:] = y
             self._am = m.ay_meas
         return self._estimate(m, fresh)
@@ -257,6 +296,13 @@ class SlidingModeObserver:
         u = zw + (fn - w[:, FC] - geo) / w[:, KT]
         converged = self._t_start is not None and m.t - self._t_start >= self.gains.converge_s
         return Estimate(
-            t=m.t, q=q.copy(), qd=self.x2 + self._g[0] * self.s1, qdd=self._f + v, fn=fn,
-            ltr_axles=axles, ltr_vehicle=float(veh), u=u, valid=fresh and converged,
+            t=m.t,
+            q=q.copy(),
+            qd=self.x2 + self._g[0] * self.s1,
+            qdd=self._f + v,
+            fn=fn,
+            ltr_axles=axles,
+            ltr_vehicle=float(veh),
+            u=u,
+            valid=fresh and converged,
         )

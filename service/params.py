@@ -109,15 +109,28 @@ class Vehicle:
 _POSITIVE = "positive"
 _NONNEG = "non-negative"
 _AXLE_KEYS: dict[str, str] = {
-    "load_kg": _POSITIVE, "mu_kg": _POSITIVE, "track_m": _POSITIVE, "kt": _POSITIVE,
-    "ks": _POSITIVE, "cs": _NONNEG, "karb": _NONNEG, "x_m": _NONNEG,
+    "load_kg": _POSITIVE,
+    "mu_kg": _POSITIVE,
+    "track_m": _POSITIVE,
+    "kt": _POSITIVE,
+    "ks": _POSITIVE,
+    "cs": _NONNEG,
+    "karb": _NONNEG,
+    "x_m": _NONNEG,
 }
 _TOP_KEYS: dict[str, str] = {
-    "g": _POSITIVE, "Ix": _POSITIVE, "h_cg": _POSITIVE, "h_rc": _NONNEG, "r_w": _POSITIVE,
+    "g": _POSITIVE,
+    "Ix": _POSITIVE,
+    "h_cg": _POSITIVE,
+    "h_rc": _NONNEG,
+    "r_w": _POSITIVE,
 }
 _PLANT_KEYS: dict[str, str] = {
-    "ct": _NONNEG, "progressive_q_m": _POSITIVE, "bump_gap_m": _POSITIVE,
-    "rebound_gap_m": _POSITIVE, "stop_k": _NONNEG,
+    "ct": _NONNEG,
+    "progressive_q_m": _POSITIVE,
+    "bump_gap_m": _POSITIVE,
+    "rebound_gap_m": _POSITIVE,
+    "stop_k": _NONNEG,
 }
 _FREE_SECTIONS = ("observer", "warning", "ukf")
 """Tables owned by other modules; kept raw here and validated where used."""
@@ -179,8 +192,9 @@ def vehicle_from_dict(data: dict[str, Any], src: str = "<dict>") -> Vehicle:
         _check_keys(src, where, table, {"name", *_AXLE_KEYS})
         if not isinstance(table["name"], str):
             raise ConfigError(f"{src}: key '{where}name' must be a string")
-        vals = {key: _number(src, where + key, table[key], rule)
-                for key, rule in _AXLE_KEYS.items()}
+        vals = {
+            key: _number(src, where + key, table[key], rule) for key, rule in _AXLE_KEYS.items()
+        }
         if vals["mu_kg"] >= vals["load_kg"]:
             raise ConfigError(f"{src}: key '{where}mu_kg' must be below '{where}load_kg'")
         axles.append(Axle(name=table["name"], **vals))
@@ -199,8 +213,9 @@ def vehicle_from_dict(data: dict[str, Any], src: str = "<dict>") -> Vehicle:
             if not isinstance(data[name], dict):
                 raise ConfigError(f"{src}: key '{name}' must be a table")
             sections[name] = data[name]
-    return Vehicle(name=data["name"], axles=tuple(axles), plant=plant, source=src,
-                   sections=sections, **top)
+    return Vehicle(
+        name=data["name"], axles=tuple(axles), plant=plant, source=src, sections=sections, **top
+    )
 
 
 def load_vehicle(path: str | Path | None = None) -> Vehicle:
@@ -225,10 +240,12 @@ def vehicle_to_dict(v: Vehicle) -> dict[str, Any]:
     """The parameter set with the keys of MODEL.md §6 / CLI.md ``params --json``."""
     return {
         "name": v.name,
-        "axles": [
-            {f.name: getattr(a, f.name) for f in fields(a)} for a in v.axles
-        ],
-        "g": v.g, "Ix": v.Ix, "h_cg": v.h_cg, "h_rc": v.h_rc, "r_w": v.r_w,
+        "axles": [{f.name: getattr(a, f.name) for f in fields(a)} for a in v.axles],
+        "g": v.g,
+        "Ix": v.Ix,
+        "h_cg": v.h_cg,
+        "h_rc": v.h_rc,
+        "r_w": v.r_w,
         "plant": {f.name: getattr(v.plant, f.name) for f in fields(v.plant)},
         "source": v.source,
     }

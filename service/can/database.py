@@ -430,4 +430,3 @@ def _compile_signal(s: CantoolsSignal, where: str) -> SignalLayout:
         spn=s.spn or None,
         comment=s.comment,
     )
-

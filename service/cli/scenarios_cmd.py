@@ -17,8 +17,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """One line per scenario."""
-    rows = [{"name": s.name, "duration_s": s.duration_s, "description": s.description,
-             "rolls_over": s.rolls_over} for s in SCENARIOS.values()]
+    rows = [
+        {
+            "name": s.name,
+            "duration_s": s.duration_s,
+            "description": s.description,
+            "rolls_over": s.rolls_over,
+        }
+        for s in SCENARIOS.values()
+    ]
     if not args.json:
         for r in rows:
             print(f"{r['name']:20s} {r['duration_s']:7.0f} s  {r['description']}")
