@@ -22,6 +22,7 @@ Times: ``log_time_ns`` is integer nanoseconds on the caller's timebase
 import io
 import json
 import logging
+import math
 import os
 import struct
 import threading
@@ -63,6 +64,17 @@ _CHUNK_HEAD = struct.Struct("<16xQII")  # chunk body: (start, end), uncompressed
 _FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary start, summary offset start, CRC
 _KNOWN_OPCODES = frozenset(Opcode)
 _NO_SIZE_TRIGGER = 2**62  # mcap's own chunk-size trigger is off: DriveLogWriter ends chunks
+
+
+def _nonfinite_to_null(value: Any) -> Any:
+    """``value`` with every NaN and ±∞ replaced by None (JSON has no such numbers)."""
+    if isinstance(value, float | np.floating):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {key: _nonfinite_to_null(item) for key, item in value.items()}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [_nonfinite_to_null(item) for item in value]
+    return value
 
 
 def _json_default(value: Any) -> Any:
@@ -146,15 +158,22 @@ class DriveLogWriter:
     def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any]) -> None:
         """Append one message (a JSON-serialisable mapping; NumPy values allowed).
 
+        NaN and ±∞ are written as ``null`` (JSON has no such numbers); the
+        schemas mark the fields where that is expected (``"default": null``).
+
         :param topic: one of :data:`service.topics.TOPICS`.
         :param log_time_ns: log (and publish) time [ns], 0 ≤ t < 2⁶⁴.
-        :raises LogError: unknown topic, bad time, a value JSON cannot hold
-            (NaN, ∞, other objects), a closed writer or a failed disk write.
+        :raises LogError: unknown topic, bad time, a value JSON cannot hold,
+            a closed writer or a failed disk write.
         """
         try:
-            data = _ENCODER.encode(message).encode()
-        except (TypeError, ValueError) as exc:
+            try:
+                text = _ENCODER.encode(message)
+            except ValueError:  # a NaN or ±∞: rare, so only then walk the message
+                text = _ENCODER.encode(_nonfinite_to_null(message))
+        except (TypeError, ValueError, RecursionError) as exc:
             raise LogError(f"{self.path}: message on {topic} is not valid JSON: {exc}") from exc
+        data = text.encode()
         if not 0 <= log_time_ns < 2**64:
             raise LogError(f"{self.path}: log time {log_time_ns} ns on {topic} is out of range")
         with self._lock:
@@ -340,13 +359,10 @@ def _column_layout(topic: str, field: str, schema: dict[str, Any]) -> tuple[type
     shape: tuple[int, ...] = ()
     if schema["type"] == "array":
         shape, schema = (schema["maxItems"],), schema["items"]
-    types = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
     kinds = {"number": np.float64, "integer": np.int64, "boolean": np.bool_, "string": np.str_}
-    if "null" in types:
-        return np.float64, shape  # null becomes NaN
-    if types[0] not in kinds:
-        raise LogError(f"{topic} field {field!r} is an {types[0]}; read it with messages()")
-    return kinds[types[0]], shape
+    if schema["type"] not in kinds:
+        raise LogError(f"{topic} field {field!r} is an {schema['type']}; read it with messages()")
+    return kinds[schema["type"]], shape  # NumPy turns a null number into NaN
 
 
 class DriveLogReader:

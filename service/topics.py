@@ -5,6 +5,13 @@ JSON Schema (schema encoding ``jsonschema``, draft 2020-12) so that Foxglove
 can plot them. Field names are part of the contract; times are seconds on the
 service's monotonic timebase, forces in N, displacements in m.
 
+Foxglove's JSON Schema parser accepts one scalar ``type`` per field (a list
+such as ``["number", "null"]`` makes the whole topic unreadable there) and
+needs ``properties`` on every object. A number that may be undefined (no TTR
+predicted; the LTR of an axle group that carries no load) therefore keeps
+``"type": "number"`` and is marked ``"default": null``: it is written as JSON
+``null``, as :class:`~service.drivelog.DriveLogWriter` writes every NaN or ±∞.
+
 Raw CAN frames go on ``/can/rx`` and ``/can/tx`` as records made by
 :func:`frame_to_record`; :func:`record_to_frame` turns them back into the exact
 bytes that were on the bus.
@@ -38,6 +45,11 @@ def _number(description: str) -> dict[str, Any]:
     return {"type": "number", "description": description}
 
 
+def _undefined_or_number(description: str) -> dict[str, Any]:
+    """A number that is null when undefined (see the module docstring)."""
+    return {"type": "number", "default": None, "description": f"{description}; null: undefined"}
+
+
 def _vector(length: int, items: dict[str, Any], description: str) -> dict[str, Any]:
     return {
         "type": "array",
@@ -62,12 +74,16 @@ def _message(title: str, description: str, properties: dict[str, Any]) -> dict[s
 
 _T = _number("time [s], monotonic")
 _TTR = {
-    "type": ["number", "null"],
+    "type": "number",
     "minimum": 0,
+    "default": None,
     "description": "time to rollover [s]; null when none is predicted within the horizon",
 }
+_LTR_AXLES = _vector(
+    3, _undefined_or_number("load transfer ratio [-]"), "per axle group: steer, drive, trailer"
+)
+_LTR_VEHICLE = _undefined_or_number("load transfer ratio of the whole vehicle [-]")
 _WHEELS = "per wheel, MODEL.md order: steer L/R, drive L/R, trailer L/R"
-_AXLES = "per axle group: steer, drive, trailer"
 
 _CAN_FRAME = _message(
     "rollover.CanFrame",
@@ -108,8 +124,8 @@ TOPICS: dict[str, Topic] = {
                     "q": _vector(8, {"type": "number"}, "q1..q6 [m], z [m], θ [rad] (MODEL.md)"),
                     "qd": _vector(8, {"type": "number"}, "time derivative of q [m/s, rad/s]"),
                     "fn": _vector(6, {"type": "number"}, f"tyre normal force [N], {_WHEELS}"),
-                    "ltr_axles": _vector(3, {"type": "number"}, f"load transfer ratio, {_AXLES}"),
-                    "ltr_vehicle": _number("load transfer ratio of the whole vehicle [-]"),
+                    "ltr_axles": _LTR_AXLES,
+                    "ltr_vehicle": _LTR_VEHICLE,
                     "u": _vector(6, {"type": "number"}, f"road elevation [m], {_WHEELS}"),
                     "ay": _number("lateral acceleration [m/s²]"),
                     "speed": _number("forward speed [m/s]"),
@@ -127,8 +143,8 @@ TOPICS: dict[str, Topic] = {
                     "t": _T,
                     "qd": _vector(8, {"type": "number"}, "estimated q̇ [m/s, rad/s]"),
                     "fn": _vector(6, {"type": "number"}, f"estimated tyre force [N], {_WHEELS}"),
-                    "ltr_axles": _vector(3, {"type": "number"}, f"load transfer ratio, {_AXLES}"),
-                    "ltr_vehicle": _number("load transfer ratio of the whole vehicle [-]"),
+                    "ltr_axles": _LTR_AXLES,
+                    "ltr_vehicle": _LTR_VEHICLE,
                     "ttr": _TTR,
                     "valid": {"type": "boolean", "description": "inputs fresh and observer sane"},
                 },
@@ -149,7 +165,7 @@ TOPICS: dict[str, Topic] = {
                         "description": "0 None, 1 Caution, 2 Warning, 3 Critical",
                     },
                     "name": {"type": "string", "enum": list(WARNING_NAMES)},
-                    "ltr": _number("signed LTR of the critical axle group [-]"),
+                    "ltr": _undefined_or_number("signed LTR of the critical axle group [-]"),
                     "ttr": _TTR,
                     "axle": {
                         "type": "integer",
@@ -175,6 +191,7 @@ TOPICS: dict[str, Topic] = {
                     },
                     "counters": {
                         "type": "object",
+                        "properties": {},
                         "description": "named event counters (frames, errors, …); open set",
                     },
                 },

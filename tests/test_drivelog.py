@@ -156,6 +156,7 @@ _KEYWORDS = {
     "maximum",
     "enum",
     "contentEncoding",
+    "default",
 }
 _JSON_TYPES = {"object", "array", "string", "number", "integer", "boolean", "null"}
 
@@ -189,7 +190,10 @@ def _has_type(value: Any, name: str) -> bool:
 
 
 def validation_errors(value: Any, schema: dict[str, Any], where: str = "$") -> list[str]:
-    """The subset of JSON Schema validation that the drive-log schemas use."""
+    """The subset of JSON Schema validation that the drive-log schemas use, plus the
+    project's one convention (service.topics): ``"default": null`` admits null."""
+    if value is None and "default" in schema and schema["default"] is None:
+        return []
     types = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
     if not any(_has_type(value, t) for t in types):
         return [f"{where}: {value!r} is not of type {types}"]
@@ -222,6 +226,40 @@ def test_schemas_are_json_schema_objects() -> None:
     assert set(TOPICS) == {"/can/rx", "/can/tx", "/truth", "/estimate", "/warning", "/status"}
 
 
+def foxglove_problems(schema: dict[str, Any], where: str = "#") -> list[str]:
+    """What Foxglove's parseJsonSchema (studio util/parseJsonSchema.ts) rejects: an object
+    without ``properties``; a field whose ``type`` is not one scalar it knows; a
+    contentEncoding other than base64, or on an array item."""
+    if schema.get("type") != "object" or not isinstance(schema.get("properties"), dict):
+        return [f"{where}: not an object with properties"]
+    problems = []
+    for name, field in schema["properties"].items():
+        at = f"{where}/{name}"
+        kind = field.get("type")
+        if kind == "object":
+            problems += foxglove_problems(field, at)
+        elif kind == "array":
+            item = field["items"]
+            if item.get("type") == "object":
+                problems += foxglove_problems(item, at)
+            elif item.get("type") not in ("boolean", "string", "number", "integer"):
+                problems.append(f"{at}: array item type {item.get('type')!r}")
+            elif "contentEncoding" in item:
+                problems.append(f"{at}: contentEncoding on an array item")
+        elif kind not in ("boolean", "string", "number", "integer"):
+            problems.append(f"{at}: type {kind!r}")
+        elif field.get("contentEncoding", "base64") != "base64":
+            problems.append(f"{at}: contentEncoding {field['contentEncoding']!r}")
+    return problems
+
+
+def test_schemas_are_readable_by_foxglove() -> None:
+    for topic in TOPICS.values():
+        assert foxglove_problems(topic.schema) == [], topic.name
+    assert foxglove_problems({"type": "object", "properties": {"x": {"type": ["number", "null"]}}})
+    assert foxglove_problems({"type": "object", "properties": {"c": {"type": "object"}}})
+
+
 def test_sample_messages_validate_and_broken_ones_do_not() -> None:
     samples = sample_messages(30)
     assert {topic for topic, _, _ in samples} == set(TOPICS)
@@ -233,6 +271,8 @@ def test_sample_messages_validate_and_broken_ones_do_not() -> None:
     assert validation_errors({**truth, "speed": "fast"}, schema)
     assert validation_errors({**truth, "lifted": [0] * 6}, schema)
     assert validation_errors({k: v for k, v in truth.items() if k != "ay"}, schema)
+    assert validation_errors({**truth, "ay": None}, schema)  # only marked fields may be null
+    assert validation_errors({**truth, "ltr_axles": [None, 0.1, 0.2]}, schema) == []
     warning = next(m for t, _, m in samples if t == "/warning")
     assert validation_errors({**warning, "level": 4}, TOPICS["/warning"].schema)
     assert validation_errors({**warning, "name": "Danger"}, TOPICS["/warning"].schema)
@@ -406,10 +446,30 @@ def test_unknown_topic_is_a_log_error(tmp_path: Path) -> None:
         log.write("/can/rxx", 0, {})
 
 
+def test_nan_and_infinity_are_written_as_null(tmp_path: Path) -> None:
+    """JSON has no NaN; the warning state machine reports NaN LTRs in a sensor fault."""
+    path = tmp_path / "drive.mcap"
+    warning = {"t": 1.0, "level": 0, "name": "None", "ltr": math.nan, "ttr": math.inf, "axle": 3}
+    with DriveLogWriter(path) as log:
+        log.write("/warning", 7, warning)
+        log.write("/warning", 8, {**warning, "ltr": 0.25, "ttr": None})
+        log.write(
+            "/truth", 9, {**sample_messages(1)[0][2], "ltr_axles": np.array([0.1, np.nan, 0.2])}
+        )
+    first, _, truth = read_all(path)
+    assert first[2] == {**warning, "ltr": None, "ttr": None}
+    assert validation_errors(first[2], TOPICS["/warning"].schema) == []
+    assert truth[2]["ltr_axles"] == [0.1, None, 0.2]
+    arrays = read_topic_arrays(path, "/warning", ["ltr", "ttr"])
+    np.testing.assert_array_equal(arrays["ltr"], [math.nan, 0.25])
+    np.testing.assert_array_equal(arrays["ttr"], [math.nan, math.nan])
+    np.testing.assert_array_equal(
+        read_topic_arrays(path, "/truth", ["ltr_axles"])["ltr_axles"], [[0.1, math.nan, 0.2]]
+    )
+
+
 def test_values_json_cannot_hold_are_log_errors(tmp_path: Path) -> None:
     with DriveLogWriter(tmp_path / "drive.mcap") as log:
-        with pytest.raises(LogError, match="/truth"):
-            log.write("/truth", 0, {"t": math.nan})
         with pytest.raises(LogError, match="/status"):
             log.write("/status", 0, {"t": object()})
         with pytest.raises(LogError, match="out of range"):
