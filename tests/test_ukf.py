@@ -308,8 +308,9 @@ def test_deterministic(runs, vehicle):
 
 
 def test_defaults_without_a_ukf_table(vehicle):
-    assert "ukf" not in vehicle.sections
-    assert ukf_config(vehicle) == UKF_DEFAULTS
+    bare = dataclasses.replace(vehicle, sections={})
+    assert ukf_config(bare) == UKF_DEFAULTS
+    UkfEstimator(vehicle)  # the packaged file's own table, if it has one, is valid
 
 
 def test_measurement_noise_is_the_sensor_models(vehicle):
