@@ -1,11 +1,18 @@
 """Offline simulation: run a scenario as fast as possible and write its drive log.
 
-The plant runs chunk by chunk; every sample the sensors see (100 Hz) becomes a
-``/truth`` message; the run's scenario, seed and events go to MCAP metadata.
+The plant runs chunk by chunk. Every sample the sensors see (100 Hz) becomes a
+``/truth`` message; the sensor models (:mod:`sim.sensors`, seeded with the
+run's seed, quantised to the DBC's resolutions) sample the chunk and
+:mod:`sim.frames` encodes what they send into CAN frames, which go to
+``/can/tx`` (log time = send time, interleaved with ``/truth`` in time order)
+and/or to a candump ``-L`` log. The run's scenario, seed, sensor figures and
+events go to MCAP metadata.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import logging
 import math
 import time
@@ -15,12 +22,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from can.io import CanutilsLogWriter
 
+from service.can import CanDatabase, load_database
 from service.drivelog import DriveLogWriter
+from service.errors import LogError
 from service.model import ltr
 from service.params import Vehicle
+from service.topics import Frame, frame_to_record
+from sim.frames import SensorFrameEncoder, to_can_message
 from sim.plant import Plant, PlantChunk, RunLog
 from sim.scenarios import ScenarioRun
+from sim.sensors import SensorModel, SensorSpec, dbc_resolution
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +51,12 @@ class SimSummary:
     max_abs_ltr: float
     events: list[dict[str, Any]] = field(default_factory=list)
     out: str | None = None
+    candump: str | None = None
+    frames: int = 0
+    """CAN frames written (each once, whether to ``/can/tx``, the candump log or both)."""
+    frames_by_message: dict[str, int] = field(default_factory=dict)
+    saturated: dict[str, int] = field(default_factory=dict)
+    """"Message.Signal" → sensor values sent saturated at the signal's range limit."""
 
     @property
     def realtime_factor(self) -> float:
@@ -51,6 +70,8 @@ class SimSummary:
             "simulated_s": self.simulated_s, "elapsed_s": self.elapsed_s,
             "realtime_factor": self.realtime_factor, "rolled_over": self.rolled_over,
             "max_abs_ltr": self.max_abs_ltr, "events": self.events, "out": self.out,
+            "candump": self.candump, "frames": self.frames,
+            "frames_by_message": self.frames_by_message, "saturated": self.saturated,
         }
 
 
@@ -97,23 +118,125 @@ def simulate_scenario(
                       elapsed, run_log.rolled_over, max_ltr, events)
 
 
-def write_drive(run: ScenarioRun, nominal: Vehicle, out: Path) -> SimSummary:
-    """Simulate ``run`` and write its drive log (``/truth``) to ``out``."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with DriveLogWriter(out) as writer:
-        writer.write_metadata("scenario", {"name": run.name, "seed": str(run.seed),
-                                           "duration_s": str(run.duration_s),
-                                           "payload_kg": str(run.payload_kg),
-                                           "vehicle": nominal.name})
+CANDUMP_CHANNEL = "vcan0"
+"""Interface name written into candump logs."""
 
-        def to_truth(chunk: PlantChunk) -> None:
-            for t_ns, msg in truth_messages(chunk):
-                writer.write("/truth", t_ns, msg)
 
-        summary = simulate_scenario(run, nominal, [to_truth])
-        writer.write_metadata("events", {str(k): f"{e['t']:.3f} {e['kind']} {e['wheel']}"
-                                         for k, e in enumerate(summary.events)})
-    summary.out = str(out)
-    log.info("%s: %.1f s simulated in %.2f s (%.0fx real time) -> %s", run.name,
-             summary.simulated_s, summary.elapsed_s, summary.realtime_factor, out)
+class DriveRecorder:
+    """A chunk sink that senses each chunk and records truth and frames.
+
+    sensors: the seeded sensor models; frames: their encoder (E2E counters);
+    drive_log: where ``/truth`` and ``/can/tx`` go (or None); candump: a
+    candump ``-L`` writer for the same frames (or None).
+
+    ``/can/tx`` messages are interleaved with ``/truth`` by log time [ns]: a
+    frame is held back until no later chunk can hold a truth sample before it
+    (the latency may carry frames past the chunk end); call :meth:`close`
+    after the last chunk. At equal log times truth comes first (the sample is
+    taken before its frame is sent).
+    """
+
+    def __init__(
+        self, sensors: SensorModel, frames: SensorFrameEncoder,
+        drive_log: DriveLogWriter | None, candump: CanutilsLogWriter | None,
+    ) -> None:
+        self.sensors = sensors
+        self.frames = frames
+        self.drive_log = drive_log
+        self.candump = candump
+        self.count = 0
+        """Frames recorded [-]."""
+        self._pending: list[tuple[int, Frame]] = []
+
+    def __call__(self, chunk: PlantChunk) -> None:
+        """Sense one chunk, encode its frames and record everything up to the chunk's end."""
+        frames = self.frames.encode(self.sensors.sample(chunk))
+        self.count += len(frames)
+        if self.candump is not None:
+            for f in frames:
+                self.candump.on_message_received(to_can_message(f, CANDUMP_CHANNEL))
+        if self.drive_log is None:
+            return
+        pending = self._pending + [(round(f.timestamp_s * 1e9), f) for f in frames]
+        pending.sort(key=lambda p: p[0])  # stable: keeps the order of equal times
+        k = 0
+        write = self.drive_log.write
+        horizon_ns = -1
+        for t_ns, msg in truth_messages(chunk):
+            while k < len(pending) and pending[k][0] < t_ns:
+                self._write_frame(*pending[k])
+                k += 1
+            write("/truth", t_ns, msg)
+            horizon_ns = t_ns
+        while k < len(pending) and pending[k][0] <= horizon_ns:
+            self._write_frame(*pending[k])
+            k += 1
+        self._pending = pending[k:]
+
+    def _write_frame(self, t_ns: int, f: Frame) -> None:
+        assert self.drive_log is not None
+        self.drive_log.write("/can/tx", t_ns, frame_to_record(*f))
+
+    def close(self) -> None:
+        """Write the frames still held back (those after the last truth sample)."""
+        if self.drive_log is not None:
+            for t_ns, f in self._pending:
+                self._write_frame(t_ns, f)
+        self._pending = []
+
+
+def write_drive(
+    run: ScenarioRun, nominal: Vehicle, out: Path | None = None, *,
+    candump: Path | None = None, sensors: SensorSpec | None = None,
+    database: CanDatabase | None = None,
+) -> SimSummary:
+    """Simulate ``run`` and write its drive log and/or its frames as a candump log.
+
+    out: the MCAP drive log (``/truth`` and ``/can/tx``), or None; candump: the
+    candump ``-L`` log of the same frames, or None (at least one is needed);
+    sensors: the sensor figures (default: the scenario's,
+    :meth:`SensorSpec.noiseless` for perfect sensors); database: the DBC
+    (default: the packaged one). The sensor models are seeded with the run's
+    seed. Raises :class:`LogError` when a file cannot be created.
+    """
+    if out is None and candump is None:
+        raise LogError("write_drive needs an MCAP file (out) or a candump log (candump)")
+    db = database if database is not None else load_database()
+    spec = sensors if sensors is not None else run.sensors
+    actual = run.actual_vehicle(nominal)
+    model = SensorModel(nominal, actual, run.manoeuvre, spec, dbc_resolution(db), run.seed)
+    frames = SensorFrameEncoder(db)
+    with contextlib.ExitStack() as stack:
+        writer: DriveLogWriter | None = None
+        if out is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            writer = stack.enter_context(DriveLogWriter(out))
+            writer.write_metadata("scenario", {"name": run.name, "seed": str(run.seed),
+                                               "duration_s": str(run.duration_s),
+                                               "payload_kg": str(run.payload_kg),
+                                               "vehicle": nominal.name})
+            writer.write_metadata("sensors", {"dbc": db.path.name, **{
+                k: repr(v) for k, v in dataclasses.asdict(spec).items()}})
+        dump: CanutilsLogWriter | None = None
+        if candump is not None:
+            candump.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                dump = stack.enter_context(CanutilsLogWriter(candump, channel=CANDUMP_CHANNEL))
+            except OSError as exc:
+                raise LogError(f"{candump}: cannot create candump log: {exc.strerror}") from exc
+        recorder = DriveRecorder(model, frames, writer, dump)
+        summary = simulate_scenario(run, nominal, [recorder])
+        recorder.close()
+        if writer is not None:
+            writer.write_metadata("events", {str(k): f"{e['t']:.3f} {e['kind']} {e['wheel']}"
+                                             for k, e in enumerate(summary.events)})
+    summary.out = str(out) if out is not None else None
+    summary.candump = str(candump) if candump is not None else None
+    summary.frames = recorder.count
+    summary.frames_by_message = dict(frames.frames_sent)
+    summary.saturated = {f"{m}.{s}": n for (m, s), n in frames.saturated.items()}
+    targets = " + ".join(str(p) for p in (out, candump) if p is not None)
+    log.info("%s: %.1f s simulated in %.2f s (%.0fx real time), %d frames -> %s", run.name,
+             summary.simulated_s, summary.elapsed_s, summary.realtime_factor, summary.frames,
+             targets)
     return summary

@@ -15,14 +15,18 @@ offset −ΔMs_j·g/(2·ks_j) on the wheels of group j (linear spring).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from service.params import Vehicle
 from sim.manoeuvre import Manoeuvre
 from sim.plant import PlantChunk
+
+if TYPE_CHECKING:  # pragma: no cover
+    from service.can import CanDatabase
 
 LEVEL_SIGNALS = {
     "SuspensionLevelTractor": ("LevelFrontLeft", "LevelFrontRight", "LevelRearLeft",
@@ -32,6 +36,19 @@ LEVEL_SIGNALS = {
 CYCLE_S = {"SuspensionLevelTractor": 0.01, "SuspensionLevelTrailer": 0.01, "BodyMotion": 0.01,
            "CCVS1": 0.1, "VDC2": 0.01}
 """Cycle times of the input messages [s] (CAN.md)."""
+
+
+def dbc_resolution(
+    database: CanDatabase, messages: Iterable[str] = tuple(CYCLE_S),
+) -> dict[tuple[str, str], tuple[float, float]]:
+    """The ``resolution`` map of :class:`SensorModel` from the DBC.
+
+    (message, signal) → (scale, offset) [signal unit per LSB, signal unit] of
+    every data signal of ``messages`` (default: the input messages of CAN.md),
+    so that the sensors quantise to exactly the values their frames can carry.
+    """
+    return {(m, s.name): (s.scale, s.offset)
+            for m in messages for s in database.message(m).signals}
 
 
 @dataclass(frozen=True)
