@@ -44,7 +44,7 @@ class Measurement:
         return (self.ay_meas - g * math.sin(th)) / math.cos(th)
 
 
-@dataclass
+@dataclass(slots=True)
 class Estimate:
     """What an estimator returns each cycle.
 

@@ -257,6 +257,24 @@ def ltr(fn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return axles, veh
 
 
+@njit(cache=True)
+def ltr_into(fn: np.ndarray, out: np.ndarray) -> float:
+    """Compiled twin of :func:`service.model.ltr` for one cycle.
+
+    fn (6,) wheel loads [N]; writes LTR per axle group into out (3,) and returns
+    the vehicle LTR [-]; NaN where a group (or the vehicle) carries no load.
+    """
+    num_t = 0.0
+    den_t = 0.0
+    for j in range(3):
+        left, right = fn[2 * j], fn[2 * j + 1]
+        num, den = right - left, right + left
+        out[j] = num / den if den > 0.0 else np.nan
+        num_t += num
+        den_t += den
+    return num_t / den_t if den_t > 0.0 else np.nan
+
+
 def wheel_positions(q: np.ndarray, m: ModelArrays) -> np.ndarray:
     """Wheel-centre displacements z_w,i = z + y_i·sin θ − q_i [m], q: (..., 8)."""
     q = np.asarray(q, float)
@@ -272,6 +290,7 @@ __all__ = [
     "derivatives",
     "jacobian",
     "ltr",
+    "ltr_into",
     "mass_matrix",
     "model_arrays",
     "wheel_positions",

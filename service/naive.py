@@ -32,7 +32,7 @@ from numba import njit
 
 from service.errors import EstimationError
 from service.estimator import Estimate, Measurement
-from service.model import ARB, CS_BOUND, FC, GEO, KS, N_DOF, PARTNER, S, model_arrays
+from service.model import ARB, CS_BOUND, FC, GEO, KS, N_DOF, PARTNER, S, ltr_into, model_arrays
 from service.params import N_WHEELS, Vehicle
 
 DEFAULT_TAU_S = 0.005
@@ -42,24 +42,6 @@ the filter's lag costs more than its smoothing gains: on ``straight-iso-c``
 (seed 1, 20 s) the worst-wheel Fn NRMSE is 13.6 % at τ = 0, 14.0 % at 5 ms,
 14.6 % at 10 ms, 14.9 % at 20 ms; in ``steady-turn`` all are within 0.1 %.
 5 ms keeps a filter (a = e^(−2)) at a cost of 0.3 % of Fc."""
-
-
-@njit(cache=True)
-def ltr_into(fn: np.ndarray, out: np.ndarray) -> float:
-    """Compiled twin of :func:`service.model.ltr` for one cycle.
-
-    fn (6,) wheel loads [N]; writes LTR per axle group into out (3,) and returns
-    the vehicle LTR [-]; NaN where a group (or the vehicle) carries no load.
-    """
-    num_t = 0.0
-    den_t = 0.0
-    for j in range(3):
-        left, right = fn[2 * j], fn[2 * j + 1]
-        num, den = right - left, right + left
-        out[j] = num / den if den > 0.0 else np.nan
-        num_t += num
-        den_t += den
-    return num_t / den_t if den_t > 0.0 else np.nan
 
 
 @njit(cache=True)
@@ -194,4 +176,4 @@ class NaiveEstimator:
         )
 
 
-__all__ = ["DEFAULT_TAU_S", "NaiveEstimator", "ltr_into"]
+__all__ = ["DEFAULT_TAU_S", "NaiveEstimator"]

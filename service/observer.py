@@ -60,7 +60,7 @@ from service.model import (
     Y,
     accelerations_reference,
     assemble_accelerations,
-    ltr,
+    ltr_into,
     model_arrays,
 )
 from service.params import N_WHEELS, Vehicle
@@ -221,6 +221,73 @@ def smo_cycle_reference(
     return f
 
 
+@njit(cache=True)
+def smo_outputs(
+    q: np.ndarray,
+    v2: np.ndarray,
+    ay: float,
+    w: np.ndarray,
+    fn: np.ndarray,
+    u: np.ndarray,
+    axles: np.ndarray,
+) -> float:
+    """F̂n (6,) [N], û (6,) [m] and LTR per group (3,) from the measured q and the
+    equivalent injection v2; returns the vehicle LTR [-] (MODEL.md §5)."""
+    th = q[7]
+    sth, cth = np.sin(th), np.cos(th)
+    for i in range(N_WHEELS):
+        geo = w[i, S] * w[i, GEO] * ay
+        f = w[i, FC] + geo + w[i, MU] * (v2[IZ] + w[i, Y] * cth * v2[7] - v2[i])
+        fn[i] = f if f > 0.0 else 0.0
+        zw = q[IZ] + w[i, Y] * sth - q[i]
+        u[i] = zw + (fn[i] - w[i, FC] - geo) / w[i, KT]
+    return ltr_into(fn, axles)
+
+
+# Rows of the packed observer state and slices of the packed outputs.
+X1, X2, S1, V2, YP = range(5)
+_QD, _QDD, _FN, _U, _LTR = slice(0, 8), slice(8, 16), slice(16, 22), slice(22, 28), slice(28, 31)
+N_OUT = 31
+
+
+@njit(cache=True)
+def smo_step(
+    st: np.ndarray,
+    y: np.ndarray,
+    am_prev: float,
+    am: float,
+    ay: float,
+    dt: float,
+    n_sub: int,
+    g: np.ndarray,
+    w: np.ndarray,
+    sc: np.ndarray,
+    out: np.ndarray,
+) -> tuple[float, bool]:
+    """The whole cycle in one compiled call.
+
+    st (5, 8): rows x̂1, x̂2, s1, v2 and the previous measurement; y (8,): this
+    cycle's measurement, or anything non-finite for a missing one, in which case the
+    state is held. Runs :func:`smo_cycle` (n_sub sub-steps) and writes out (31,):
+    q̂̇ = x̃2, q̂̈ = f + v2, F̂n, û, LTR per group. Returns the vehicle LTR [-] and
+    whether y (and am) were usable.
+    """
+    f = np.zeros(N_DOF)
+    usable = np.isfinite(am)
+    for j in range(N_DOF):
+        usable = usable and np.isfinite(y[j])
+    if usable and n_sub > 0:
+        fs = np.empty(N_WHEELS)
+        smo_cycle(
+            st[X1], st[X2], st[S1], st[V2], st[YP], y, am_prev, am, dt, n_sub, g, w, sc, f, fs
+        )
+        st[YP] = y
+    for j in range(N_DOF):
+        out[j] = st[X2, j] + g[0, j] * st[S1, j]
+        out[8 + j] = f[j] + st[V2, j]
+    return smo_outputs(st[YP], st[V2], ay, w, out[16:22], out[22:28], out[28:31]), usable
+
+
 class SlidingModeObserver:
     """The onboard estimator (protocol :class:`service.estimator.Estimator`)."""
 
@@ -233,76 +300,65 @@ class SlidingModeObserver:
         self.gains = gains
         self.m = model_arrays(vehicle)
         self._g = np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
-        self._f = np.zeros(N_DOF)
-        self._fs = np.zeros(N_WHEELS)
         self.reset()
+
+    @property
+    def x1(self) -> np.ndarray:
+        """q̂ (8,) [m, m, rad]."""
+        return self._st[X1]
+
+    @property
+    def v2(self) -> np.ndarray:
+        """The equivalent output injection of step 2 (8,) [m/s², rad/s²]."""
+        return self._st[V2]
 
     def reset(self, x0: np.ndarray | None = None) -> None:
         """Start over; x0 = [q̂, q̂̇] (16,) or None: initialised from the first measurement."""
-        self.x1 = np.zeros(N_DOF)
-        self.x2 = np.zeros(N_DOF)
-        self.s1 = np.zeros(N_DOF)
-        self.v2 = np.zeros(N_DOF)
-        self._y = None if x0 is None else np.array(x0[:N_DOF], float)
+        self._st = np.zeros((5, N_DOF))
+        self._started = x0 is not None
         self._am = 0.0
         self._t_start: float | None = None
         if x0 is not None:
-            self.x1[:] = x0[:N_DOF]
-            self.x2[:] = x0[N_DOF:]
+            self._st[X1] = self._st[YP] = x0[:N_DOF]
+            self._st[X2] = x0[N_DOF:]
 
     def step(self, m: Measurement, dt: float) -> Estimate:
         """One 10 ms cycle: sub-stepped SMO, then F̂n, LTR and û."""
-        y = np.asarray(m.q, float)
-        fresh = m.fresh and bool(np.isfinite(y).all()) and math.isfinite(m.ay_meas)
+        st = self._st
         if self._t_start is None:
             self._t_start = m.t
+        am = m.ay_meas
+        if not self._started and math.isfinite(am) and np.isfinite(m.q).all():
+            st[X1] = st[YP] = m.q
+            self._am = am
+            self._started = True
+        ay = m.lateral_acceleration(self.vehicle.g) if math.isfinite(am) else 0.0
+        out = np.empty(N_OUT)
+        veh, usable = smo_step(
+            st,
+            m.q,
+            self._am,
+            am,
+            ay,
+            dt,
+            self.gains.substeps if m.fresh and self._started else 0,
+            self._g,
+            self.m.wheel,
+            self.m.scalar,
+            out,
+        )
+        fresh = m.fresh and usable
         if fresh:
-            if self._y is None:
-                self._y = y.copy()
-                self.x1[:] = y
-                self._am = m.ay_meas
-            smo_cycle(
-                self.x1,
-                self.x2,
-                self.s1,
-                self.v2,
-                self._y,
-                y,
-                self._am,
-                m.ay_meas,
-                dt,
-                self.gains.substeps,
-                self._g,
-                self.m.wheel,
-                self.m.scalar,
-                self._f,
-                self._fs,
-            )
-            self._y[:] = y
-            self._am = m.ay_meas
-        return self._estimate(m, fresh)
-
-    def _estimate(self, m: Measurement, fresh: bool) -> Estimate:
-        w = self.m.wheel
-        q = self._y if self._y is not None else np.zeros(N_DOF)
-        th = q[7]
-        ay = m.lateral_acceleration(self.vehicle.g) if math.isfinite(m.ay_meas) else 0.0
-        geo = w[:, S] * w[:, GEO] * ay
-        v = self.v2
-        dft = w[:, MU] * (v[IZ] + w[:, Y] * math.cos(th) * v[7] - v[:N_WHEELS])
-        fn = np.maximum(0.0, w[:, FC] + geo + dft)
-        axles, veh = ltr(fn)
-        zw = q[IZ] + w[:, Y] * math.sin(th) - q[:N_WHEELS]
-        u = zw + (fn - w[:, FC] - geo) / w[:, KT]
-        converged = self._t_start is not None and m.t - self._t_start >= self.gains.converge_s
+            self._am = am
+        valid = fresh and m.t - self._t_start >= self.gains.converge_s
         return Estimate(
             t=m.t,
-            q=q.copy(),
-            qd=self.x2 + self._g[0] * self.s1,
-            qdd=self._f + v,
-            fn=fn,
-            ltr_axles=axles,
-            ltr_vehicle=float(veh),
-            u=u,
-            valid=fresh and converged,
+            q=st[YP].copy(),
+            qd=out[_QD],
+            qdd=out[_QDD],
+            fn=out[_FN],
+            ltr_axles=out[_LTR],
+            ltr_vehicle=veh,
+            u=out[_U],
+            valid=valid,
         )

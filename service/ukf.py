@@ -127,9 +127,9 @@ from service.model import (
     S,
     Y,
     derivatives,
+    ltr_into,
     model_arrays,
 )
-from service.naive import ltr_into
 from service.params import N_WHEELS, Vehicle
 
 log = logging.getLogger(__name__)

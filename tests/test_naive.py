@@ -13,8 +13,8 @@ from estimation_data import EstimationData, run_estimator, simulate, stack
 
 from service.errors import EstimationError
 from service.estimator import Estimator, Measurement, make_estimator
-from service.model import ARB, CS_BOUND, GEO, KS, MU, PARTNER, S, Y, ltr, model_arrays
-from service.naive import DEFAULT_TAU_S, NaiveEstimator, ltr_into
+from service.model import ARB, CS_BOUND, GEO, KS, MU, PARTNER, S, Y, ltr, ltr_into, model_arrays
+from service.naive import DEFAULT_TAU_S, NaiveEstimator
 from sim.sensors import SensorSpec
 
 DT = 0.01
