@@ -100,11 +100,13 @@ class SensorFrameEncoder:
         keyed: list[tuple[float, int, int, bytes]] = []
         for name, ms in samples.items():
             if name not in self._ids:
-                raise EncodeError(f"sensor samples of {name!r}, which is not sent "
-                                  f"(sent: {list(self.messages)})")
+                raise EncodeError(
+                    f"sensor samples of {name!r}, which is not sent (sent: {list(self.messages)})"
+                )
             can_id = self._ids[name]
-            for seq, (t, data) in enumerate(zip(ms.t.tolist(), self._payloads(name, ms),
-                                                strict=True)):
+            for seq, (t, data) in enumerate(
+                zip(ms.t.tolist(), self._payloads(name, ms), strict=True)
+            ):
                 keyed.append((t, can_id, seq, data))
             self.frames_sent[name] += len(ms.t)
         keyed.sort()
@@ -120,11 +122,15 @@ class SensorFrameEncoder:
         columns = [self._saturate(name, s, ms.values[s], *limits[s]).tolist() for s in names]
         rows = zip(*columns, strict=True) if names else (() for _ in range(len(ms.t)))
         encode = self.encoder.encode
-        return [encode(name, dict(zip(names, row, strict=True)), fill_missing=True)
-                for row in rows]
+        return [encode(name, dict(zip(names, row, strict=True)), fill_missing=True) for row in rows]
 
     def _saturate(
-        self, msg: str, sig: str, x: np.ndarray, lo: float, hi: float,
+        self,
+        msg: str,
+        sig: str,
+        x: np.ndarray,
+        lo: float,
+        hi: float,
     ) -> np.ndarray:
         """``x`` clipped to [lo, hi] [signal unit]; NaN stays NaN (sent as not available)."""
         x = np.asarray(x, dtype=float)
@@ -135,8 +141,14 @@ class SensorFrameEncoder:
             return x
         key = (msg, sig)
         if key not in self.saturated:
-            log.warning("%s.%s beyond its range %g .. %g: sent saturated (first value %g)",
-                        msg, sig, lo, hi, float(x[over][0]))
+            log.warning(
+                "%s.%s beyond its range %g .. %g: sent saturated (first value %g)",
+                msg,
+                sig,
+                lo,
+                hi,
+                float(x[over][0]),
+            )
         self.saturated[key] = self.saturated.get(key, 0) + n
         return np.clip(x, lo, hi)
 
@@ -152,4 +164,3 @@ def to_can_message(frame: Frame, channel: str | None = None, *, is_rx: bool = Fa
         channel=channel,
         is_rx=is_rx,
     )
-

@@ -23,8 +23,8 @@ import scipy.signal
 G = 9.81
 GRID_HZ = 100.0
 LAG_TAU_S = 0.3
-STEER_RATIO = 20.0          # steering-wheel to road-wheel ratio i_s [-]
-WHEELBASE_M = 3.8           # tractor wheelbase L [m]
+STEER_RATIO = 20.0  # steering-wheel to road-wheel ratio i_s [-]
+WHEELBASE_M = 3.8  # tractor wheelbase L [m]
 UNDERSTEER_RAD_PER_MS2 = 0.004  # K_us [rad/(m/s²)], a loaded tractor (~2.3 deg/g)
 
 
@@ -49,8 +49,11 @@ class Manoeuvre:
 
     def at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(speed [m/s], ay [m/s²], distance [m]) at times t, held after the end."""
-        return (np.interp(t, self.t, self.speed), np.interp(t, self.t, self.ay),
-                np.interp(t, self.t, self.distance))
+        return (
+            np.interp(t, self.t, self.speed),
+            np.interp(t, self.t, self.ay),
+            np.interp(t, self.t, self.distance),
+        )
 
     def steer_and_yaw(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Steering-wheel angle [rad] and yaw rate [rad/s] implied at times t."""
@@ -86,24 +89,27 @@ def straight(duration_s: float, speed_kmh: float) -> Manoeuvre:
     return from_commands(np.full(len(t), kmh(speed_kmh)), np.zeros(len(t)))
 
 
-def steady_turn(duration_s: float, speed_kmh: float, ay_g: float, *, ramp_s: float = 3.0,
-                start_s: float = 2.0) -> Manoeuvre:
+def steady_turn(
+    duration_s: float, speed_kmh: float, ay_g: float, *, ramp_s: float = 3.0, start_s: float = 2.0
+) -> Manoeuvre:
     """ISO 14792-style steady circle: a_y eased in over ramp_s, then held [g]."""
     t = _grid(duration_s)
     ay = ay_g * G * _smoothstep((t - start_s) / ramp_s)
     return from_commands(np.full(len(t), kmh(speed_kmh)), ay)
 
 
-def ramp_turn(duration_s: float, speed_kmh: float, rate_g_per_s: float, *,
-              start_s: float = 2.0) -> Manoeuvre:
+def ramp_turn(
+    duration_s: float, speed_kmh: float, rate_g_per_s: float, *, start_s: float = 2.0
+) -> Manoeuvre:
     """a_y rising slowly and linearly (quasi-static) until the vehicle lifts off and rolls."""
     t = _grid(duration_s)
     ay = rate_g_per_s * G * np.maximum(t - start_s, 0.0)
     return from_commands(np.full(len(t), kmh(speed_kmh)), ay)
 
 
-def j_turn(duration_s: float, speed_kmh: float, ay_g: float, *, start_s: float = 2.0,
-           rise_s: float = 0.4) -> Manoeuvre:
+def j_turn(
+    duration_s: float, speed_kmh: float, ay_g: float, *, start_s: float = 2.0, rise_s: float = 0.4
+) -> Manoeuvre:
     """Step steer (ISO 14793): a_y command rises to ay_g [g] in rise_s and is held."""
     t = _grid(duration_s)
     ay = ay_g * G * _smoothstep((t - start_s) / rise_s)
@@ -120,17 +126,24 @@ def _sine_pulses(t: np.ndarray, start_s: float, period_s: float, amps: list[floa
     return ay
 
 
-def lane_change(duration_s: float, speed_kmh: float, ay_g: float, *, period_s: float = 4.0,
-                start_s: float = 3.0) -> Manoeuvre:
+def lane_change(
+    duration_s: float, speed_kmh: float, ay_g: float, *, period_s: float = 4.0, start_s: float = 3.0
+) -> Manoeuvre:
     """Single lane change (ISO 14791 single sine): one full a_y sine period [g]."""
     t = _grid(duration_s)
-    return from_commands(np.full(len(t), kmh(speed_kmh)),
-                         _sine_pulses(t, start_s, period_s, [ay_g * G]))
+    return from_commands(
+        np.full(len(t), kmh(speed_kmh)), _sine_pulses(t, start_s, period_s, [ay_g * G])
+    )
 
 
 def double_lane_change(
-    duration_s: float, speed_kmh: float, ay_g: float, *,
-    period_s: float = 3.0, gap_s: float = 1.5, start_s: float = 3.0,
+    duration_s: float,
+    speed_kmh: float,
+    ay_g: float,
+    *,
+    period_s: float = 3.0,
+    gap_s: float = 1.5,
+    start_s: float = 3.0,
 ) -> Manoeuvre:
     """Double lane change (ISO 3888-like path): a sine period, a straight gap, a reversed one."""
     t = _grid(duration_s)
@@ -139,8 +152,16 @@ def double_lane_change(
     return from_commands(np.full(len(t), kmh(speed_kmh)), ay)
 
 
-def fishhook(duration_s: float, speed_kmh: float, ay1_g: float, ay2_g: float, *,
-             start_s: float = 2.0, first_s: float = 1.5, reverse_s: float = 0.8) -> Manoeuvre:
+def fishhook(
+    duration_s: float,
+    speed_kmh: float,
+    ay1_g: float,
+    ay2_g: float,
+    *,
+    start_s: float = 2.0,
+    first_s: float = 1.5,
+    reverse_s: float = 0.8,
+) -> Manoeuvre:
     """NHTSA-style fishhook: steer one way (ay1_g), then quickly the other way and hold (ay2_g)."""
     t = _grid(duration_s)
     up = _smoothstep((t - start_s) / 0.4)

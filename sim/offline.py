@@ -66,12 +66,20 @@ class SimSummary:
     def to_json(self) -> dict[str, Any]:
         """The ``sim --json`` object."""
         return {
-            "scenario": self.scenario, "seed": self.seed, "duration_s": self.duration_s,
-            "simulated_s": self.simulated_s, "elapsed_s": self.elapsed_s,
-            "realtime_factor": self.realtime_factor, "rolled_over": self.rolled_over,
-            "max_abs_ltr": self.max_abs_ltr, "events": self.events, "out": self.out,
-            "candump": self.candump, "frames": self.frames,
-            "frames_by_message": self.frames_by_message, "saturated": self.saturated,
+            "scenario": self.scenario,
+            "seed": self.seed,
+            "duration_s": self.duration_s,
+            "simulated_s": self.simulated_s,
+            "elapsed_s": self.elapsed_s,
+            "realtime_factor": self.realtime_factor,
+            "rolled_over": self.rolled_over,
+            "max_abs_ltr": self.max_abs_ltr,
+            "events": self.events,
+            "out": self.out,
+            "candump": self.candump,
+            "frames": self.frames,
+            "frames_by_message": self.frames_by_message,
+            "saturated": self.saturated,
         }
 
 
@@ -82,22 +90,46 @@ def _none_if_nan(rows: list[Any]) -> list[Any]:
 def truth_messages(c: PlantChunk) -> Iterator[tuple[int, dict[str, Any]]]:
     """(log time [ns], ``/truth`` message) for every sample of a chunk (CLI.md fields)."""
     axles, veh = ltr(c.fn)
-    cols = zip(c.t.tolist(), c.q.tolist(), c.qd.tolist(), c.fn.tolist(), axles.tolist(),
-               veh.tolist(), c.u.tolist(), c.ay.tolist(), c.speed.tolist(),
-               c.lifted.tolist(), strict=True)
+    cols = zip(
+        c.t.tolist(),
+        c.q.tolist(),
+        c.qd.tolist(),
+        c.fn.tolist(),
+        axles.tolist(),
+        veh.tolist(),
+        c.u.tolist(),
+        c.ay.tolist(),
+        c.speed.tolist(),
+        c.lifted.tolist(),
+        strict=True,
+    )
     for t, q, qd, fn, la, lv, u, ay, v, lifted in cols:
-        yield round(t * 1e9), {
-            "t": t, "q": q, "qd": qd, "fn": fn, "ltr_axles": _none_if_nan(la),
-            "ltr_vehicle": None if math.isnan(lv) else lv, "u": u, "ay": ay, "speed": v,
-            "lifted": lifted,
-        }
+        yield (
+            round(t * 1e9),
+            {
+                "t": t,
+                "q": q,
+                "qd": qd,
+                "fn": fn,
+                "ltr_axles": _none_if_nan(la),
+                "ltr_vehicle": None if math.isnan(lv) else lv,
+                "u": u,
+                "ay": ay,
+                "speed": v,
+                "lifted": lifted,
+            },
+        )
 
 
 ChunkSink = Callable[[PlantChunk], None]
 
 
 def simulate_scenario(
-    run: ScenarioRun, nominal: Vehicle, sinks: list[ChunkSink], *, chunk_s: float = 10.0,
+    run: ScenarioRun,
+    nominal: Vehicle,
+    sinks: list[ChunkSink],
+    *,
+    chunk_s: float = 10.0,
 ) -> SimSummary:
     """Run ``run`` on the plant (its true vehicle) and hand every chunk to each sink."""
     actual = run.actual_vehicle(nominal)
@@ -105,8 +137,7 @@ def simulate_scenario(
     run_log = RunLog()
     max_ltr = 0.0
     t0 = time.perf_counter()
-    for chunk in plant.run(run.inputs(nominal), run.duration_s, chunk_s=chunk_s,
-                           log_out=run_log):
+    for chunk in plant.run(run.inputs(nominal), run.duration_s, chunk_s=chunk_s, log_out=run_log):
         axles, _ = ltr(chunk.fn)
         if axles.size:
             max_ltr = max(max_ltr, float(np.nanmax(np.abs(axles), initial=0.0)))
@@ -114,8 +145,16 @@ def simulate_scenario(
             sink(chunk)
     elapsed = time.perf_counter() - t0
     events = [{"t": e.t, "kind": e.kind, "wheel": e.wheel} for e in run_log.events]
-    return SimSummary(run.name, run.seed, run.duration_s, run_log.end_t + plant.sample_dt,
-                      elapsed, run_log.rolled_over, max_ltr, events)
+    return SimSummary(
+        run.name,
+        run.seed,
+        run.duration_s,
+        run_log.end_t + plant.sample_dt,
+        elapsed,
+        run_log.rolled_over,
+        max_ltr,
+        events,
+    )
 
 
 CANDUMP_CHANNEL = "vcan0"
@@ -137,8 +176,11 @@ class DriveRecorder:
     """
 
     def __init__(
-        self, sensors: SensorModel, frames: SensorFrameEncoder,
-        drive_log: DriveLogWriter | None, candump: CanutilsLogWriter | None,
+        self,
+        sensors: SensorModel,
+        frames: SensorFrameEncoder,
+        drive_log: DriveLogWriter | None,
+        candump: CanutilsLogWriter | None,
     ) -> None:
         self.sensors = sensors
         self.frames = frames
@@ -186,8 +228,12 @@ class DriveRecorder:
 
 
 def write_drive(
-    run: ScenarioRun, nominal: Vehicle, out: Path | None = None, *,
-    candump: Path | None = None, sensors: SensorSpec | None = None,
+    run: ScenarioRun,
+    nominal: Vehicle,
+    out: Path | None = None,
+    *,
+    candump: Path | None = None,
+    sensors: SensorSpec | None = None,
     database: CanDatabase | None = None,
 ) -> SimSummary:
     """Simulate ``run`` and write its drive log and/or its frames as a candump log.
@@ -211,12 +257,20 @@ def write_drive(
         if out is not None:
             out.parent.mkdir(parents=True, exist_ok=True)
             writer = stack.enter_context(DriveLogWriter(out))
-            writer.write_metadata("scenario", {"name": run.name, "seed": str(run.seed),
-                                               "duration_s": str(run.duration_s),
-                                               "payload_kg": str(run.payload_kg),
-                                               "vehicle": nominal.name})
-            writer.write_metadata("sensors", {"dbc": db.path.name, **{
-                k: repr(v) for k, v in dataclasses.asdict(spec).items()}})
+            writer.write_metadata(
+                "scenario",
+                {
+                    "name": run.name,
+                    "seed": str(run.seed),
+                    "duration_s": str(run.duration_s),
+                    "payload_kg": str(run.payload_kg),
+                    "vehicle": nominal.name,
+                },
+            )
+            writer.write_metadata(
+                "sensors",
+                {"dbc": db.path.name, **{k: repr(v) for k, v in dataclasses.asdict(spec).items()}},
+            )
         dump: CanutilsLogWriter | None = None
         if candump is not None:
             candump.parent.mkdir(parents=True, exist_ok=True)
@@ -228,15 +282,26 @@ def write_drive(
         summary = simulate_scenario(run, nominal, [recorder])
         recorder.close()
         if writer is not None:
-            writer.write_metadata("events", {str(k): f"{e['t']:.3f} {e['kind']} {e['wheel']}"
-                                             for k, e in enumerate(summary.events)})
+            writer.write_metadata(
+                "events",
+                {
+                    str(k): f"{e['t']:.3f} {e['kind']} {e['wheel']}"
+                    for k, e in enumerate(summary.events)
+                },
+            )
     summary.out = str(out) if out is not None else None
     summary.candump = str(candump) if candump is not None else None
     summary.frames = recorder.count
     summary.frames_by_message = dict(frames.frames_sent)
     summary.saturated = {f"{m}.{s}": n for (m, s), n in frames.saturated.items()}
     targets = " + ".join(str(p) for p in (out, candump) if p is not None)
-    log.info("%s: %.1f s simulated in %.2f s (%.0fx real time), %d frames -> %s", run.name,
-             summary.simulated_s, summary.elapsed_s, summary.realtime_factor, summary.frames,
-             targets)
+    log.info(
+        "%s: %.1f s simulated in %.2f s (%.0fx real time), %d frames -> %s",
+        run.name,
+        summary.simulated_s,
+        summary.elapsed_s,
+        summary.realtime_factor,
+        summary.frames,
+        targets,
+    )
     return summary

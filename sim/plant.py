@@ -51,14 +51,14 @@ InputSource = Callable[[np.ndarray], DriveInputs]
 class PlantChunk:
     """Plant outputs at the sample times of one chunk (arrays over samples)."""
 
-    t: np.ndarray        # (n,) [s]
-    q: np.ndarray        # (n, 8) [m, m, rad]
-    qd: np.ndarray       # (n, 8) [m/s, rad/s]
-    qdd: np.ndarray      # (n, 8) [m/s², rad/s²]
-    fn: np.ndarray       # (n, 6) tyre normal loads [N]
-    u: np.ndarray        # (n, 6) road elevation under each wheel [m]
-    ay: np.ndarray       # (n,) lateral acceleration [m/s²]
-    speed: np.ndarray    # (n,) [m/s]
+    t: np.ndarray  # (n,) [s]
+    q: np.ndarray  # (n, 8) [m, m, rad]
+    qd: np.ndarray  # (n, 8) [m/s, rad/s]
+    qdd: np.ndarray  # (n, 8) [m/s², rad/s²]
+    fn: np.ndarray  # (n, 6) tyre normal loads [N]
+    u: np.ndarray  # (n, 6) road elevation under each wheel [m]
+    ay: np.ndarray  # (n,) lateral acceleration [m/s²]
+    speed: np.ndarray  # (n,) [m/s]
 
     @property
     def lifted(self) -> np.ndarray:
@@ -86,9 +86,19 @@ class RunLog:
 
 @njit(cache=True)
 def _rk4_chunk(
-    x: np.ndarray, u: np.ndarray, ud: np.ndarray, ay: np.ndarray, dt: float, decim: int,
-    theta_limit: float, w: np.ndarray, sc: np.ndarray,
-    out_q: np.ndarray, out_qd: np.ndarray, out_qdd: np.ndarray, out_fn: np.ndarray,
+    x: np.ndarray,
+    u: np.ndarray,
+    ud: np.ndarray,
+    ay: np.ndarray,
+    dt: float,
+    decim: int,
+    theta_limit: float,
+    w: np.ndarray,
+    sc: np.ndarray,
+    out_q: np.ndarray,
+    out_qd: np.ndarray,
+    out_qdd: np.ndarray,
+    out_fn: np.ndarray,
 ) -> int:
     """Integrate ``len(ay) // 2`` steps from state x (16,), in place.
 
@@ -152,14 +162,20 @@ class Plant:
     """
 
     def __init__(
-        self, vehicle: Vehicle, *, dt: float = 5e-4, sample_hz: float = 100.0,
-        refinements: bool = True, rollover_limit_deg: float = DEFAULT_ROLLOVER_LIMIT_DEG,
+        self,
+        vehicle: Vehicle,
+        *,
+        dt: float = 5e-4,
+        sample_hz: float = 100.0,
+        refinements: bool = True,
+        rollover_limit_deg: float = DEFAULT_ROLLOVER_LIMIT_DEG,
         arrays: ModelArrays | None = None,
     ) -> None:
         decim = round(1.0 / (dt * sample_hz))
         if decim < 1 or abs(decim * dt * sample_hz - 1.0) > 1e-9:
             raise SimulationError(
-                f"sample rate {sample_hz} Hz is not a divisor of 1/dt = {1 / dt} Hz")
+                f"sample rate {sample_hz} Hz is not a divisor of 1/dt = {1 / dt} Hz"
+            )
         self.vehicle = vehicle
         self.dt = dt
         self.decim = decim
@@ -168,8 +184,13 @@ class Plant:
         self.arrays = arrays if arrays is not None else model_arrays(vehicle, plant=refinements)
 
     def run(
-        self, inputs: InputSource, duration_s: float, *, chunk_s: float = 10.0,
-        x0: np.ndarray | None = None, log_out: RunLog | None = None,
+        self,
+        inputs: InputSource,
+        duration_s: float,
+        *,
+        chunk_s: float = 10.0,
+        x0: np.ndarray | None = None,
+        log_out: RunLog | None = None,
     ) -> Iterator[PlantChunk]:
         """Simulate ``duration_s`` from x0 (default: static equilibrium), chunk by chunk.
 
@@ -189,15 +210,33 @@ class Plant:
             th = t0 + np.arange(2 * steps + 1) * (self.dt / 2)
             inp = inputs(th)
             out = [np.zeros((n_samples, N_DOF)) for _ in range(3)] + [np.zeros((n_samples, 6))]
-            done_steps = _rk4_chunk(x, inp.u, inp.ud, inp.ay, self.dt, self.decim,
-                                    self.theta_limit, self.arrays.wheel, self.arrays.scalar, *out)
+            done_steps = _rk4_chunk(
+                x,
+                inp.u,
+                inp.ud,
+                inp.ay,
+                self.dt,
+                self.decim,
+                self.theta_limit,
+                self.arrays.wheel,
+                self.arrays.scalar,
+                *out,
+            )
             if not np.all(np.isfinite(x)):
                 t_bad = t0 + done_steps * self.dt
                 raise SimulationError(f"non-finite plant state at t = {t_bad:.3f} s")
             kept = min(n_samples, done_steps // self.decim + 1) if done_steps < steps else n_samples
             idx = np.arange(kept) * 2 * self.decim
-            chunk = PlantChunk(th[idx], out[0][:kept], out[1][:kept], out[2][:kept],
-                               out[3][:kept], inp.u[idx], inp.ay[idx], inp.speed[idx])
+            chunk = PlantChunk(
+                th[idx],
+                out[0][:kept],
+                out[1][:kept],
+                out[2][:kept],
+                out[3][:kept],
+                inp.u[idx],
+                inp.ay[idx],
+                inp.speed[idx],
+            )
             self._note_lift_offs(chunk, was_lifted, run_log)
             done += kept
             run_log.end_t = float(chunk.t[-1]) if kept else t0
@@ -229,5 +268,9 @@ class Plant:
 
 def concat_chunks(chunks: list[PlantChunk]) -> PlantChunk:
     """Join chunks along the sample axis."""
-    return PlantChunk(*(np.concatenate([getattr(c, f) for c in chunks])
-                        for f in ("t", "q", "qd", "qdd", "fn", "u", "ay", "speed")))
+    return PlantChunk(
+        *(
+            np.concatenate([getattr(c, f) for c in chunks])
+            for f in ("t", "q", "qd", "qdd", "fn", "u", "ay", "speed")
+        )
+    )

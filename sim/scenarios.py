@@ -62,8 +62,10 @@ class ScenarioRun:
         """The plant's true vehicle: the nominal one with the payload change added."""
         if self.payload_kg == 0.0:
             return nominal
-        axles = tuple(dataclasses.replace(a, load_kg=a.load_kg + share * self.payload_kg)
-                      for a, share in zip(nominal.axles, PAYLOAD_SHARE, strict=True))
+        axles = tuple(
+            dataclasses.replace(a, load_kg=a.load_kg + share * self.payload_kg)
+            for a, share in zip(nominal.axles, PAYLOAD_SHARE, strict=True)
+        )
         return dataclasses.replace(nominal, axles=axles)
 
     def inputs(self, vehicle: Vehicle) -> InputSource:
@@ -84,8 +86,9 @@ class ScenarioRun:
                 for side in (0, 1):
                     h = np.interp(x, x_grid, h_grid[side])
                     u[:, 2 * j + side] = fade * h
-                    ud[:, 2 * j + side] = (fade * speed * np.interp(x, x_grid, dh_grid[side])
-                                           + dfade * h)
+                    ud[:, 2 * j + side] = (
+                        fade * speed * np.interp(x, x_grid, dh_grid[side]) + dfade * h
+                    )
             return DriveInputs(u, ud, ay, speed)
 
         return source
@@ -170,14 +173,16 @@ def _fishhook(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
 def _crossfall(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
     m = mv.straight(d, 60.0)
     track = 2.05
-    return m, CompositeRoad([_iso(m, "A", seed),
-                             Crossfall.from_angle(100.0, 30.0, 0.04, track, side="right")])
+    return m, CompositeRoad(
+        [_iso(m, "A", seed), Crossfall.from_angle(100.0, 30.0, 0.04, track, side="right")]
+    )
 
 
 def _pothole(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
     m = mv.straight(d, 60.0)
-    return m, CompositeRoad([_iso(m, "B", seed),
-                             Pothole(120.0, length=0.5, depth=0.025, side="left")])
+    return m, CompositeRoad(
+        [_iso(m, "B", seed), Pothole(120.0, length=0.5, depth=0.025, side="left")]
+    )
 
 
 def _measured_road(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
@@ -198,32 +203,86 @@ def _flat_straight(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
     return mv.straight(d, 60.0), FlatRoad()
 
 
-SCENARIOS: dict[str, Scenario] = {s.name: s for s in [
-    Scenario("straight-iso-c", "80 km/h straight on an ISO 8608 class C road", 60.0,
-             _straight_iso_c),
-    Scenario("steady-turn", "ISO 14792 steady circle at 60 km/h, 0.2 g, class A road", 40.0,
-             _steady_turn),
-    Scenario("ramp-turn", "a_y rising 0.015 g/s at 60 km/h until lift-off and rollover", 45.0,
-             _ramp_turn, rolls_over=True),
-    Scenario("j-turn", "step steer to 0.55 g at 70 km/h (above the SRT): rolls over", 15.0,
-             _j_turn, rolls_over=True),
-    Scenario("lane-change", "single lane change, 0.12 g sine over 4 s at 80 km/h, class B",
-             20.0, _lane_change),
-    Scenario("double-lane-change", "double lane change, 0.3 g, 3 s periods, 70 km/h, class B",
-             20.0, _double_lane_change),
-    Scenario("fishhook", "fishhook: 0.3 g one way, then 0.55 g the other, 65 km/h: rolls over",
-             15.0, _fishhook, rolls_over=True),
-    Scenario("crossfall", "60 km/h straight onto a 4 % crossfall (right track drops)", 30.0,
-             _crossfall),
-    Scenario("pothole", "60 km/h, class B road, 25 mm x 0.5 m pothole under the left wheels",
-             20.0, _pothole),
-    Scenario("measured-road", "70 km/h over the shipped APL-format profile (sim/data)", 90.0,
-             _measured_road),
-    Scenario("normal-mix", "an hour of ordinary driving: 50-85 km/h, curves <= 0.12 g, "
-             "lane changes, class B road; must never warn", 3600.0, _normal_mix),
-    Scenario("payload-offset", "60 km/h straight on a flat road with 3 t more payload than the "
-             "parameter file (level offsets)", 20.0, _flat_straight, payload_kg=3000.0),
-]}
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in [
+        Scenario(
+            "straight-iso-c", "80 km/h straight on an ISO 8608 class C road", 60.0, _straight_iso_c
+        ),
+        Scenario(
+            "steady-turn",
+            "ISO 14792 steady circle at 60 km/h, 0.2 g, class A road",
+            40.0,
+            _steady_turn,
+        ),
+        Scenario(
+            "ramp-turn",
+            "a_y rising 0.015 g/s at 60 km/h until lift-off and rollover",
+            45.0,
+            _ramp_turn,
+            rolls_over=True,
+        ),
+        Scenario(
+            "j-turn",
+            "step steer to 0.55 g at 70 km/h (above the SRT): rolls over",
+            15.0,
+            _j_turn,
+            rolls_over=True,
+        ),
+        Scenario(
+            "lane-change",
+            "single lane change, 0.12 g sine over 4 s at 80 km/h, class B",
+            20.0,
+            _lane_change,
+        ),
+        Scenario(
+            "double-lane-change",
+            "double lane change, 0.3 g, 3 s periods, 70 km/h, class B",
+            20.0,
+            _double_lane_change,
+        ),
+        Scenario(
+            "fishhook",
+            "fishhook: 0.3 g one way, then 0.55 g the other, 65 km/h: rolls over",
+            15.0,
+            _fishhook,
+            rolls_over=True,
+        ),
+        Scenario(
+            "crossfall",
+            "60 km/h straight onto a 4 % crossfall (right track drops)",
+            30.0,
+            _crossfall,
+        ),
+        Scenario(
+            "pothole",
+            "60 km/h, class B road, 25 mm x 0.5 m pothole under the left wheels",
+            20.0,
+            _pothole,
+        ),
+        Scenario(
+            "measured-road",
+            "70 km/h over the shipped APL-format profile (sim/data)",
+            90.0,
+            _measured_road,
+        ),
+        Scenario(
+            "normal-mix",
+            "an hour of ordinary driving: 50-85 km/h, curves <= 0.12 g, "
+            "lane changes, class B road; must never warn",
+            3600.0,
+            _normal_mix,
+        ),
+        Scenario(
+            "payload-offset",
+            "60 km/h straight on a flat road with 3 t more payload than the "
+            "parameter file (level offsets)",
+            20.0,
+            _flat_straight,
+            payload_kg=3000.0,
+        ),
+    ]
+}
 
 
 def get_scenario(name: str) -> Scenario:

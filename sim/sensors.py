@@ -29,17 +29,30 @@ if TYPE_CHECKING:  # pragma: no cover
     from service.can import CanDatabase
 
 LEVEL_SIGNALS = {
-    "SuspensionLevelTractor": ("LevelFrontLeft", "LevelFrontRight", "LevelRearLeft",
-                               "LevelRearRight"),
+    "SuspensionLevelTractor": (
+        "LevelFrontLeft",
+        "LevelFrontRight",
+        "LevelRearLeft",
+        "LevelRearRight",
+    ),
     "SuspensionLevelTrailer": ("LevelTrailerLeft", "LevelTrailerRight"),
 }
-CYCLE_S = {"SuspensionLevelTractor": 0.01, "SuspensionLevelTrailer": 0.01, "BodyMotion": 0.01,
-           "CCVS1": 0.1, "VDC2": 0.01}
+SENSOR_STREAM = 1
+"""Spawn key of the sensors' random stream, so that it is independent of the road's
+and the manoeuvre's, which use the run's seed directly."""
+CYCLE_S = {
+    "SuspensionLevelTractor": 0.01,
+    "SuspensionLevelTrailer": 0.01,
+    "BodyMotion": 0.01,
+    "CCVS1": 0.1,
+    "VDC2": 0.01,
+}
 """Cycle times of the input messages [s] (CAN.md)."""
 
 
 def dbc_resolution(
-    database: CanDatabase, messages: Iterable[str] = tuple(CYCLE_S),
+    database: CanDatabase,
+    messages: Iterable[str] = tuple(CYCLE_S),
 ) -> dict[tuple[str, str], tuple[float, float]]:
     """The ``resolution`` map of :class:`SensorModel` from the DBC.
 
@@ -47,8 +60,7 @@ def dbc_resolution(
     every data signal of ``messages`` (default: the input messages of CAN.md),
     so that the sensors quantise to exactly the values their frames can carry.
     """
-    return {(m, s.name): (s.scale, s.offset)
-            for m in messages for s in database.message(m).signals}
+    return {(m, s.name): (s.scale, s.offset) for m in messages for s in database.message(m).signals}
 
 
 @dataclass(frozen=True)
@@ -86,8 +98,14 @@ class SensorSpec:
 
     def scaled(self, factor: float) -> SensorSpec:
         """All noise and bias figures multiplied by ``factor``."""
-        return replace(self, **{f.name: getattr(self, f.name) * factor for f in fields(self)
-                                if f.name not in ("dropout_prob", "latency_s")})
+        return replace(
+            self,
+            **{
+                f.name: getattr(self, f.name) * factor
+                for f in fields(self)
+                if f.name not in ("dropout_prob", "latency_s")
+            },
+        )
 
 
 @dataclass
@@ -117,14 +135,19 @@ class SensorModel:
     """
 
     def __init__(
-        self, nominal: Vehicle, actual: Vehicle, manoeuvre: Manoeuvre, spec: SensorSpec,
-        resolution: Mapping[tuple[str, str], tuple[float, float]], seed: int,
+        self,
+        nominal: Vehicle,
+        actual: Vehicle,
+        manoeuvre: Manoeuvre,
+        spec: SensorSpec,
+        resolution: Mapping[tuple[str, str], tuple[float, float]],
+        seed: int,
     ) -> None:
         self.spec = spec
         self.manoeuvre = manoeuvre
         self.g = actual.g
         self.resolution = resolution
-        self.rng = np.random.default_rng(seed)
+        self.rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(SENSOR_STREAM,)))
         self.level_offset_mm = 1000.0 * level_offsets_m(nominal, actual)
         self.level_bias_mm = self.rng.normal(0.0, 1.0, 6) * spec.level_bias_mm
         self.roll_bias_deg = self.rng.normal() * spec.roll_bias_deg
@@ -151,13 +174,16 @@ class SensorModel:
         ay_meas = chunk.ay * np.cos(th) + self.g * np.sin(th)  # specific force (MODEL.md §2)
         dv = np.gradient(chunk.speed, chunk.t) if n > 1 else np.zeros(n)
         raw: dict[str, dict[str, np.ndarray]] = {
-            "SuspensionLevelTractor": dict(zip(LEVEL_SIGNALS["SuspensionLevelTractor"],
-                                               level[:, :4].T, strict=True)),
-            "SuspensionLevelTrailer": dict(zip(LEVEL_SIGNALS["SuspensionLevelTrailer"],
-                                               level[:, 4:].T, strict=True)),
+            "SuspensionLevelTractor": dict(
+                zip(LEVEL_SIGNALS["SuspensionLevelTractor"], level[:, :4].T, strict=True)
+            ),
+            "SuspensionLevelTrailer": dict(
+                zip(LEVEL_SIGNALS["SuspensionLevelTrailer"], level[:, 4:].T, strict=True)
+            ),
             "BodyMotion": {
-                "RollAngle": (np.degrees(th) + self.roll_bias_deg
-                              + self._noise(sp.roll_noise_deg, n)),
+                "RollAngle": (
+                    np.degrees(th) + self.roll_bias_deg + self._noise(sp.roll_noise_deg, n)
+                ),
                 "RollRate": np.degrees(qd[:, 7]) + self._noise(sp.roll_rate_noise_dps, n),
                 "Heave": 1000.0 * q[:, 6] + self._noise(sp.heave_noise_mm, n),
                 "VerticalAccel": qdd[:, 6] + self._noise(sp.vert_accel_noise, n),
@@ -168,8 +194,9 @@ class SensorModel:
                 "LateralAcceleration": ay_meas + self.ay_bias + self._noise(sp.ay_noise, n),
                 "LongitudinalAcceleration": dv,
             },
-            "CCVS1": {"WheelBasedVehicleSpeed": 3.6 * chunk.speed
-                      + self._noise(sp.speed_noise_kmh, n)},
+            "CCVS1": {
+                "WheelBasedVehicleSpeed": 3.6 * chunk.speed + self._noise(sp.speed_noise_kmh, n)
+            },
         }
         out = {}
         for msg, sigs in raw.items():

@@ -33,8 +33,11 @@ def test_params_json_has_the_contract_keys():
 
 def test_bad_vehicle_file_gives_one_line_and_exit_2(tmp_path):
     bad = tmp_path / "bad.toml"
-    bad.write_text((Path(__file__).parents[1] / "service" / "vehicle.toml").read_text()
-                   .replace("ks = 0.40e6", "ks = -0.40e6"))
+    bad.write_text(
+        (Path(__file__).parents[1] / "service" / "vehicle.toml")
+        .read_text()
+        .replace("ks = 0.40e6", "ks = -0.40e6")
+    )
     r = rollover("params", "--vehicle", bad, check=False)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
@@ -56,15 +59,37 @@ def test_bad_option_exit_2():
 
 def test_scenarios_lists_the_required_names():
     names = {s["name"] for s in json.loads(rollover("scenarios", "--json").stdout)["scenarios"]}
-    assert {"straight-iso-c", "steady-turn", "ramp-turn", "j-turn", "lane-change",
-            "double-lane-change", "fishhook", "crossfall", "pothole", "measured-road",
-            "normal-mix"} <= names
+    assert {
+        "straight-iso-c",
+        "steady-turn",
+        "ramp-turn",
+        "j-turn",
+        "lane-change",
+        "double-lane-change",
+        "fishhook",
+        "crossfall",
+        "pothole",
+        "measured-road",
+        "normal-mix",
+    } <= names
 
 
 def test_sim_writes_truth(tmp_path):
     out = tmp_path / "lc.mcap"
-    summary = json.loads(rollover("sim", "--scenario", "lane-change", "--duration", "5",
-                                  "--seed", "3", "--out", out, "--json").stdout)
+    summary = json.loads(
+        rollover(
+            "sim",
+            "--scenario",
+            "lane-change",
+            "--duration",
+            "5",
+            "--seed",
+            "3",
+            "--out",
+            out,
+            "--json",
+        ).stdout
+    )
     assert summary["simulated_s"] == pytest.approx(5.0)
     with DriveLogReader(out) as r:
         msgs = [m for topic, _, m in r.messages(["/truth"])]

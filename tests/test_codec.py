@@ -94,7 +94,8 @@ def test_round_trip_over_full_ranges_and_cantools_agreement(name, data):
         raw_in["Crc"], raw_in["Counter"] = frame[0], frame[1] & 0x0F
         assert p01.p01_crc_ok(frame, layout.e2e.data_id)
     ref_frame = DB.dbc.get_message_by_name(name).encode(
-        raw_in, scaling=False, padding=True, strict=False)
+        raw_in, scaling=False, padding=True, strict=False
+    )
     assert ref_frame == frame
 
 
@@ -214,10 +215,18 @@ def test_encoder_running_counter_and_override():
 def test_dm1_frame_with_a_manufacturer_spn():
     enc = FrameEncoder(DB)
     low, high = j1939.split_spn(520194)  # E2E failure
-    frame = enc.encode("DM1", {
-        "AmberWarningLampStatus": 1, "SpnLow": low, "SpnHigh": high, "Fmi": 19,
-        "OccurrenceCount": 1, "SpnConversionMethod": 0,
-    }, fill_missing=True)
+    frame = enc.encode(
+        "DM1",
+        {
+            "AmberWarningLampStatus": 1,
+            "SpnLow": low,
+            "SpnHigh": high,
+            "Fmi": 19,
+            "OccurrenceCount": 1,
+            "SpnConversionMethod": 0,
+        },
+        fill_missing=True,
+    )
     assert frame[6:] == b"\xff\xff"  # unused bytes of the single-DTC form
     assert frame[2:4] == (520194 & 0xFFFF).to_bytes(2, "little")
     assert frame[4] == 19 | (520194 >> 16) << 5
@@ -238,8 +247,9 @@ def body(t: float) -> dict[str, float]:
     return sample_values("BodyMotion", t)
 
 
-def feed_good(parser: FrameParser, enc: FrameEncoder, t0: float, n: int, name="BodyMotion",
-              period=0.01) -> float:
+def feed_good(
+    parser: FrameParser, enc: FrameEncoder, t0: float, n: int, name="BodyMotion", period=0.01
+) -> float:
     layout = DB.message(name)
     t = t0
     for i in range(n):
@@ -426,12 +436,17 @@ def faulty_recording(seed: int = 7) -> list[tuple[float, int, bytes]]:
         elif u < 0.04:
             out.append((t, can_id, data[: rng.randrange(0, 8)]))  # wrong DLC
         elif u < 0.05:
-            values = {k: None if rng.random() < 0.5 else v
-                      for k, v in sample_values(name, t).items()}
-            values = {k: v for k, v in values.items()
-                      if v is not None or DB.message(name).signal(k).raw_sna is not None}
-            out.append((t, can_id, enc.encode(name, values, fill_missing=True,
-                                              counter=rng.randrange(15))))
+            values = {
+                k: None if rng.random() < 0.5 else v for k, v in sample_values(name, t).items()
+            }
+            values = {
+                k: v
+                for k, v in values.items()
+                if v is not None or DB.message(name).signal(k).raw_sna is not None
+            }
+            out.append(
+                (t, can_id, enc.encode(name, values, fill_missing=True, counter=rng.randrange(15)))
+            )
         elif u < 0.06:
             out.append((t, 0x18FEEE00, bytes(8)))  # unknown
             out.append((t, can_id, data))
@@ -491,7 +506,12 @@ def test_batch_accepts_uint64_payloads():
 def test_bench_reports_the_three_rates():
     """The bench runs and reports; speed itself is measured by `rollover bench`, not asserted."""
     result = bench_decode(n_frames=2_000, repeat=1)
-    for key in ("decode_frames_per_s", "batch_decode_frames_per_s",
-                "cantools_decode_frames_per_s", "decode_vs_cantools", "batch_vs_cantools"):
+    for key in (
+        "decode_frames_per_s",
+        "batch_decode_frames_per_s",
+        "cantools_decode_frames_per_s",
+        "decode_vs_cantools",
+        "batch_vs_cantools",
+    ):
         assert result[key] > 0
     assert result["n_frames"] == 2_000

@@ -27,79 +27,145 @@ LEVEL = (0.05, -204.8, "mm")
 LTR = (0.001, -1.024, "-")
 LOAD = (0.01, 0.0, "kN")
 CONTRACT: dict[str, tuple[int, int, bool, str, dict[str, tuple[Any, ...]]]] = {
-    "SuspensionLevelTractor": (0x0CFF102F, 10, True, "SensorHub", {
-        "LevelFrontLeft": (12, 13, *LEVEL),
-        "LevelFrontRight": (25, 13, *LEVEL),
-        "LevelRearLeft": (38, 13, *LEVEL),
-        "LevelRearRight": (51, 13, *LEVEL),
-    }),
-    "SuspensionLevelTrailer": (0x0CFF112F, 10, True, "SensorHub", {
-        "LevelTrailerLeft": (12, 13, *LEVEL),
-        "LevelTrailerRight": (25, 13, *LEVEL),
-    }),
-    "BodyMotion": (0x0CFF122F, 10, True, "SensorHub", {
-        "RollAngle": (12, 16, 0.001, -32.768, "deg"),
-        "RollRate": (28, 16, 0.01, -327.68, "deg/s"),
-        "Heave": (44, 12, 0.1, -204.8, "mm"),
-        "VerticalAccel": (56, 8, 0.1, -12.8, "m/s²"),
-    }),
-    "CCVS1": (0x18FEF100, 100, False, "EngineECU", {
-        "WheelBasedVehicleSpeed": (8, 16, 1 / 256, 0.0, "km/h"),
-    }),
-    "VDC2": (0x18F0090B, 10, False, "BrakeVDC", {
-        "SteerWheelAngle": (0, 16, 1 / 1024, -31.374, "rad"),
-        "YawRate": (24, 16, 1 / 8192, -3.92, "rad/s"),
-        "LateralAcceleration": (40, 16, 1 / 2048, -15.687, "m/s²"),
-        "LongitudinalAcceleration": (56, 8, 0.1, -12.5, "m/s²"),
-    }),
-    "RolloverWarning": (0x08FF202A, 20, True, "RolloverSvc", {
-        "WarningLevel": (12, 2, 1, 0, ""),
-        "LtrVehicle": (14, 11, *LTR),
-        "TimeToRollover": (25, 8, 0.02, 0.0, "s"),
-        "CriticalAxle": (33, 2, 1, 0, ""),
-        "EstimateValid": (35, 1, 1, 0, ""),
-        "SensorFault": (36, 1, 1, 0, ""),
-        "LtrCritical": (37, 11, *LTR),
-    }),
-    "AxleLoadTransfer": (0x0CFF212A, 20, True, "RolloverSvc", {
-        "LtrSteer": (12, 11, *LTR),
-        "LtrDrive": (23, 11, *LTR),
-        "LtrTrailer": (34, 11, *LTR),
-    }),
-    "WheelLoadsTractor": (0x18FF222A, 20, False, "RolloverSvc", {
-        "WheelLoadFrontLeft": (0, 16, *LOAD),
-        "WheelLoadFrontRight": (16, 16, *LOAD),
-        "WheelLoadRearLeft": (32, 16, *LOAD),
-        "WheelLoadRearRight": (48, 16, *LOAD),
-    }),
-    "WheelLoadsTrailer": (0x18FF232A, 20, False, "RolloverSvc", {
-        "WheelLoadTrailerLeft": (0, 16, *LOAD),
-        "WheelLoadTrailerRight": (16, 16, *LOAD),
-        "RoadRoughness": (32, 8, 0.1, 0.0, "m/km"),
-        "DynamicLoadCoefficient": (40, 8, 0.002, 0.0, "-"),
-    }),
-    "RolloverStatus": (0x18FF242A, 100, False, "RolloverSvc", {
-        "ServiceState": (0, 3, 1, 0, ""),
-        "ObserverConverged": (3, 1, 1, 0, ""),
-        "InputsFresh": (4, 5, 1, 0, ""),
-        "E2eErrors": (16, 16, 1, 0, ""),
-        "FramesDropped": (32, 16, 1, 0, ""),
-        "CycleOverruns": (48, 16, 1, 0, ""),
-    }),
-    "DM1": (0x18FECA2A, 1000, False, "RolloverSvc", {
-        "ProtectLampStatus": (0, 2, 1, 0, ""),
-        "AmberWarningLampStatus": (2, 2, 1, 0, ""),
-        "RedStopLampStatus": (4, 2, 1, 0, ""),
-        "MalfunctionIndicatorLampStatus": (6, 2, 1, 0, ""),
-        "FlashProtectLamp": (8, 2, 1, 0, ""),
-        "FlashAmberWarningLamp": (10, 2, 1, 0, ""),
-        "FlashRedStopLamp": (12, 2, 1, 0, ""),
-        "FlashMalfuncIndicatorLamp": (14, 2, 1, 0, ""),
-        "SpnLow": (16, 16, 1, 0, ""),
-        "Fmi": (32, 5, 1, 0, ""),
-        "SpnHigh": (37, 3, 1, 0, ""),
-        "OccurrenceCount": (40, 7, 1, 0, ""),
-    }),
+    "SuspensionLevelTractor": (
+        0x0CFF102F,
+        10,
+        True,
+        "SensorHub",
+        {
+            "LevelFrontLeft": (12, 13, *LEVEL),
+            "LevelFrontRight": (25, 13, *LEVEL),
+            "LevelRearLeft": (38, 13, *LEVEL),
+            "LevelRearRight": (51, 13, *LEVEL),
+        },
+    ),
+    "SuspensionLevelTrailer": (
+        0x0CFF112F,
+        10,
+        True,
+        "SensorHub",
+        {
+            "LevelTrailerLeft": (12, 13, *LEVEL),
+            "LevelTrailerRight": (25, 13, *LEVEL),
+        },
+    ),
+    "BodyMotion": (
+        0x0CFF122F,
+        10,
+        True,
+        "SensorHub",
+        {
+            "RollAngle": (12, 16, 0.001, -32.768, "deg"),
+            "RollRate": (28, 16, 0.01, -327.68, "deg/s"),
+            "Heave": (44, 12, 0.1, -204.8, "mm"),
+            "VerticalAccel": (56, 8, 0.1, -12.8, "m/s²"),
+        },
+    ),
+    "CCVS1": (
+        0x18FEF100,
+        100,
+        False,
+        "EngineECU",
+        {
+            "WheelBasedVehicleSpeed": (8, 16, 1 / 256, 0.0, "km/h"),
+        },
+    ),
+    "VDC2": (
+        0x18F0090B,
+        10,
+        False,
+        "BrakeVDC",
+        {
+            "SteerWheelAngle": (0, 16, 1 / 1024, -31.374, "rad"),
+            "YawRate": (24, 16, 1 / 8192, -3.92, "rad/s"),
+            "LateralAcceleration": (40, 16, 1 / 2048, -15.687, "m/s²"),
+            "LongitudinalAcceleration": (56, 8, 0.1, -12.5, "m/s²"),
+        },
+    ),
+    "RolloverWarning": (
+        0x08FF202A,
+        20,
+        True,
+        "RolloverSvc",
+        {
+            "WarningLevel": (12, 2, 1, 0, ""),
+            "LtrVehicle": (14, 11, *LTR),
+            "TimeToRollover": (25, 8, 0.02, 0.0, "s"),
+            "CriticalAxle": (33, 2, 1, 0, ""),
+            "EstimateValid": (35, 1, 1, 0, ""),
+            "SensorFault": (36, 1, 1, 0, ""),
+            "LtrCritical": (37, 11, *LTR),
+        },
+    ),
+    "AxleLoadTransfer": (
+        0x0CFF212A,
+        20,
+        True,
+        "RolloverSvc",
+        {
+            "LtrSteer": (12, 11, *LTR),
+            "LtrDrive": (23, 11, *LTR),
+            "LtrTrailer": (34, 11, *LTR),
+        },
+    ),
+    "WheelLoadsTractor": (
+        0x18FF222A,
+        20,
+        False,
+        "RolloverSvc",
+        {
+            "WheelLoadFrontLeft": (0, 16, *LOAD),
+            "WheelLoadFrontRight": (16, 16, *LOAD),
+            "WheelLoadRearLeft": (32, 16, *LOAD),
+            "WheelLoadRearRight": (48, 16, *LOAD),
+        },
+    ),
+    "WheelLoadsTrailer": (
+        0x18FF232A,
+        20,
+        False,
+        "RolloverSvc",
+        {
+            "WheelLoadTrailerLeft": (0, 16, *LOAD),
+            "WheelLoadTrailerRight": (16, 16, *LOAD),
+            "RoadRoughness": (32, 8, 0.1, 0.0, "m/km"),
+            "DynamicLoadCoefficient": (40, 8, 0.002, 0.0, "-"),
+        },
+    ),
+    "RolloverStatus": (
+        0x18FF242A,
+        100,
+        False,
+        "RolloverSvc",
+        {
+            "ServiceState": (0, 3, 1, 0, ""),
+            "ObserverConverged": (3, 1, 1, 0, ""),
+            "InputsFresh": (4, 5, 1, 0, ""),
+            "E2eErrors": (16, 16, 1, 0, ""),
+            "FramesDropped": (32, 16, 1, 0, ""),
+            "CycleOverruns": (48, 16, 1, 0, ""),
+        },
+    ),
+    "DM1": (
+        0x18FECA2A,
+        1000,
+        False,
+        "RolloverSvc",
+        {
+            "ProtectLampStatus": (0, 2, 1, 0, ""),
+            "AmberWarningLampStatus": (2, 2, 1, 0, ""),
+            "RedStopLampStatus": (4, 2, 1, 0, ""),
+            "MalfunctionIndicatorLampStatus": (6, 2, 1, 0, ""),
+            "FlashProtectLamp": (8, 2, 1, 0, ""),
+            "FlashAmberWarningLamp": (10, 2, 1, 0, ""),
+            "FlashRedStopLamp": (12, 2, 1, 0, ""),
+            "FlashMalfuncIndicatorLamp": (14, 2, 1, 0, ""),
+            "SpnLow": (16, 16, 1, 0, ""),
+            "Fmi": (32, 5, 1, 0, ""),
+            "SpnHigh": (37, 3, 1, 0, ""),
+            "OccurrenceCount": (40, 7, 1, 0, ""),
+        },
+    ),
 }
 INPUTS = ("SuspensionLevelTractor", "SuspensionLevelTrailer", "BodyMotion", "CCVS1", "VDC2")
 SOURCE_ADDRESSES = {"SensorHub": 0x2F, "BrakeVDC": 0x0B, "EngineECU": 0x00, "RolloverSvc": 0x2A}
@@ -116,8 +182,14 @@ MANUFACTURER_SPNS = {
     520196: "ImplausibleInput",
 }
 # Proprietary signals allowed to use every raw value (enumerations, flags, bit fields).
-FULL_RANGE = {"WarningLevel", "CriticalAxle", "EstimateValid", "SensorFault",
-              "ObserverConverged", "InputsFresh"}
+FULL_RANGE = {
+    "WarningLevel",
+    "CriticalAxle",
+    "EstimateValid",
+    "SensorFault",
+    "ObserverConverged",
+    "InputsFresh",
+}
 
 
 @pytest.fixture(scope="module")
@@ -262,13 +334,18 @@ def test_canmatrix_reads_the_same_layout(db, cm):
         for s in frame.signals:
             ref = m.get_signal_by_name(s.name)
             assert (s.start_bit, s.size, s.is_little_endian, s.is_signed) == (
-                ref.start, ref.length, True, False), s.name
+                ref.start,
+                ref.length,
+                True,
+                False,
+            ), s.name
             assert Decimal(s.factor) == Decimal(repr(ref.scale)), s.name
             assert Decimal(s.offset) == Decimal(repr(ref.offset)), s.name
             assert float(s.min) == ref.minimum and float(s.max) == ref.maximum, s.name
             assert (s.unit or "") == (ref.unit or ""), s.name
             assert {int(k): v for k, v in s.values.items()} == {
-                k: str(v) for k, v in (ref.choices or {}).items()}, s.name
+                k: str(v) for k, v in (ref.choices or {}).items()
+            }, s.name
         if "E2EDataId" in m.dbc.attributes:
             assert int(frame.attributes["E2EDataId"]) == m.dbc.attributes["E2EDataId"].value
     for table, choices in VALUE_TABLES.items():
@@ -286,14 +363,33 @@ def _snapshot(db: cantools.database.can.Database) -> dict[str, Any]:
     messages = {}
     for m in db.messages:
         messages[m.name] = {
-            "frame_id": m.frame_id, "extended": m.is_extended_frame, "length": m.length,
-            "cycle": m.cycle_time, "send_type": m.send_type, "senders": m.senders,
-            "comment": m.comment, "protocol": m.protocol, "attributes": attrs(m.dbc.attributes),
+            "frame_id": m.frame_id,
+            "extended": m.is_extended_frame,
+            "length": m.length,
+            "cycle": m.cycle_time,
+            "send_type": m.send_type,
+            "senders": m.senders,
+            "comment": m.comment,
+            "protocol": m.protocol,
+            "attributes": attrs(m.dbc.attributes),
             "signals": {
-                s.name: (s.start, s.length, s.byte_order, s.is_signed, s.is_float, s.scale,
-                         s.offset, s.minimum, s.maximum, s.unit, s.receivers, s.comment, s.spn,
-                         {k: str(v) for k, v in (s.choices or {}).items()},
-                         attrs(s.dbc.attributes if s.dbc else None))
+                s.name: (
+                    s.start,
+                    s.length,
+                    s.byte_order,
+                    s.is_signed,
+                    s.is_float,
+                    s.scale,
+                    s.offset,
+                    s.minimum,
+                    s.maximum,
+                    s.unit,
+                    s.receivers,
+                    s.comment,
+                    s.spn,
+                    {k: str(v) for k, v in (s.choices or {}).items()},
+                    attrs(s.dbc.attributes if s.dbc else None),
+                )
                 for s in m.signals
             },
         }
@@ -302,8 +398,10 @@ def _snapshot(db: cantools.database.can.Database) -> dict[str, Any]:
         "nodes": {n.name: (n.comment, attrs(n.dbc.attributes)) for n in db.nodes},
         "buses": [(b.name, b.baudrate, b.comment) for b in db.buses],
         "attributes": attrs(db.dbc.attributes),
-        "definitions": {k: (d.kind, d.type_name, d.default_value, d.minimum, d.maximum,
-                            d.choices) for k, d in db.dbc.attribute_definitions.items()},
+        "definitions": {
+            k: (d.kind, d.type_name, d.default_value, d.minimum, d.maximum, d.choices)
+            for k, d in db.dbc.attribute_definitions.items()
+        },
         "value_tables": {k: dict(v) for k, v in db.dbc.value_tables.items()},
         "messages": messages,
     }
@@ -336,11 +434,16 @@ def test_compiled_layouts_follow_the_dbc(db):
         for s in layout.signals:
             ref = m.get_signal_by_name(s.name)
             assert (s.start, s.length, s.scale, s.offset) == (
-                ref.start, ref.length, ref.scale, ref.offset)
+                ref.start,
+                ref.length,
+                ref.scale,
+                ref.offset,
+            )
             assert s.raw_min * s.scale + s.offset >= ref.minimum - 1e-9
             assert s.raw_max * s.scale + s.offset <= ref.maximum + 1e-9
             assert (s.raw_max + 1) * s.scale + s.offset > ref.maximum - 1e-9 or (
-                s.raw_max == (1 << s.length) - 1)
+                s.raw_max == (1 << s.length) - 1
+            )
 
 
 def test_default_path_is_the_packaged_file():
@@ -353,12 +456,14 @@ def test_database_errors_name_the_problem(tmp_path):
         candb.load_database(tmp_path / "missing.dbc")
     text = DBC.read_text(encoding="cp1252")
     big = tmp_path / "big.dbc"
-    big.write_text(text.replace("SG_ RollRate : 28|16@1+", "SG_ RollRate : 28|16@0+"),
-                   encoding="cp1252")
+    big.write_text(
+        text.replace("SG_ RollRate : 28|16@1+", "SG_ RollRate : 28|16@0+"), encoding="cp1252"
+    )
     with pytest.raises(DatabaseError, match="RollRate"):
         candb.load_database(big)
     nocrc = tmp_path / "nocrc.dbc"
-    nocrc.write_text(text.replace("SG_ Crc : 0|8@1+ (1,0) [0|255] \"\" RolloverSvc\n", "", 1),
-                     encoding="cp1252")
+    nocrc.write_text(
+        text.replace('SG_ Crc : 0|8@1+ (1,0) [0|255] "" RolloverSvc\n', "", 1), encoding="cp1252"
+    )
     with pytest.raises(DatabaseError, match=r"SuspensionLevelTractor.*Crc"):
         candb.load_database(nocrc)

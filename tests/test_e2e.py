@@ -191,8 +191,9 @@ def test_next_counter_wraps():
 
 events = st.lists(
     st.tuples(
-        st.sampled_from(["next", "next", "next", "repeat", "skip1", "skip2", "skip5", "crc",
-                         "c15", "gap"]),
+        st.sampled_from(
+            ["next", "next", "next", "repeat", "skip1", "skip2", "skip5", "crc", "c15", "gap"]
+        ),
         st.binary(min_size=6, max_size=6),
     ),
     min_size=1,
@@ -224,5 +225,6 @@ def test_batch_check_equals_receiver(evs, data_id, start):
     array = np.frombuffer(b"".join(frames), dtype=np.uint8).reshape(-1, 8)
     got = p01.check_batch(data_id, array, np.array(times), reset_gap_s=0.035)
     assert [P01Status(s) for s in got] == expected
-    assert np.array_equal(p01.crc_batch(data_id, array),
-                          [reference_crc(f, data_id) for f in frames])
+    assert np.array_equal(
+        p01.crc_batch(data_id, array), [reference_crc(f, data_id) for f in frames]
+    )

@@ -9,12 +9,12 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 import pytest
-from estimation_data import EstimationData, run_estimator, simulate, stack
 
 from service.errors import EstimationError
 from service.estimator import Estimator, Measurement, make_estimator
 from service.model import ARB, CS_BOUND, GEO, KS, MU, PARTNER, S, Y, ltr, ltr_into, model_arrays
 from service.naive import DEFAULT_TAU_S, NaiveEstimator
+from sim.sensed import EstimationData, run_estimator, simulate, stack
 from sim.sensors import SensorSpec
 
 DT = 0.01
@@ -94,15 +94,16 @@ def test_compiled_ltr_matches_the_model(vehicle):
 
 
 def test_quasi_static_in_a_steady_turn(vehicle):
-    """ISO 14792 circle at 0.2 g: after the ramp the naive LTR is within 2 % of truth
-    (only the plant's progressive springs and the sensor biases separate them)."""
+    """ISO 14792 circle at 0.2 g: after the ramp the naive LTR is within 3 % of truth
+    (only the plant's progressive springs and the sensor biases separate them: a 0.3 mm
+    level bias per sensor is worth ~1.5 % of the drive axle's LTR through ks and Karb)."""
     d = simulate("steady-turn", seed=1, duration_s=20.0)
     s = run_estimator(NaiveEstimator(vehicle), d)
     keep = d.truth.t >= 8.0
     axles, veh = ltr(d.truth.fn[keep])
     assert veh.mean() > 0.4  # a real load transfer, right wheels loaded
-    assert s.ltr_vehicle[keep].mean() == pytest.approx(veh.mean(), rel=0.02)
-    np.testing.assert_allclose(s.ltr_axles[keep].mean(axis=0), axles.mean(axis=0), rtol=0.02)
+    assert s.ltr_vehicle[keep].mean() == pytest.approx(veh.mean(), rel=0.03)
+    np.testing.assert_allclose(s.ltr_axles[keep].mean(axis=0), axles.mean(axis=0), rtol=0.03)
 
 
 def test_rough_road_error_is_the_unsprung_inertial_force(rough, vehicle):
@@ -179,7 +180,9 @@ def test_estimation_data_converts_the_sensor_units(rough):
     """The shared helper: with perfect sensors the measurement is the plant's q in SI
     (mm → m, deg → rad), the specific force a_y·cos θ + g·sin θ and the speed; with
     the default sensors each cycle is stamped t_k + latency and dropouts are NaN."""
-    clean = simulate("straight-iso-c", seed=1, duration_s=2.0, spec=SensorSpec.noiseless())
+    clean = simulate(
+        "straight-iso-c", seed=1, duration_s=2.0, spec=SensorSpec.noiseless(), resolution={}
+    )
     c = clean.truth
     q = np.array([m.q for m in clean.measurements])
     np.testing.assert_allclose(q, c.q, rtol=1e-12, atol=1e-15)

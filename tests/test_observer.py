@@ -3,12 +3,12 @@ bounded errors under noise, road reconstruction, wheel loads against the plant."
 
 import numpy as np
 import pytest
-from estimation_data import fn_nrmse, ltr_rmse, run_estimator, simulate
 
 from service.errors import ConfigError
 from service.estimator import Measurement, make_estimator
 from service.model import ltr
 from service.observer import ObserverGains, SlidingModeObserver, smo_cycle, smo_cycle_reference
+from sim.sensed import fn_nrmse, ltr_rmse, run_estimator, simulate
 from sim.sensors import SensorSpec
 
 NOISELESS = SensorSpec.noiseless()
@@ -70,11 +70,14 @@ def test_equivalent_injection_reconstructs_the_road(vehicle):
     assert np.abs(lowpass).max() < 0.005, "the road step is reconstructed within 5 mm"
 
 
-@pytest.mark.parametrize(("name", "nrmse_max", "ltr_max"), [
-    ("steady-turn", 0.05, 0.02),
-    ("crossfall", 0.05, 0.02),
-    ("lane-change", 0.08, 0.03),
-])
+@pytest.mark.parametrize(
+    ("name", "nrmse_max", "ltr_max"),
+    [
+        ("steady-turn", 0.05, 0.02),
+        ("crossfall", 0.05, 0.02),
+        ("lane-change", 0.08, 0.03),
+    ],
+)
 def test_wheel_loads_against_the_plant(vehicle, name, nrmse_max, ltr_max):
     """With sensor noise. Bounds are the measured figures plus margin; the README's
     eval table has the exact numbers and why the 2 % goal is out of reach on rough roads."""

@@ -26,17 +26,20 @@ def _raw():
     return tomllib.loads(DEFAULT.read_text())
 
 
-@pytest.mark.parametrize(("edit", "message"), [
-    (lambda d: d["axles"][1].pop("ks"), "missing key 'axles[1].ks'"),
-    (lambda d: d["axles"][0].update(kss=1.0), "unknown key 'axles[0].kss'"),
-    (lambda d: d.update(Ix=-3.0), "key 'Ix' must be > 0"),
-    (lambda d: d.update(h_cg="tall"), "key 'h_cg' must be a number"),
-    (lambda d: d["axles"][2].update(mu_kg=30000.0), "'axles[2].mu_kg' must be below"),
-    (lambda d: d["plant"].update(ct=[1.0, 2.0]), "key 'plant.ct' must be a list of 3"),
-    (lambda d: d.update(h_rc=3.0), "'h_cg' must exceed 'h_rc'"),
-    (lambda d: d["axles"].pop(), "'axles' must hold 3"),
-    (lambda d: d.update(flux=1), "unknown key 'flux'"),
-])
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda d: d["axles"][1].pop("ks"), "missing key 'axles[1].ks'"),
+        (lambda d: d["axles"][0].update(kss=1.0), "unknown key 'axles[0].kss'"),
+        (lambda d: d.update(Ix=-3.0), "key 'Ix' must be > 0"),
+        (lambda d: d.update(h_cg="tall"), "key 'h_cg' must be a number"),
+        (lambda d: d["axles"][2].update(mu_kg=30000.0), "'axles[2].mu_kg' must be below"),
+        (lambda d: d["plant"].update(ct=[1.0, 2.0]), "key 'plant.ct' must be a list of 3"),
+        (lambda d: d.update(h_rc=3.0), "'h_cg' must exceed 'h_rc'"),
+        (lambda d: d["axles"].pop(), "'axles' must hold 3"),
+        (lambda d: d.update(flux=1), "unknown key 'flux'"),
+    ],
+)
 def test_bad_parameters_name_the_key(edit, message):
     data = _raw()
     edit(data)

@@ -44,7 +44,8 @@ def test_rear_axles_see_the_front_profile_delayed(vehicle):
         lags = np.arange(0, 120)
         corr = [np.dot(front[: len(front) - k], rear[k:]) for k in lags]
         assert lags[int(np.argmax(corr))] * 0.01 == pytest.approx(
-            vehicle.axles[j].x_m / speed, abs=0.006)
+            vehicle.axles[j].x_m / speed, abs=0.006
+        )
 
 
 def test_same_seed_same_run_other_seed_other_road(vehicle):

@@ -8,8 +8,10 @@ from sim.plant import Plant
 from sim.scenarios import get_scenario
 from sim.sensors import SensorModel, SensorSpec, level_offsets_m
 
-RES = {("SuspensionLevelTractor", "LevelFrontLeft"): (0.05, -204.8),
-       ("BodyMotion", "RollAngle"): (0.001, -32.768)}
+RES = {
+    ("SuspensionLevelTractor", "LevelFrontLeft"): (0.05, -204.8),
+    ("BodyMotion", "RollAngle"): (0.001, -32.768),
+}
 
 
 def _run(vehicle, name, spec, seed=1, duration=None):
@@ -26,8 +28,9 @@ def test_noiseless_sensors_report_the_plant(vehicle):
     np.testing.assert_array_equal(lv.t, chunk.t)
     np.testing.assert_allclose(lv.values["LevelFrontLeft"], 1000 * chunk.q[:, 0], atol=0.025 + 1e-9)
     np.testing.assert_allclose(lv.values["LevelRearRight"], 1000 * chunk.q[:, 3], atol=1e-9)
-    np.testing.assert_allclose(frames["BodyMotion"].values["RollAngle"],
-                               np.degrees(chunk.q[:, 7]), atol=0.0005 + 1e-9)
+    np.testing.assert_allclose(
+        frames["BodyMotion"].values["RollAngle"], np.degrees(chunk.q[:, 7]), atol=0.0005 + 1e-9
+    )
     ay = frames["VDC2"].values["LateralAcceleration"]
     th = chunk.q[:, 7]
     np.testing.assert_allclose(ay, chunk.ay * np.cos(th) + vehicle.g * np.sin(th), atol=1e-9)

@@ -52,8 +52,20 @@ def noisy(tmp_path_factory):
     """One run with default (noisy) sensors, written to both an MCAP and a candump log."""
     d = tmp_path_factory.mktemp("noisy")
     out, dump = d / "drive.mcap", d / "drive.log"
-    rollover("sim", "--scenario", SCENARIO, "--duration", DURATION, "--seed", SEED,
-             "--out", out, "--candump", dump, "--json")
+    rollover(
+        "sim",
+        "--scenario",
+        SCENARIO,
+        "--duration",
+        DURATION,
+        "--seed",
+        SEED,
+        "--out",
+        out,
+        "--candump",
+        dump,
+        "--json",
+    )
     return out, dump
 
 
@@ -61,8 +73,9 @@ def noisy(tmp_path_factory):
 def noiseless(tmp_path_factory):
     d = tmp_path_factory.mktemp("noiseless")
     out = d / "drive.mcap"
-    rollover("sim", "--scenario", SCENARIO, "--duration", 10, "--seed", SEED, "--out", out,
-             "--noiseless")
+    rollover(
+        "sim", "--scenario", SCENARIO, "--duration", 10, "--seed", SEED, "--out", out, "--noiseless"
+    )
     return out
 
 
@@ -94,14 +107,18 @@ def sensor_samples(seed: int, duration: float, resolution):
     """
     nominal = load_vehicle()
     run = get_scenario(SCENARIO).build(seed, duration)
-    model = SensorModel(nominal, run.actual_vehicle(nominal), run.manoeuvre, run.sensors,
-                        resolution, run.seed)
+    model = SensorModel(
+        nominal, run.actual_vehicle(nominal), run.manoeuvre, run.sensors, resolution, run.seed
+    )
     chunks: list[dict[str, MessageSamples]] = []
     simulate_scenario(run, nominal, [lambda c: chunks.append(model.sample(c))])
-    return {m: MessageSamples(np.concatenate([c[m].t for c in chunks]),
-                              {s: np.concatenate([c[m].values[s] for c in chunks])
-                               for s in chunks[0][m].values})
-            for m in chunks[0]}
+    return {
+        m: MessageSamples(
+            np.concatenate([c[m].t for c in chunks]),
+            {s: np.concatenate([c[m].values[s] for c in chunks]) for s in chunks[0][m].values},
+        )
+        for m in chunks[0]
+    }
 
 
 def test_dbc_resolution_covers_every_input_signal(db):
@@ -137,8 +154,9 @@ def test_mcap_frames_decode_to_the_sensor_values(db, noisy):
             if np.ptp(x) > 10 * half:  # a varying signal: rounding errors fill ±half a step
                 assert err.max() > 0.9 * half, f"{m}.{sig}"
             # the sensors' own quantisation to the DBC resolution is what the frames carry
-            np.testing.assert_allclose(got, quantised[m].values[sig], rtol=0, atol=1e-6 * half,
-                                       err_msg=f"{m}.{sig}")
+            np.testing.assert_allclose(
+                got, quantised[m].values[sig], rtol=0, atol=1e-6 * half, err_msg=f"{m}.{sig}"
+            )
         # signals the sensors do not produce go out as "not available"
         for sig in set(vals) - set(ms.values):
             assert np.all(np.isnan(vals[sig])), f"{m}.{sig}"
@@ -148,8 +166,9 @@ def test_e2e_counters_run_0_to_14_and_wrap(db, noisy):
     frames, _ = read_tx(noisy[0])
     for m in INPUT_MESSAGES:
         layout = db.message(m)
-        counters = np.array([f.data[1] & 0x0F for f in frames
-                             if f.arbitration_id == layout.frame_id])
+        counters = np.array(
+            [f.data[1] & 0x0F for f in frames if f.arbitration_id == layout.frame_id]
+        )
         if layout.e2e is None:
             continue
         assert len(counters) > 1000
@@ -183,7 +202,10 @@ def test_candump_log_holds_the_can_tx_frames(noisy):
     assert len(logged) == len(frames)
     for f, msg in zip(frames, logged, strict=True):
         assert (msg.arbitration_id, msg.is_extended_id, bytes(msg.data)) == (
-            f.arbitration_id, f.is_extended, f.data)
+            f.arbitration_id,
+            f.is_extended,
+            f.data,
+        )
         assert msg.timestamp == pytest.approx(f.timestamp_s, abs=5e-7)  # µs in the text
 
 
@@ -199,8 +221,13 @@ def _cantools_value(token: str, choices: dict[int, str]) -> int | float:
 def test_cantools_decode_cli_prints_what_the_codec_decodes(db, noisy):
     """``python -m cantools decode`` on the candump log agrees with the FrameParser."""
     env = {**os.environ, "PYTHONIOENCODING": "utf-8"}
-    r = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC)],
-                       stdin=noisy[1].open("rb"), capture_output=True, timeout=300, env=env)
+    r = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC)],
+        stdin=noisy[1].open("rb"),
+        capture_output=True,
+        timeout=300,
+        env=env,
+    )
     assert r.returncode == 0, r.stderr
     out = r.stdout.decode("utf-8").splitlines()
     with can.io.CanutilsLogReader(noisy[1]) as reader:
@@ -229,8 +256,9 @@ def test_cantools_decode_cli_prints_what_the_codec_decodes(db, noisy):
             ours = parser.values[name][sig]
             theirs = _cantools_value(token, dict(s.choices))
             if math.isnan(ours):  # the codec's missing value is the raw "not available"
-                raw = theirs if token in s.choices.values() else round(
-                    (theirs - s.offset) / s.scale)
+                raw = (
+                    theirs if token in s.choices.values() else round((theirs - s.offset) / s.scale)
+                )
                 assert raw == s.raw_sna, f"{line}: {sig}"
             else:
                 assert theirs == pytest.approx(ours, rel=1e-12, abs=1e-12), f"{line}: {sig}"
@@ -293,9 +321,15 @@ def test_candump_alone_and_usage_errors(tmp_path):
 def test_encoder_not_available_saturation_and_running_counters(db):
     enc = SensorFrameEncoder(db)
     t = np.array([0.0, 0.01, 0.02])
-    body = MessageSamples(t, {"RollAngle": np.array([1.5, np.nan, 99.0]),
-                              "RollRate": np.zeros(3), "Heave": np.zeros(3),
-                              "VerticalAccel": np.array([-50.0, 0.0, 0.0])})
+    body = MessageSamples(
+        t,
+        {
+            "RollAngle": np.array([1.5, np.nan, 99.0]),
+            "RollRate": np.zeros(3),
+            "Heave": np.zeros(3),
+            "VerticalAccel": np.array([-50.0, 0.0, 0.0]),
+        },
+    )
     speed = MessageSamples(t[:1], {"WheelBasedVehicleSpeed": np.array([-0.2])})
     frames = enc.encode({"BodyMotion": body, "CCVS1": speed})
     assert [f.arbitration_id for f in frames] == [0x0CFF122F, 0x18FEF100, 0x0CFF122F, 0x0CFF122F]
@@ -308,8 +342,11 @@ def test_encoder_not_available_saturation_and_running_counters(db):
     assert decoded["CCVS1"][1]["WheelBasedVehicleSpeed"] == [0.0]
     raw = int.from_bytes(frames[2].data, "little")
     assert (raw >> 12) & 0xFFFF == 0xFFFF  # NaN went out as "not available"
-    assert enc.saturated == {("BodyMotion", "RollAngle"): 1, ("BodyMotion", "VerticalAccel"): 1,
-                             ("CCVS1", "WheelBasedVehicleSpeed"): 1}
+    assert enc.saturated == {
+        ("BodyMotion", "RollAngle"): 1,
+        ("BodyMotion", "VerticalAccel"): 1,
+        ("CCVS1", "WheelBasedVehicleSpeed"): 1,
+    }
     more = enc.encode({"BodyMotion": MessageSamples(t[:1] + 0.03, {})})
     assert more[0].data[1] & 0x0F == 3  # counters run on across chunks
     assert enc.frames_sent == {**dict.fromkeys(INPUT_MESSAGES, 0), "BodyMotion": 4, "CCVS1": 1}

@@ -28,14 +28,6 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 import pytest
-from estimation_data import (
-    EstimationData,
-    fn_nrmse,
-    ltr_rmse,
-    run_estimator,
-    simulate,
-    stack,
-)
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from service.errors import ConfigError, EstimationError
@@ -45,6 +37,14 @@ from service.naive import NaiveEstimator
 from service.params import load_vehicle
 from service.ukf import N_X, UKF_DEFAULTS, UkfEstimator, propagate_sigmas, ukf_config
 from sim.plant import DriveInputs, Plant
+from sim.sensed import (
+    EstimationData,
+    fn_nrmse,
+    ltr_rmse,
+    run_estimator,
+    simulate,
+    stack,
+)
 from sim.sensors import SensorSpec
 
 DT = 0.01

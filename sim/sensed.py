@@ -1,6 +1,6 @@
-"""Estimation test data: a scenario run on the plant, seen through the sensor model.
+"""Sensed runs: a scenario run on the plant, seen through the sensor model.
 
-Shared by the estimator tests (UKF, naive, sliding mode observer). A scenario is
+Shared by `rollover eval` and the estimator tests (UKF, naive, sliding mode observer). A scenario is
 simulated on the plant (its true vehicle, with the plant refinements), the sensor
 model samples every input message from it (noise, bias, dropouts, latency of
 :class:`sim.sensors.SensorSpec`), and each 10 ms cycle becomes one
@@ -34,12 +34,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service.can import load_database
 from service.estimator import Estimate, Estimator, Measurement
 from service.model import ltr, model_arrays
 from service.params import Vehicle, load_vehicle
 from sim.plant import Plant, PlantChunk
 from sim.scenarios import get_scenario
-from sim.sensors import CYCLE_S, LEVEL_SIGNALS, MessageSamples, SensorModel, SensorSpec
+from sim.sensors import (
+    CYCLE_S,
+    LEVEL_SIGNALS,
+    MessageSamples,
+    SensorModel,
+    SensorSpec,
+    dbc_resolution,
+)
 
 CYCLE = 0.01
 """Sensor cycle of the level, body-motion and VDC2 frames [s]."""
@@ -177,26 +185,32 @@ def simulate(
     vehicle: Vehicle | None = None,
     resolution: Mapping[tuple[str, str], tuple[float, float]] | None = None,
     sensor_seed: int | None = None,
+    estimator_vehicle: Vehicle | None = None,
 ) -> EstimationData:
     """Simulate scenario ``name`` for ``seed`` and sense it.
 
     duration_s: run length [s] (default: the scenario's own); spec: sensor noise
     figures (default :class:`SensorSpec` defaults, noise on; ``SensorSpec.noiseless()``
     for perfect sensors); vehicle: the nominal vehicle (default: the packaged one);
-    resolution: DBC quantisation, (message, signal) → (scale, offset) (default none);
-    sensor_seed: seed of the sensor noise (default ``seed``).
+    resolution: quantisation, (message, signal) → (scale, offset) (default: the
+    DBC's); sensor_seed: seed of the sensor noise (default ``seed``);
+    estimator_vehicle: the parameter set the estimators will be given, whose load
+    defines the level sensors' zero (default: ``vehicle``; the robustness table
+    passes a mismatched one while the plant keeps ``vehicle``).
     """
     nominal = vehicle if vehicle is not None else load_vehicle()
     spec = spec if spec is not None else SensorSpec()
     run = get_scenario(name).build(seed, duration_s)
     actual = run.actual_vehicle(nominal)
     chunk, run_log = Plant(actual).simulate(run.inputs(nominal), run.duration_s)
+    if resolution is None:
+        resolution = dbc_resolution(load_database())
     sensors = SensorModel(
-        nominal,
+        estimator_vehicle if estimator_vehicle is not None else nominal,
         actual,
         run.manoeuvre,
         spec,
-        dict(resolution or {}),
+        dict(resolution),
         seed if sensor_seed is None else sensor_seed,
     )
     msgs = sensors.sample(chunk)
