@@ -131,58 +131,21 @@ def _length(m: mv.Manoeuvre) -> float:
     return float(m.distance[-1]) + 50.0 + START_MARGIN_M
 
 
-def _iso(m: mv.Manoeuvre, road_class: str, seed: int) -> Road:
-    return iso8608_road(road_class, _length(m), seed)
+Builder = Callable[[int, float], tuple[mv.Manoeuvre, Road]]
 
 
-def _straight_iso_c(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
-    m = mv.straight(d, 80.0)
-    return m, _iso(m, "C", seed)
+def on_iso_road(
+    road_class: str, manoeuvre: Callable[[float], mv.Manoeuvre], *events: Road
+) -> Builder:
+    """A builder: the manoeuvre (of the duration [s]) on a seeded ISO 8608 road of
+    ``road_class``, long enough for it, with discrete ``events`` added."""
 
+    def build(seed: int, duration_s: float) -> tuple[mv.Manoeuvre, Road]:
+        m = manoeuvre(duration_s)
+        road = iso8608_road(road_class, _length(m), seed)
+        return m, CompositeRoad([road, *events]) if events else road
 
-def _steady_turn(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
-    m = mv.steady_turn(d, 60.0, 0.2)
-    return m, _iso(m, "A", seed)
-
-
-def _ramp_turn(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
-    m = mv.ramp_turn(d, 60.0, 0.015)
-    return m, _iso(m, "A", seed)
-
-
-def _j_turn(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
-    m = mv.j_turn(d, 70.0, 0.55)
-    return m, _iso(m, "A", seed)
-
-
-def _lane_change(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
-    m = mv.lane_change(d, 80.0, 0.12)
-    return m, _iso(m, "B", seed)
-
-
-def _double_lane_change(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
-    m = mv.double_lane_change(d, 70.0, 0.3)
-    return m, _iso(m, "B", seed)
-
-
-def _fishhook(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
-    m = mv.fishhook(d, 65.0, 0.3, 0.55)
-    return m, _iso(m, "A", seed)
-
-
-def _crossfall(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
-    m = mv.straight(d, 60.0)
-    track = 2.05
-    return m, CompositeRoad(
-        [_iso(m, "A", seed), Crossfall.from_angle(100.0, 30.0, 0.04, track, side="right")]
-    )
-
-
-def _pothole(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
-    m = mv.straight(d, 60.0)
-    return m, CompositeRoad(
-        [_iso(m, "B", seed), Pothole(120.0, length=0.5, depth=0.025, side="left")]
-    )
+    return build
 
 
 def _measured_road(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
@@ -195,7 +158,7 @@ def _measured_road(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
 
 def _normal_mix(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
     m = mv.normal_mix(d, seed)
-    return m, _iso(m, "B", seed)
+    return m, iso8608_road("B", _length(m), seed)
 
 
 def _flat_straight(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
@@ -203,62 +166,76 @@ def _flat_straight(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
     return mv.straight(d, 60.0), FlatRoad()
 
 
+STEER_TRACK_M = 2.05
+"""Track over which the crossfall angle is laid [m] (the steer axle's)."""
+
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in [
         Scenario(
-            "straight-iso-c", "80 km/h straight on an ISO 8608 class C road", 60.0, _straight_iso_c
+            "straight-iso-c",
+            "80 km/h straight on an ISO 8608 class C road",
+            60.0,
+            on_iso_road("C", lambda d: mv.straight(d, 80.0)),
         ),
         Scenario(
             "steady-turn",
             "ISO 14792 steady circle at 60 km/h, 0.2 g, class A road",
             40.0,
-            _steady_turn,
+            on_iso_road("A", lambda d: mv.steady_turn(d, 60.0, 0.2)),
         ),
         Scenario(
             "ramp-turn",
             "a_y rising 0.015 g/s at 60 km/h until lift-off and rollover",
             45.0,
-            _ramp_turn,
+            on_iso_road("A", lambda d: mv.ramp_turn(d, 60.0, 0.015)),
             rolls_over=True,
         ),
         Scenario(
             "j-turn",
             "step steer to 0.55 g at 70 km/h (above the SRT): rolls over",
             15.0,
-            _j_turn,
+            on_iso_road("A", lambda d: mv.j_turn(d, 70.0, 0.55)),
             rolls_over=True,
         ),
         Scenario(
             "lane-change",
             "single lane change, 0.12 g sine over 4 s at 80 km/h, class B",
             20.0,
-            _lane_change,
+            on_iso_road("B", lambda d: mv.lane_change(d, 80.0, 0.12)),
         ),
         Scenario(
             "double-lane-change",
             "double lane change, 0.3 g, 3 s periods, 70 km/h, class B",
             20.0,
-            _double_lane_change,
+            on_iso_road("B", lambda d: mv.double_lane_change(d, 70.0, 0.3)),
         ),
         Scenario(
             "fishhook",
             "fishhook: 0.3 g one way, then 0.55 g the other, 65 km/h: rolls over",
             15.0,
-            _fishhook,
+            on_iso_road("A", lambda d: mv.fishhook(d, 65.0, 0.3, 0.55)),
             rolls_over=True,
         ),
         Scenario(
             "crossfall",
             "60 km/h straight onto a 4 % crossfall (right track drops)",
             30.0,
-            _crossfall,
+            on_iso_road(
+                "A",
+                lambda d: mv.straight(d, 60.0),
+                Crossfall.from_angle(100.0, 30.0, 0.04, STEER_TRACK_M, side="right"),
+            ),
         ),
         Scenario(
             "pothole",
             "60 km/h, class B road, 25 mm x 0.5 m pothole under the left wheels",
             20.0,
-            _pothole,
+            on_iso_road(
+                "B",
+                lambda d: mv.straight(d, 60.0),
+                Pothole(120.0, length=0.5, depth=0.025, side="left"),
+            ),
         ),
         Scenario(
             "measured-road",
@@ -275,8 +252,8 @@ SCENARIOS: dict[str, Scenario] = {
         ),
         Scenario(
             "payload-offset",
-            "60 km/h straight on a flat road with 3 t more payload than the "
-            "parameter file (level offsets)",
+            "60 km/h straight on a flat road with 3 t more payload than "
+            "the parameter file (level offsets)",
             20.0,
             _flat_straight,
             payload_kg=3000.0,
