@@ -1,0 +1,617 @@
+"""Time-to-rollover (TTR, after Chen & Peng, 2001; MODEL.md §4).
+
+TTR is the predicted time [s] until max_j |LTR_j| reaches 1 (the first wheel of an
+axle group lifts), over a horizon (default 3 s). ``None`` means no rollover is
+predicted within the horizon; a wheel already lifted gives 0.
+
+Two predictors, the first preferred:
+
+* **Model-based** (:func:`predict_ttr`, numba): the *nominal* model of
+  :mod:`service.model` (refinements off, the model the observer knows) is propagated
+  forward from the estimated state (q̂, q̂̇) with fixed-step RK4, the road under each
+  wheel held at the current estimate û (road rates zero), and the lateral
+  acceleration a_y either held or extrapolated with its current rate (below). The
+  first step at which the kernel's tyre loads give max_j |LTR_j| ≥ 1 ends the run;
+  the crossing time inside that step is interpolated linearly on the *unclipped*
+  tyre-spring force of the wheels (the kernel clips Fn at 0, which would bias the
+  crossing to the end of the step).
+
+  Step: 10 ms for the first 0.5 s, 20 ms after that. The stiffest modes of the
+  nominal model are the wheel hops near 9–11 Hz, damped at ζ ≈ 0.3–0.4
+  (|λ|·h ≈ 0.7 at 10 ms, 1.4 at 20 ms, both inside RK4's stability region,
+  |λ|·h < 2.8 on the imaginary axis). A hop transient (an a_y step, a jolt in the
+  estimated velocities) decays within about 0.3 s, so it is resolved at 10 ms;
+  after that only the 1.3–1.7 Hz body modes matter, which 20 ms follows to well
+  under 1 ms of TTR (tests/test_ttr.py compares against the 0.5 ms plant). That
+  is 175 RK4 steps (700 kernel evaluations) for a 3 s horizon instead of 300.
+
+* **Trend fallback** (:class:`LtrTrend`): a filterpy ``KalmanFilter`` with a
+  constant-velocity model per axle group on [LTR_j, dLTR_j/dt];
+  TTR_j = (1 − |LTR_j|)/(d|LTR_j|/dt) when |LTR_j| is rising significantly (rate
+  above ``trend_sigmas`` standard deviations of its estimate and above
+  ``trend_min_rate``), TTR = min_j TTR_j, capped at the horizon. Used when the
+  model-based prediction is unavailable: the estimate is flagged invalid, the
+  state or a_y is not finite, or the propagation diverged.
+
+  Noise model: R = σ_L² with σ_L = 0.02 (the LTR accuracy target of the issue;
+  the SMO's LTR noise is below that); Q is the discretised continuous white
+  acceleration model (filterpy ``Q_continuous_white_noise``) with spectral density
+  q = 0.005 s⁻³, which puts the steady-state filter bandwidth at
+  (q/(R·dt))^¼ ≈ 5.9 rad/s ≈ 0.95 Hz at 100 Hz. That is the compromise between
+  following a j-turn (LTR 0 → 0.8 in about a second) and the noise of the rate:
+  on a true ramp with σ_L = 0.02 its error is about 0.017 s⁻¹ (the filter's own
+  σ, 0.034 s⁻¹, is larger because it allows for changes of the rate), so a flat
+  trace at |LTR| ≤ 0.5 stays far from a TTR inside the horizon, while a rise at
+  0.3 s⁻¹ is measured to about 6 %. At q = 0.01 (1.1 Hz) the rate error doubles
+  in relative terms for slow ramps; below 0.002 the filter lags a j-turn.
+  The trend answers only for groups with |LTR_j| ≥ 0.3 (``trend_min_ltr``): on a
+  rough road the LTR swings by ±0.1–0.2 at the body and wheel-hop frequencies and
+  a constant-velocity filter reads every upswing as a trend (on ``straight-iso-c``
+  it gave TTRs of 1.6 s at |LTR| 0.17 during sensor dropouts). The price: the
+  ``j-turn`` passes |LTR| = 0.3 only 0.24 s before lift-off, so the fallback alone
+  cannot give that manoeuvre a 0.3 s lead (the model-based prediction does).
+
+a_y during the prediction. A pure hold of a_y never predicts the *ramp*: while a_y
+rises slowly towards the rollover threshold, a held a_y below the threshold
+predicts nothing until the threshold is crossed. So by default (``ay_rate_hold``)
+a_y is extrapolated with its current rate, estimated by a second constant-velocity
+Kalman filter on the measured a_y (R = (0.05 m/s²)², the IMU noise;
+q = 1 m²/s⁵, about 2.2 Hz bandwidth, rate noise about 0.2 m/s³: fast enough to
+see a j-turn's rise within a tenth of a second). The extrapolation is bounded
+three ways, because a transient rate (the first half of a lane change) must not
+predict a rollover the driver will never steer into:
+
+* only while |a_y| is rising (a_y·ȧ_y > 0); a falling |a_y| is held, since the
+  driver is already unwinding the steer;
+* the rate is clipped to ``ay_rate_max`` (5 m/s³ ≈ 0.5 g/s) and applied for at
+  most ``ay_extrapolate_s`` (1 s), then held. Ordinary lane changes and curve
+  entries stay below about 2 m/s³ (0.12 g lane change over 4 s: 1.9 m/s³ at its
+  steepest, where |a_y| is near zero); a j-turn to 0.55 g rises at about 8 m/s³.
+  With the scenario set of ``sim.scenarios`` and the SMO, a clip of 2 m/s³ gave the
+  j-turn 0.19 s of lead (a pure hold 0.11 s), 5 m/s³ with this filter 0.35 s,
+  with no Warning on lane-change, pothole, crossfall, straight-iso-c or 15 min of
+  normal-mix;
+* the extrapolated |a_y| never exceeds max(|a_y now|, ``ay_limit``) (0.8 g, the
+  tyre–road friction limit of a truck on dry asphalt).
+
+The predictor can run the model at a decimated rate (``model_every`` cycles); in
+between, the last model-based TTR is aged by the elapsed time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+from filterpy.common import Q_continuous_white_noise
+from filterpy.kalman import KalmanFilter
+from numba import njit
+
+from service.errors import ConfigError
+from service.estimator import Estimate
+from service.model import CT, FC, GEO, IZ, KT, N_DOF, S, Y, derivatives, model_arrays
+from service.params import N_GROUPS, N_WHEELS, Vehicle
+
+log = logging.getLogger(__name__)
+
+SOURCE_MODEL = "model"
+SOURCE_TREND = "trend"
+SOURCE_NONE = "none"
+_WARN_EVERY_S = 10.0
+"""Rate limit of the divergence warning in the real-time loop [s]."""
+
+
+# --------------------------------------------------------------------------- kernel
+
+
+@njit(cache=True, inline="always")
+def _ay_at(tau: float, ay0: float, rate: float, extrap_s: float, cap: float) -> float:
+    """a_y at prediction time tau [s]: ay0 + rate·min(tau, extrap_s), |a_y| ≤ cap."""
+    a = ay0 + rate * min(tau, extrap_s)
+    if a > cap:
+        return cap
+    if a < -cap:
+        return -cap
+    return a
+
+
+@njit(cache=True)
+def _min_tyre_force(
+    q: np.ndarray, qd: np.ndarray, u: np.ndarray, ay: float, w: np.ndarray
+) -> float:
+    """min_i of the unclipped tyre force Fc + s·ΔFgeo + kt·(u − z_w) − ct·ż_w [N].
+
+    The same law as :func:`service.model.derivatives` before its max(0, ·), with the
+    road rate zero; negative once a wheel would have lifted. Used only to place the
+    lift-off inside the step that the kernel's Fn detected.
+    """
+    th, thd = q[N_DOF - 1], qd[N_DOF - 1]
+    sth, cth = np.sin(th), np.cos(th)
+    g = np.inf
+    for i in range(N_WHEELS):
+        y = w[i, Y]
+        zw = q[IZ] + y * sth - q[i]
+        zwd = qd[IZ] + y * cth * thd - qd[i]
+        f = w[i, FC] + w[i, S] * w[i, GEO] * ay + w[i, KT] * (u[i] - zw) - w[i, CT] * zwd
+        g = min(g, f)
+    return g
+
+
+@njit(cache=True, inline="always")
+def _lifted(fn: np.ndarray) -> bool:
+    """max_j |LTR_j| ≥ 1 from the kernel's (clipped) loads: a wheel carries nothing."""
+    for j in range(N_WHEELS // 2):
+        left, right = fn[2 * j], fn[2 * j + 1]
+        den = left + right
+        if den <= 0.0:
+            return True  # the whole group is airborne
+        if abs(right - left) >= den:
+            return True
+    return False
+
+
+@njit(cache=True)
+def predict_ttr(
+    q0: np.ndarray,
+    qd0: np.ndarray,
+    u: np.ndarray,
+    ay0: float,
+    ay_rate: float,
+    extrap_s: float,
+    ay_cap: float,
+    horizon_s: float,
+    h: float,
+    fine_s: float,
+    h_coarse: float,
+    w: np.ndarray,
+    sc: np.ndarray,
+) -> float:
+    """Model-based time-to-rollover [s] (see the module docstring).
+
+    q0, qd0: (8,) state [m, m/s, rad, rad/s]; u: (6,) road elevation held under each
+    wheel [m] (rates zero); ay0: a_y now [m/s²]; ay_rate: its extrapolation rate
+    [m/s³] (0 for a pure hold), applied for extrap_s [s]; ay_cap: bound on the
+    extrapolated |a_y| [m/s²]; horizon_s [s]; h: RK4 step [s] for the first fine_s
+    [s], h_coarse [s] after that; w, sc: the packed nominal model
+    (:func:`service.model.model_arrays`).
+
+    Returns the first time [s] at which max_j |LTR_j| reaches 1, ``inf`` if that
+    does not happen within the horizon, ``nan`` if the propagation diverged.
+    """
+    cap = max(abs(ay0), ay_cap)
+    q = q0.copy()
+    qd = qd0.copy()
+    ud = np.zeros(N_WHEELS)
+    k1a, k2a, k3a, k4a = np.empty(N_DOF), np.empty(N_DOF), np.empty(N_DOF), np.empty(N_DOF)
+    k2v, k3v, k4v = np.empty(N_DOF), np.empty(N_DOF), np.empty(N_DOF)
+    qs, qds = np.empty(N_DOF), np.empty(N_DOF)
+    fn = np.empty(N_WHEELS)
+    t = 0.0
+    hk = h
+    g_prev = np.inf
+    n_fine = math.ceil(fine_s / h - 1e-9)
+    k = 0
+    while True:
+        a0 = _ay_at(t, ay0, ay_rate, extrap_s, cap)
+        derivatives(q, qd, u, ud, a0, w, sc, k1a, fn)
+        if _lifted(fn):
+            if k == 0:
+                return 0.0
+            g = _min_tyre_force(q, qd, u, a0, w)
+            frac = g_prev / (g_prev - g) if g_prev > g else 1.0
+            tc = t - hk + hk * min(max(frac, 0.0), 1.0)
+            return tc if tc < horizon_s else np.inf
+        if t >= horizon_s - 1e-12:
+            return np.inf
+        g_prev = _min_tyre_force(q, qd, u, a0, w)
+        hk = h if k < n_fine else h_coarse
+        a1 = _ay_at(t + 0.5 * hk, ay0, ay_rate, extrap_s, cap)
+        a2 = _ay_at(t + hk, ay0, ay_rate, extrap_s, cap)
+        for j in range(N_DOF):
+            qs[j] = q[j] + 0.5 * hk * qd[j]
+            qds[j] = qd[j] + 0.5 * hk * k1a[j]
+            k2v[j] = qds[j]
+        derivatives(qs, qds, u, ud, a1, w, sc, k2a, fn)
+        for j in range(N_DOF):
+            qs[j] = q[j] + 0.5 * hk * k2v[j]
+            qds[j] = qd[j] + 0.5 * hk * k2a[j]
+            k3v[j] = qds[j]
+        derivatives(qs, qds, u, ud, a1, w, sc, k3a, fn)
+        for j in range(N_DOF):
+            qs[j] = q[j] + hk * k3v[j]
+            qds[j] = qd[j] + hk * k3a[j]
+            k4v[j] = qds[j]
+        derivatives(qs, qds, u, ud, a2, w, sc, k4a, fn)
+        finite = True
+        for j in range(N_DOF):
+            q[j] += hk / 6.0 * (qd[j] + 2.0 * k2v[j] + 2.0 * k3v[j] + k4v[j])
+            qd[j] += hk / 6.0 * (k1a[j] + 2.0 * k2a[j] + 2.0 * k3a[j] + k4a[j])
+            if not (np.isfinite(q[j]) and np.isfinite(qd[j])):
+                finite = False
+        if not finite:
+            return np.nan
+        t += hk
+        k += 1
+
+
+# --------------------------------------------------------------------------- config
+
+
+@dataclass(frozen=True)
+class TtrConfig:
+    """Settings of the TTR predictor (TOML table ``[warning.ttr]``, all optional).
+
+    horizon_s: prediction horizon [s]; step_s: RK4 step of the model propagation
+    [s] for its first fine_s [s], coarse_step_s [s] after that; model_every: run
+    the model every n-th cycle [-] (aged in between); ay_rate_hold: extrapolate
+    a_y with its rate (else a pure hold);
+    ay_rate_max: clip of that rate [m/s³]; ay_extrapolate_s: how long the rate is
+    applied before a_y is held [s]; ay_limit: bound of the extrapolated |a_y|
+    [m/s²]; ay_noise: σ of the a_y measurement [m/s²]; ay_psd: spectral density of
+    the a_y rate filter's white acceleration [m²/s⁵]; trend_noise: σ of the LTR
+    measurement [-]; trend_psd: spectral density of the LTR trend filter [1/s³];
+    trend_sigmas: a rise must exceed this many σ of the rate estimate [-];
+    trend_min_rate: and this rate [1/s]; trend_min_ltr: the trend gives a TTR only
+    for groups with |LTR_j| at least this [-].
+    """
+
+    horizon_s: float = 3.0
+    step_s: float = 0.01
+    fine_s: float = 0.5
+    coarse_step_s: float = 0.02
+    model_every: int = 1
+    ay_rate_hold: bool = True
+    ay_rate_max: float = 5.0
+    ay_extrapolate_s: float = 1.0
+    ay_limit: float = 7.85
+    ay_noise: float = 0.05
+    ay_psd: float = 1.0
+    trend_noise: float = 0.02
+    trend_psd: float = 0.005
+    trend_sigmas: float = 3.0
+    trend_min_rate: float = 0.02
+    trend_min_ltr: float = 0.3
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            key = f"warning.ttr.{f.name}"
+            if f.name == "ay_rate_hold":
+                if not isinstance(v, bool):
+                    raise ConfigError(f"{key} must be true or false, got {v!r}")
+                continue
+            if f.name == "model_every":
+                if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                    raise ConfigError(f"{key} must be an integer >= 1, got {v!r}")
+                continue
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ConfigError(f"{key} must be a finite number, got {v!r}")
+            if f.name in ("ay_extrapolate_s", "trend_min_rate", "fine_s", "trend_min_ltr"):
+                if v < 0:
+                    raise ConfigError(f"{key} must be >= 0, got {v!r}")
+            elif v <= 0:
+                raise ConfigError(f"{key} must be > 0, got {v!r}")
+        if self.step_s > self.horizon_s:
+            raise ConfigError(
+                f"warning.ttr.step_s must not exceed warning.ttr.horizon_s, got {self.step_s!r}"
+            )
+        for key in ("step_s", "coarse_step_s"):
+            # |λ|·h of the ~11 Hz wheel hop: 1.4 at 20 ms; accuracy falls off beyond
+            if getattr(self, key) > 0.025:
+                raise ConfigError(
+                    f"warning.ttr.{key} must be <= 0.025 s, got {getattr(self, key)!r}"
+                )
+
+    @classmethod
+    def from_table(cls, table: dict[str, Any]) -> TtrConfig:
+        """Build from a parsed ``[warning.ttr]`` table; unknown keys are errors."""
+        known = {f.name for f in fields(cls)}
+        for key in table:
+            if key not in known:
+                raise ConfigError(f"unknown key 'warning.ttr.{key}'")
+        return cls(**table)
+
+    @classmethod
+    def from_vehicle(cls, vehicle: Vehicle) -> TtrConfig:
+        """The ``[warning.ttr]`` table of the vehicle file, defaults where absent."""
+        table = vehicle.sections.get("warning", {}).get("ttr", {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{vehicle.source}: key 'warning.ttr' must be a table")
+        try:
+            return cls.from_table(table)
+        except ConfigError as exc:
+            raise ConfigError(f"{vehicle.source}: {exc}") from exc
+
+
+# --------------------------------------------------------------------------- trend
+
+
+class TrendFilter:
+    """Constant-velocity Kalman filters on n independent signals (filterpy).
+
+    State x = [s_1, ṡ_1, …, s_n, ṡ_n]; F, Q rebuilt when dt changes; Q is filterpy's
+    discretised continuous white-acceleration model with spectral density ``psd``
+    [unit²/s³]; R = noise² I [unit²]. A non-finite entry of a measurement is left out
+    of that update (the filter predicts through it).
+    """
+
+    def __init__(
+        self,
+        n: int,
+        noise: float,
+        psd: float,
+        *,
+        rate_sigma0: float = 1.0,
+        value_sigma0: float = 1.0,
+    ) -> None:
+        self.n = n
+        self.psd = psd
+        self.noise = noise
+        self.kf = KalmanFilter(dim_x=2 * n, dim_z=n)
+        self.kf.H = np.zeros((n, 2 * n))
+        self.kf.H[np.arange(n), 2 * np.arange(n)] = 1.0
+        self.kf.R = np.eye(n) * noise**2
+        self._value_sigma0 = value_sigma0
+        self._rate_sigma0 = rate_sigma0
+        self._dt = math.nan
+        self.started = False
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the trend: the next finite measurement initialises the values."""
+        self.kf.x = np.zeros((2 * self.n, 1))
+        p0 = np.tile([self._value_sigma0**2, self._rate_sigma0**2], self.n)
+        self.kf.P = np.diag(p0)
+        self.started = False
+
+    def _set_dt(self, dt: float) -> None:
+        if dt == self._dt:
+            return
+        f = np.array([[1.0, dt], [0.0, 1.0]])
+        self.kf.F = np.kron(np.eye(self.n), f)
+        self.kf.Q = Q_continuous_white_noise(
+            dim=2, dt=dt, spectral_density=self.psd, block_size=self.n
+        )
+        self._dt = dt
+
+    def update(self, z: np.ndarray, dt: float) -> None:
+        """One cycle: predict over dt [s], then update with z (n,) (NaN: missing)."""
+        z = np.asarray(z, float).reshape(self.n)
+        ok = np.isfinite(z)
+        if not self.started:
+            if not ok.any():
+                return
+            self.kf.x[2 * np.arange(self.n), 0] = np.where(ok, z, 0.0)
+            self.started = True
+            return
+        self._set_dt(dt)
+        self.kf.predict()
+        if ok.all():
+            self.kf.update(z)
+        elif ok.any():
+            rows = np.nonzero(ok)[0]
+            self.kf.update(
+                z[rows].reshape(-1, 1), R=self.kf.R[np.ix_(rows, rows)], H=self.kf.H[rows]
+            )
+        else:
+            self.kf.update(None)
+
+    def value(self, k: int) -> float:
+        """Filtered value of signal k."""
+        return float(self.kf.x[2 * k, 0])
+
+    def rate(self, k: int) -> float:
+        """Filtered rate of signal k [unit/s]."""
+        return float(self.kf.x[2 * k + 1, 0])
+
+    def rate_sigma(self, k: int) -> float:
+        """Standard deviation of the rate estimate of signal k [unit/s]."""
+        return math.sqrt(float(self.kf.P[2 * k + 1, 2 * k + 1]))
+
+
+class LtrTrend:
+    """The fallback TTR: a CV Kalman filter on [LTR_j, dLTR_j/dt] per axle group."""
+
+    def __init__(self, config: TtrConfig) -> None:
+        self.config = config
+        self.filter = TrendFilter(
+            N_GROUPS,
+            config.trend_noise,
+            config.trend_psd,
+            value_sigma0=config.trend_noise,
+            rate_sigma0=1.0,
+        )
+
+    def reset(self) -> None:
+        """Forget the trend."""
+        self.filter.reset()
+
+    def update(self, ltr_axles: np.ndarray, dt: float) -> None:
+        """Consume one cycle of LTR per axle group (3,) [-] over dt [s]."""
+        self.filter.update(ltr_axles, dt)
+
+    def ttr(self) -> float:
+        """TTR from the trend [s]; ``inf`` when no significant rise reaches 1 in time."""
+        cfg = self.config
+        if not self.filter.started:
+            return math.inf
+        best = math.inf
+        for j in range(N_GROUPS):
+            lv = self.filter.value(j)
+            mag = abs(lv)
+            if mag >= 1.0:
+                return 0.0
+            if mag < cfg.trend_min_ltr:
+                continue
+            rise = math.copysign(1.0, lv) * self.filter.rate(j)
+            if rise > max(cfg.trend_sigmas * self.filter.rate_sigma(j), cfg.trend_min_rate):
+                best = min(best, (1.0 - mag) / rise)
+        return best if best < cfg.horizon_s else math.inf
+
+
+# --------------------------------------------------------------------------- predictor
+
+
+class TtrPredictor:
+    """Time-to-rollover for the service and ``eval``: model-based, trend fallback.
+
+    vehicle: the nominal parameter set (the observer's); horizon_s: overrides
+    ``config.horizon_s`` [s]; config: the settings (default: the vehicle's
+    ``[warning.ttr]`` table, or the defaults of :class:`TtrConfig`).
+
+    Call :meth:`update` once per estimator cycle. After each call ``source`` says
+    which predictor answered (``"model"``, ``"trend"``, ``"none"``), ``ay_rate`` is
+    the filtered a_y rate [m/s³] and ``model_us`` the cost of the last model run [µs].
+    """
+
+    def __init__(
+        self, vehicle: Vehicle, horizon_s: float | None = None, *, config: TtrConfig | None = None
+    ) -> None:
+        cfg = config if config is not None else TtrConfig.from_vehicle(vehicle)
+        if horizon_s is not None:
+            cfg = replace(cfg, horizon_s=horizon_s)
+        self.config = cfg
+        self.vehicle = vehicle
+        arrays = model_arrays(vehicle)  # nominal: refinements off
+        self._w = np.ascontiguousarray(arrays.wheel)
+        self._sc = np.ascontiguousarray(arrays.scalar)
+        self._fc = arrays.wheel[:, FC].copy()
+        self._geo = arrays.wheel[:, S] * arrays.wheel[:, GEO]
+        self._kt = arrays.wheel[:, KT].copy()
+        self._y = arrays.wheel[:, Y].copy()
+        self.trend = LtrTrend(cfg)
+        self.ay_filter = TrendFilter(
+            1, cfg.ay_noise, cfg.ay_psd, value_sigma0=cfg.ay_noise, rate_sigma0=1.0
+        )
+        self.source = SOURCE_NONE
+        self.ay_rate = 0.0
+        self.model_us = math.nan
+        self._cycle = 0
+        self._model_ttr = math.inf
+        self._model_t = math.nan
+        self._warned_t = -math.inf
+
+    def reset(self) -> None:
+        """Forget the filters and the last model prediction."""
+        self.trend.reset()
+        self.ay_filter.reset()
+        self.source = SOURCE_NONE
+        self.ay_rate = 0.0
+        self._cycle = 0
+        self._model_ttr = math.inf
+        self._model_t = math.nan
+
+    def _road(self, e: Estimate, ay: float) -> np.ndarray | None:
+        """û (6,) [m] to hold: the estimate's, else rebuilt from F̂n, else None.
+
+        The rebuild is MODEL.md §5, û_i = z_w,i + (F̂n_i − Fc_i − s_i·ΔFgeo_j)/kt_i, so
+        that the model starts from the estimated tyre loads.
+        """
+        u = np.asarray(e.u, float)
+        if u.shape == (N_WHEELS,) and np.isfinite(u).all():
+            return u
+        fn = np.asarray(e.fn, float)
+        if fn.shape != (N_WHEELS,) or not np.isfinite(fn).all():
+            return None
+        zw = e.q[IZ] + self._y * math.sin(e.q[N_DOF - 1]) - e.q[:N_WHEELS]
+        return zw + (fn - self._fc - self._geo * ay) / self._kt
+
+    def extrapolation_rate(self, ay: float) -> float:
+        """The a_y rate [m/s³] used for the prediction: zero unless |a_y| is rising."""
+        cfg = self.config
+        if not cfg.ay_rate_hold or not self.ay_filter.started:
+            return 0.0
+        rate = self.ay_rate
+        if ay * rate <= 0.0:
+            return 0.0
+        return max(-cfg.ay_rate_max, min(cfg.ay_rate_max, rate))
+
+    def predict_model(
+        self, q: np.ndarray, qd: np.ndarray, u: np.ndarray, ay: float, ay_rate: float = 0.0
+    ) -> float:
+        """One model-based prediction [s] (``inf``: none in the horizon, ``nan``: diverged)."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        out = predict_ttr(
+            np.ascontiguousarray(q, dtype=float),
+            np.ascontiguousarray(qd, dtype=float),
+            np.ascontiguousarray(u, dtype=float),
+            float(ay),
+            float(ay_rate),
+            cfg.ay_extrapolate_s,
+            cfg.ay_limit,
+            cfg.horizon_s,
+            cfg.step_s,
+            cfg.fine_s,
+            cfg.coarse_step_s,
+            self._w,
+            self._sc,
+        )
+        self.model_us = (time.perf_counter() - t0) * 1e6
+        return float(out)
+
+    def update(self, estimate: Estimate, ay: float, dt: float) -> float | None:
+        """Consume one cycle and return the TTR [s], or None (none within the horizon).
+
+        estimate: this cycle's estimate; ay: the centripetal lateral acceleration
+        a_y [m/s²] (``Measurement.lateral_acceleration``, positive to the left);
+        dt: cycle length [s].
+        """
+        cfg = self.config
+        self.trend.update(np.asarray(estimate.ltr_axles, float), dt)
+        self.ay_filter.update(np.array([ay]), dt)
+        if self.ay_filter.started:
+            self.ay_rate = self.ay_filter.rate(0)
+        q = np.asarray(estimate.q, float)
+        qd = np.asarray(estimate.qd, float)
+        usable = (
+            estimate.valid
+            and math.isfinite(ay)
+            and q.shape == (N_DOF,)
+            and qd.shape == (N_DOF,)
+            and bool(np.isfinite(q).all())
+            and bool(np.isfinite(qd).all())
+        )
+        # the filtered a_y (the raw one carries the IMU noise into the hold)
+        ay_now = self.ay_filter.value(0) if self.ay_filter.started else ay
+        u = self._road(estimate, ay_now) if usable else None
+        result = math.nan
+        if u is not None:
+            if self._cycle % cfg.model_every == 0 or not math.isfinite(self._model_t):
+                result = self.predict_model(q, qd, u, ay_now, self.extrapolation_rate(ay_now))
+                if math.isfinite(result) or math.isinf(result):
+                    self._model_ttr, self._model_t = result, estimate.t
+                else:
+                    self._model_t = math.nan
+                    if not estimate.t < self._warned_t + _WARN_EVERY_S:
+                        self._warned_t = estimate.t
+                        log.warning(
+                            "model-based TTR diverged at t = %.3f s; using the trend"
+                            " (repeats silenced for %.0f s)",
+                            estimate.t,
+                            _WARN_EVERY_S,
+                        )
+            elif math.isfinite(self._model_t):
+                result = max(0.0, self._model_ttr - (estimate.t - self._model_t))
+        else:
+            self._model_t = math.nan
+        self._cycle += 1
+        if not math.isnan(result):
+            self.source = SOURCE_MODEL
+        else:
+            result = self.trend.ttr()
+            self.source = SOURCE_TREND if self.trend.filter.started else SOURCE_NONE
+        return result if result < cfg.horizon_s else None
+
+
+__all__ = [
+    "LtrTrend",
+    "TrendFilter",
+    "TtrConfig",
+    "TtrPredictor",
+    "predict_ttr",
+]

@@ -1,0 +1,343 @@
+"""The rollover warning state machine: None / Caution / Warning / Critical.
+
+Inputs each cycle: the signed LTR of each axle group (steer, drive, trailer) [-],
+the time-to-rollover TTR [s] (None: none within the horizon) and the validity of
+the estimate. |LTR| is max_j |LTR_j| over the axle groups that carry load (an
+airborne group, NaN, is skipped); that group is the *critical axle*.
+
+Level L ∈ {Caution, Warning, Critical} has an LTR threshold λ_L and, for Warning
+and Critical, a TTR threshold τ_L (defaults: λ = 0.5 / 0.7 / 0.85,
+τ = – / 1.5 / 0.75 s).
+
+* Entry: L is *demanded* when |LTR| ≥ λ_L or TTR ≤ τ_L. The output steps up to
+  the highest demanded level at once.
+* Stay (hysteresis): an active level L is *supported* while |LTR| ≥ λ_L − h_L
+  (h_L = 0.05) or TTR ≤ τ_L·(1 + h_τ) (h_τ = 10 %: a Warning raised at TTR 1.5 s
+  is kept until the TTR exceeds 1.65 s).
+* Step-down: when the current level is no longer supported, the output drops to
+  the highest level that still is (possibly None, in one step) — but only once the
+  current level has been held for ``min_hold_s`` (0.5 s) since it was entered, by
+  a rise or by an earlier step-down. A level is therefore never left sooner than
+  the hold time after its last change, in particular after its last rise.
+* Sensor fault: while the estimate is invalid (or no axle group has a finite
+  LTR), no warning is given: the output is None at once, with
+  ``sensor_fault=True``, the critical axle 3 (none) and the LTRs NaN. The hold
+  does not apply to this suppression. When the estimate is valid again the
+  machine starts afresh (any demanded level is raised at once).
+
+Every change of the output level is an event for the ``/warning`` topic
+(:class:`WarningEvent`), returned as ``state.event`` and passed to the optional
+``on_event`` listener.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+
+from service.errors import ConfigError
+from service.params import N_GROUPS, Vehicle
+
+AXLE_NONE = 3
+"""Critical-axle code when there is none (CAN.md ``CriticalAxle``: 0 steer, 1 drive,
+2 trailer, 3 none)."""
+
+
+class WarningLevel(IntEnum):
+    """Warning levels, as in the VAL_ table of ``RolloverWarning.WarningLevel``."""
+
+    NONE = 0
+    CAUTION = 1
+    WARNING = 2
+    CRITICAL = 3
+
+    @property
+    def label(self) -> str:
+        """Display name: ``None``, ``Caution``, ``Warning``, ``Critical``."""
+        return LEVEL_NAMES[self]
+
+
+LEVEL_NAMES: tuple[str, ...] = ("None", "Caution", "Warning", "Critical")
+"""Names of levels 0..3 as the ``/warning`` topic and the DBC spell them."""
+
+
+_OWNED_ELSEWHERE = ("ttr",)
+"""Sub-tables of ``[warning]`` validated by other modules (``[warning.ttr]``:
+:class:`service.ttr.TtrConfig`)."""
+
+
+@dataclass(frozen=True)
+class WarningConfig:
+    """Thresholds of the state machine (TOML table ``[warning]``, every key optional).
+
+    caution_ltr, warning_ltr, critical_ltr: |LTR| entry thresholds [-], increasing,
+    in (0, 1); warning_ttr_s, critical_ttr_s: TTR entry thresholds [s],
+    critical < warning; ltr_hysteresis: |LTR| must fall this far below a level's
+    threshold to leave it [-], in [0, caution_ltr); ttr_hysteresis: the TTR must
+    rise above threshold·(1 + this) to leave a TTR-raised level [-], ≥ 0;
+    min_hold_s: minimum time a level is held before stepping down [s], ≥ 0.
+    """
+
+    caution_ltr: float = 0.5
+    warning_ltr: float = 0.7
+    critical_ltr: float = 0.85
+    warning_ttr_s: float = 1.5
+    critical_ttr_s: float = 0.75
+    ltr_hysteresis: float = 0.05
+    ttr_hysteresis: float = 0.10
+    min_hold_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ConfigError(f"warning.{f.name} must be a finite number, got {v!r}")
+        for key in ("caution_ltr", "warning_ltr", "critical_ltr"):
+            v = getattr(self, key)
+            if not 0.0 < v < 1.0:
+                raise ConfigError(f"warning.{key} must be in (0, 1), got {v!r}")
+        if not self.caution_ltr < self.warning_ltr < self.critical_ltr:
+            raise ConfigError(
+                "warning.warning_ltr must lie between warning.caution_ltr and "
+                f"warning.critical_ltr, got {self.caution_ltr!r} < {self.warning_ltr!r} "
+                f"< {self.critical_ltr!r} not holding"
+            )
+        for key in ("warning_ttr_s", "critical_ttr_s"):
+            if getattr(self, key) <= 0.0:
+                raise ConfigError(f"warning.{key} must be > 0, got {getattr(self, key)!r}")
+        if not self.critical_ttr_s < self.warning_ttr_s:
+            raise ConfigError(
+                f"warning.critical_ttr_s must be below warning.warning_ttr_s, got "
+                f"{self.critical_ttr_s!r} >= {self.warning_ttr_s!r}"
+            )
+        if not 0.0 <= self.ltr_hysteresis < self.caution_ltr:
+            raise ConfigError(
+                f"warning.ltr_hysteresis must be in [0, caution_ltr = {self.caution_ltr!r}), "
+                f"got {self.ltr_hysteresis!r}"
+            )
+        for key in ("ttr_hysteresis", "min_hold_s"):
+            if getattr(self, key) < 0.0:
+                raise ConfigError(f"warning.{key} must be >= 0, got {getattr(self, key)!r}")
+
+    @classmethod
+    def from_table(cls, table: dict[str, Any]) -> WarningConfig:
+        """Build from a parsed ``[warning]`` table; unknown keys are errors."""
+        known = {f.name for f in fields(cls)}
+        values = {}
+        for key, value in table.items():
+            if key in _OWNED_ELSEWHERE:
+                continue
+            if key not in known:
+                raise ConfigError(f"unknown key 'warning.{key}'")
+            values[key] = value
+        return cls(**values)
+
+    @classmethod
+    def from_vehicle(cls, vehicle: Vehicle) -> WarningConfig:
+        """The vehicle file's ``[warning]`` table, defaults where absent.
+
+        Raises ConfigError naming the file and the key.
+        """
+        table = vehicle.sections.get("warning", {})
+        try:
+            return cls.from_table(table)
+        except ConfigError as exc:
+            raise ConfigError(f"{vehicle.source}: {exc}") from exc
+
+    def ltr_threshold(self, level: WarningLevel) -> float:
+        """Entry |LTR| threshold of a level [-] (None: never reached by LTR)."""
+        return (math.inf, self.caution_ltr, self.warning_ltr, self.critical_ltr)[level]
+
+    def ttr_threshold(self, level: WarningLevel) -> float:
+        """Entry TTR threshold of a level [s] (−inf where TTR does not raise it)."""
+        return (-math.inf, -math.inf, self.warning_ttr_s, self.critical_ttr_s)[level]
+
+
+@dataclass(frozen=True)
+class WarningEvent:
+    """A change of the warning level (the ``/warning`` topic).
+
+    t [s]; level; ltr: signed LTR of the critical axle group [-] (NaN under a
+    sensor fault); ttr [s] or None; axle: 0 steer, 1 drive, 2 trailer, 3 none.
+    """
+
+    t: float
+    level: WarningLevel
+    ltr: float
+    ttr: float | None
+    axle: int
+
+    @property
+    def name(self) -> str:
+        """Level name as the topic spells it."""
+        return self.level.label
+
+    def to_message(self) -> dict[str, Any]:
+        """The JSON message of ``/warning`` (CLI.md). The schema has no null for
+        ``ltr``: with no critical axle (sensor fault) it is sent as 0.0 with axle 3."""
+        return {
+            "t": self.t,
+            "level": int(self.level),
+            "name": self.name,
+            "ltr": self.ltr if math.isfinite(self.ltr) else 0.0,
+            "ttr": self.ttr,
+            "axle": self.axle,
+        }
+
+
+@dataclass(frozen=True)
+class WarningState:
+    """Output of one cycle of the state machine.
+
+    t [s]; level and its name; ltr_critical: signed LTR of the critical axle group
+    [-]; ltr_vehicle: the vehicle LTR passed in [-] (reported, not used); ttr [s]
+    or None; axle: critical axle group (0 steer, 1 drive, 2 trailer, 3 none);
+    sensor_fault: the estimate was invalid, the warning is suppressed; changed:
+    the level differs from the previous cycle's.
+    """
+
+    t: float
+    level: WarningLevel
+    name: str
+    ltr_critical: float
+    ltr_vehicle: float
+    ttr: float | None
+    axle: int
+    sensor_fault: bool
+    changed: bool
+
+    @property
+    def event(self) -> WarningEvent | None:
+        """The ``/warning`` event of this cycle, if the level changed."""
+        if not self.changed:
+            return None
+        return WarningEvent(self.t, self.level, self.ltr_critical, self.ttr, self.axle)
+
+
+class WarningStateMachine:
+    """The warning levels with hysteresis and minimum hold (see the module docstring).
+
+    config: the thresholds (default: :class:`WarningConfig` defaults; use
+    :meth:`WarningConfig.from_vehicle` for the vehicle file's); on_event: called
+    with each :class:`WarningEvent` (a level change).
+    """
+
+    def __init__(
+        self,
+        config: WarningConfig | None = None,
+        *,
+        on_event: Callable[[WarningEvent], None] | None = None,
+    ) -> None:
+        self.config = config if config is not None else WarningConfig()
+        self.on_event = on_event
+        self.level = WarningLevel.NONE
+        self.t_entered = -math.inf
+        self.sensor_fault = False
+
+    @classmethod
+    def from_vehicle(
+        cls, vehicle: Vehicle, *, on_event: Callable[[WarningEvent], None] | None = None
+    ) -> WarningStateMachine:
+        """A machine configured by the vehicle file's ``[warning]`` table."""
+        return cls(WarningConfig.from_vehicle(vehicle), on_event=on_event)
+
+    def reset(self) -> None:
+        """Back to level None, no hold running (no event is emitted)."""
+        self.level = WarningLevel.NONE
+        self.t_entered = -math.inf
+        self.sensor_fault = False
+
+    def _demanded(self, mag: float, ttr: float) -> WarningLevel:
+        """Highest level whose entry condition holds."""
+        c = self.config
+        for lv in (WarningLevel.CRITICAL, WarningLevel.WARNING, WarningLevel.CAUTION):
+            if mag >= c.ltr_threshold(lv) or ttr <= c.ttr_threshold(lv):
+                return lv
+        return WarningLevel.NONE
+
+    def _supported(self, mag: float, ttr: float) -> WarningLevel:
+        """Highest level whose stay (hysteresis) condition holds."""
+        c = self.config
+        for lv in (WarningLevel.CRITICAL, WarningLevel.WARNING, WarningLevel.CAUTION):
+            if mag >= c.ltr_threshold(lv) - c.ltr_hysteresis or ttr <= c.ttr_threshold(lv) * (
+                1.0 + c.ttr_hysteresis
+            ):
+                return lv
+        return WarningLevel.NONE
+
+    def update(
+        self,
+        t: float,
+        ltr_axles: Sequence[float] | np.ndarray,
+        ttr: float | None,
+        valid: bool,
+        *,
+        ltr_vehicle: float = math.nan,
+    ) -> WarningState:
+        """One cycle.
+
+        t: time [s], monotonic; ltr_axles: signed LTR per axle group (3,) [-];
+        ttr: time to rollover [s], None when none within the horizon; valid: the
+        estimate can be trusted; ltr_vehicle: the vehicle LTR [-], passed through
+        to the state for reporting.
+        """
+        prev = self.level
+        la = np.asarray(ltr_axles, float).reshape(N_GROUPS)
+        finite = np.isfinite(la)
+        ttr_out = None if ttr is None or not math.isfinite(ttr) else max(0.0, float(ttr))
+        if not valid or not finite.any():
+            self.level = WarningLevel.NONE
+            self.t_entered = -math.inf
+            self.sensor_fault = True
+            return self._emit(t, prev, math.nan, ltr_vehicle, ttr_out, AXLE_NONE)
+        self.sensor_fault = False
+        mags = np.where(finite, np.abs(la), -1.0)
+        axle = int(np.argmax(mags))
+        mag = float(mags[axle])
+        tt = math.inf if ttr_out is None else ttr_out
+        up = self._demanded(mag, tt)
+        if up > self.level:
+            self.level = up
+            self.t_entered = t
+        elif t - self.t_entered >= self.config.min_hold_s:
+            down = self._supported(mag, tt)
+            if down < self.level:
+                self.level = max(down, up)
+                self.t_entered = t
+        return self._emit(t, prev, float(la[axle]), ltr_vehicle, ttr_out, axle)
+
+    def _emit(
+        self, t: float, prev: WarningLevel, ltr_c: float, ltr_v: float, ttr: float | None, axle: int
+    ) -> WarningState:
+        level = self.level
+        state = WarningState(
+            t=t,
+            level=level,
+            name=level.label,
+            ltr_critical=ltr_c,
+            ltr_vehicle=float(ltr_v),
+            ttr=ttr,
+            axle=axle,
+            sensor_fault=self.sensor_fault,
+            changed=level != prev,
+        )
+        event = state.event
+        if event is not None and self.on_event is not None:
+            self.on_event(event)
+        return state
+
+
+__all__ = [
+    "AXLE_NONE",
+    "LEVEL_NAMES",
+    "WarningConfig",
+    "WarningEvent",
+    "WarningLevel",
+    "WarningState",
+    "WarningStateMachine",
+]

@@ -1,0 +1,286 @@
+"""The warning state machine on synthetic LTR / TTR traces."""
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from service.errors import ConfigError
+from service.params import load_vehicle
+from service.warning import (
+    AXLE_NONE,
+    LEVEL_NAMES,
+    WarningConfig,
+    WarningEvent,
+    WarningLevel,
+    WarningStateMachine,
+)
+
+DT = 0.01
+ROOT = Path(__file__).parent.parent
+N, C, W, X = (WarningLevel.NONE, WarningLevel.CAUTION, WarningLevel.WARNING, WarningLevel.CRITICAL)
+
+
+def run(machine, trace, t0=0.0, ttr=None, valid=True):
+    """Feed |LTR| values (on the trailer group) at 100 Hz; return the states."""
+    out = []
+    for k, x in enumerate(trace):
+        tt = ttr[k] if isinstance(ttr, list | np.ndarray) else ttr
+        vv = valid[k] if isinstance(valid, list | np.ndarray) else valid
+        out.append(machine.update(t0 + k * DT, [0.1 * x, 0.5 * x, x], tt, bool(vv)))
+    return out
+
+
+def test_thresholds_step_up_immediately():
+    m = WarningStateMachine()
+    ramp = np.linspace(0.0, 0.95, 951)  # 0.001 per cycle
+    states = run(m, ramp)
+    levels = np.array([s.level for s in states])
+    for level, thr in ((C, 0.5), (W, 0.7), (X, 0.85)):
+        first = int(np.argmax(levels >= level))
+        assert ramp[first] >= thr - 1e-12 and ramp[first - 1] < thr
+        assert states[first].changed and states[first].name == LEVEL_NAMES[level]
+    assert sum(s.changed for s in states) == 3
+
+
+def test_hysteresis_keeps_warning_at_0_66_and_drops_at_0_64():
+    m = WarningStateMachine()
+    run(m, [0.72])
+    keep = run(m, [0.66] * 200, t0=DT)  # 2 s at 0.66: above 0.70 − 0.05
+    assert all(s.level == W for s in keep)
+    m = WarningStateMachine()
+    run(m, [0.72])  # Warning entered at t = 0
+    drop = run(m, [0.64] * 100, t0=DT)
+    levels = [s.level for s in drop]
+    k = levels.index(C)  # 0.64 still holds Caution (≥ 0.50 − 0.05)
+    assert drop[k].t == pytest.approx(0.5)
+    assert all(lv == W for lv in levels[:k]) and all(lv == C for lv in levels[k:])
+
+
+def test_minimum_hold_after_a_spike():
+    m = WarningStateMachine()
+    states = run(m, [0.1] * 10 + [0.9] + [0.1] * 100)
+    levels = [s.level for s in states]
+    assert levels[10] == X
+    up_t, down = states[10].t, next(s for s in states[11:] if s.changed)
+    assert down.level == N  # straight back to None: nothing supports a lower level
+    assert down.t - up_t == pytest.approx(0.5)
+    assert all(lv == X for lv in levels[10:60])
+
+
+def test_hold_restarts_after_each_step_down():
+    cfg = WarningConfig(min_hold_s=0.3)
+    m = WarningStateMachine(cfg)
+    states = run(m, [0.9] + [0.6] * 35 + [0.1] * 100)  # |LTR| 0.1 from t = 0.36 s
+    changes = [(round(s.t, 6), s.level) for s in states if s.changed]
+    # Critical at 0, Caution after its hold at 0.30; Caution is then held 0.30 s too,
+    # although nothing supports it from 0.36 s on
+    assert changes == [(0.0, X), (0.3, C), (0.6, N)]
+
+
+def test_ttr_triggers_warning_and_critical_at_low_ltr():
+    m = WarningStateMachine()
+    s = m.update(0.0, [0.05, 0.1, 0.2], 1.4, True)
+    assert s.level == W and s.ttr == 1.4 and s.axle == 2
+    s = m.update(0.01, [0.05, 0.1, 0.2], 0.7, True)
+    assert s.level == X and s.changed
+    # TTR hysteresis: 0.8 s ≤ 0.75·1.1 keeps Critical well past the hold
+    for k in range(2, 100):
+        s = m.update(k * DT, [0.05, 0.1, 0.2], 0.8, True)
+    assert s.level == X
+    s = m.update(1.0, [0.05, 0.1, 0.2], 0.9, True)
+    assert s.level == W  # 0.9 s: not Critical, but Warning (≤ 1.5 s)
+    for k in range(101, 200):
+        s = m.update(k * DT, [0.05, 0.1, 0.2], 1.6, True)
+    assert s.level == W  # 1.6 ≤ 1.5·1.1
+    states = [m.update(2.0 + k * DT, [0.05, 0.1, 0.2], None, True) for k in range(60)]
+    first = next(s for s in states if s.changed)
+    assert first.level == N and first.t == pytest.approx(2.0)
+    assert first.ttr is None
+
+
+def test_invalid_input_suppresses_and_flags_then_recovers():
+    events = []
+    m = WarningStateMachine(on_event=events.append)
+    run(m, [0.75] * 10)
+    assert m.level == W
+    faulty = run(m, [0.95] * 30, t0=0.1, valid=False)
+    assert faulty[0].level == N and faulty[0].changed  # at once, no hold
+    assert all(s.level == N and s.sensor_fault for s in faulty)
+    assert all(s.axle == AXLE_NONE and math.isnan(s.ltr_critical) for s in faulty)
+    back = run(m, [0.75] * 10, t0=0.4)
+    assert back[0].level == W and back[0].changed and not back[0].sensor_fault
+    assert [(round(e.t, 6), e.level) for e in events] == [(0.0, W), (0.1, N), (0.4, W)]
+    assert events[1].to_message() == {
+        "t": 0.1,
+        "level": 0,
+        "name": "None",
+        "ltr": 0.0,
+        "ttr": None,
+        "axle": 3,
+    }
+
+
+def test_all_nan_ltr_is_a_fault_but_one_airborne_group_is_skipped():
+    m = WarningStateMachine()
+    s = m.update(0.0, [np.nan, np.nan, np.nan], None, True)
+    assert s.sensor_fault and s.level == N
+    s = m.update(0.01, [np.nan, 0.3, -0.55], None, True)
+    assert not s.sensor_fault and s.axle == 2 and s.ltr_critical == -0.55 and s.level == C
+
+
+def test_critical_axle_and_sign():
+    m = WarningStateMachine()
+    s = m.update(0.0, [0.2, -0.75, 0.6], None, True, ltr_vehicle=-0.1)
+    assert s.level == W and s.axle == 1 and s.ltr_critical == -0.75
+    assert s.ltr_vehicle == -0.1
+    s = m.update(0.01, [0.87, -0.75, 0.6], None, True)
+    assert s.level == X and s.axle == 0 and s.ltr_critical == 0.87
+    assert s.event == WarningEvent(0.01, X, 0.87, None, 0)
+    assert s.event.to_message() == {
+        "t": 0.01,
+        "level": 3,
+        "name": "Critical",
+        "ltr": 0.87,
+        "ttr": None,
+        "axle": 0,
+    }
+
+
+def test_events_on_each_change_only():
+    events = []
+    m = WarningStateMachine(on_event=events.append)
+    trace = np.concatenate(
+        [np.linspace(0, 0.9, 90), np.full(100, 0.9), np.linspace(0.9, 0, 90), np.zeros(100)]
+    )
+    states = run(m, trace, ttr=None)
+    assert [e.level for e in events] == [s.level for s in states if s.changed]
+    assert len(events) >= 4
+    assert all(e.name == LEVEL_NAMES[e.level] for e in events)
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ({"caution_ltr": 1.2}, r"warning\.caution_ltr must be in \(0, 1\)"),
+        ({"critical_ltr": 0.0}, r"warning\.critical_ltr must be in \(0, 1\)"),
+        ({"warning_ltr": 0.4}, r"warning\.warning_ltr must lie between"),
+        ({"critical_ttr_s": 2.0}, r"warning\.critical_ttr_s must be below warning\.warning_ttr_s"),
+        ({"warning_ttr_s": -1.0}, r"warning\.warning_ttr_s must be > 0"),
+        ({"ltr_hysteresis": 0.6}, r"warning\.ltr_hysteresis must be in \[0, caution_ltr"),
+        ({"min_hold_s": -0.1}, r"warning\.min_hold_s must be >= 0"),
+        ({"ttr_hysteresis": -0.1}, r"warning\.ttr_hysteresis must be >= 0"),
+        ({"min_hold_s": True}, r"warning\.min_hold_s must be a finite number"),
+        ({"caution_ltr": "0.5"}, r"warning\.caution_ltr must be a finite number"),
+        ({"caution": 0.5}, r"unknown key 'warning\.caution'"),
+    ],
+)
+def test_config_validation(table, message):
+    with pytest.raises(ConfigError, match=message):
+        WarningConfig.from_table(table)
+
+
+def test_config_from_vehicle(vehicle):
+    assert WarningConfig.from_vehicle(vehicle) == WarningConfig()  # no table: defaults
+    v = dataclasses.replace(
+        vehicle, sections={"warning": {"min_hold_s": 1.0, "ttr": {"horizon_s": 2.0}}}
+    )
+    assert WarningConfig.from_vehicle(v).min_hold_s == 1.0  # [warning.ttr] is ttr.py's
+    bad = dataclasses.replace(vehicle, sections={"warning": {"caution_ltr": 2}})
+    with pytest.raises(ConfigError, match=r"vehicle\.toml: warning\.caution_ltr must be in"):
+        WarningStateMachine.from_vehicle(bad)
+
+
+def test_proposed_toml_table_parses(tmp_path):
+    """The [warning] table proposed for service/vehicle.toml loads and equals the
+    defaults (so adding it changes nothing)."""
+    from service.ttr import TtrConfig
+
+    text = (ROOT / "service" / "vehicle.toml").read_text(encoding="utf-8")
+    if "[warning]" not in text:
+        text += PROPOSED_TABLE
+    path = tmp_path / "vehicle.toml"
+    path.write_text(text, encoding="utf-8")
+    v = load_vehicle(path)
+    assert WarningConfig.from_vehicle(v) == WarningConfig()
+    assert TtrConfig.from_vehicle(v) == TtrConfig()
+
+
+PROPOSED_TABLE = """
+[warning]
+caution_ltr = 0.5
+warning_ltr = 0.7
+critical_ltr = 0.85
+warning_ttr_s = 1.5
+critical_ttr_s = 0.75
+ltr_hysteresis = 0.05
+ttr_hysteresis = 0.10
+min_hold_s = 0.5
+
+[warning.ttr]
+horizon_s = 3.0
+step_s = 0.01
+fine_s = 0.5
+coarse_step_s = 0.02
+model_every = 1
+ay_rate_hold = true
+ay_rate_max = 5.0
+ay_extrapolate_s = 1.0
+ay_limit = 7.85
+ay_noise = 0.05
+ay_psd = 1.0
+trend_noise = 0.02
+trend_psd = 0.005
+trend_sigmas = 3.0
+trend_min_rate = 0.02
+trend_min_ltr = 0.3
+"""
+
+
+samples = st.tuples(
+    st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3),
+    st.one_of(st.none(), st.floats(0.0, 3.0)),
+    st.integers(1, 30),  # repeat count: the sample is held for this many cycles
+    st.booleans(),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(samples, min_size=1, max_size=40), st.sampled_from([0.0, 0.2, 0.5]), st.booleans())
+def test_never_steps_down_before_the_hold(segments, hold, with_faults):
+    """A level is never left sooner than min_hold_s after its last change (rise or
+    step-down), except by a sensor fault; and never below what the inputs demand."""
+    m = WarningStateMachine(WarningConfig(min_hold_s=hold))
+    c = m.config
+    t, last_change, prev = 0.0, -math.inf, N
+    for ltr_axles, ttr, repeat, valid in segments:
+        valid = valid or not with_faults
+        for _ in range(repeat):
+            s = m.update(t, ltr_axles, ttr, valid)
+            if not valid:
+                assert s.level == N and s.sensor_fault
+            else:
+                mag = max(abs(x) for x in ltr_axles)
+                tt = math.inf if ttr is None else ttr
+                demanded = max(
+                    [
+                        lv
+                        for lv in (C, W, X)
+                        if mag >= c.ltr_threshold(lv) or tt <= c.ttr_threshold(lv)
+                    ],
+                    default=N,
+                )
+                assert s.level >= demanded
+                if s.level < prev:
+                    assert t - last_change >= hold - 1e-9
+            if s.level != prev:
+                assert s.changed
+                last_change = t if valid else -math.inf
+            else:
+                assert not s.changed
+            prev = s.level
+            t = round(t + DT, 9)
