@@ -82,8 +82,8 @@ class ObserverGains:
     h1: tuple[float, float, float] = (1.0, 0.16, 0.08)
     eps1: tuple[float, float, float] = (0.002, 0.002, 0.001)
     tau1: tuple[float, float, float] = (0.002, 0.002, 0.002)
-    h2: tuple[float, float, float] = (62.5, 1.6, 0.8)
-    eps2: tuple[float, float, float] = (0.5, 0.08, 0.04)
+    h2: tuple[float, float, float] = (150.0, 1.6, 0.8)
+    eps2: tuple[float, float, float] = (1.2, 0.08, 0.04)
     tau2: tuple[float, float, float] = (0.002, 0.002, 0.002)
     substeps: int = 10
     converge_s: float = 0.5

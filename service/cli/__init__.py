@@ -21,12 +21,13 @@ from typing import Any
 from service import __version__
 from service.errors import ConfigError, RolloverError
 
-from . import bench_cmd, params_cmd, scenarios_cmd, sim_cmd
+from . import bench_cmd, eval_cmd, params_cmd, scenarios_cmd, sim_cmd
 
 COMMANDS = {
     "params": params_cmd,
     "scenarios": scenarios_cmd,
     "sim": sim_cmd,
+    "eval": eval_cmd,
     "bench": bench_cmd,
 }
 

@@ -1,0 +1,79 @@
+"""The per-cycle chain of the service: estimator → time-to-rollover → warning level.
+
+One object, one call per 10 ms sensor cycle; the onboard service, ``eval`` and
+``analyze`` all run this same chain, with any registered estimator.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from service.estimator import Estimate, Estimator, Measurement, make_estimator
+from service.params import Vehicle
+from service.ttr import TtrPredictor
+from service.warning import WarningEvent, WarningState, WarningStateMachine
+
+
+@dataclass
+class CycleResult:
+    """What one cycle produced: the estimate, the TTR [s] (None: none in the
+    horizon) and the warning state."""
+
+    estimate: Estimate
+    ttr: float | None
+    warning: WarningState
+
+
+class RolloverPipeline:
+    """Estimator, TTR predictor and warning state machine of one vehicle.
+
+    vehicle: the nominal parameter set; estimator: a registered name (``smo``,
+    ``ukf``, ``naive``) or an instance; on_event: called on each level change.
+    """
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        estimator: str | Estimator = "smo",
+        *,
+        on_event: Callable[[WarningEvent], None] | None = None,
+    ) -> None:
+        self.vehicle = vehicle
+        self.estimator = (
+            make_estimator(estimator, vehicle) if isinstance(estimator, str) else estimator
+        )
+        self.ttr = TtrPredictor(vehicle)
+        self.warning = WarningStateMachine.from_vehicle(vehicle, on_event=on_event)
+        self.cycles = 0
+        self.busy_s = {"estimator": 0.0, "ttr": 0.0, "warning": 0.0}
+        """Wall time spent in each stage since construction [s] (cost per cycle)."""
+
+    def reset(self) -> None:
+        """Start over (estimator state, filters, warning level)."""
+        self.estimator.reset()
+        self.ttr.reset()
+        self.warning.reset()
+
+    def step(self, m: Measurement, dt: float) -> CycleResult:
+        """One sensor cycle of length dt [s]."""
+        t0 = time.perf_counter()
+        est = self.estimator.step(m, dt)
+        t1 = time.perf_counter()
+        ay = m.lateral_acceleration(self.vehicle.g) if math.isfinite(m.ay_meas) else 0.0
+        ttr = self.ttr.update(est, ay, dt)  # every cycle: its filters must not freeze
+        t2 = time.perf_counter()
+        state = self.warning.update(m.t, est.ltr_axles, ttr, est.valid, ltr_vehicle=est.ltr_vehicle)
+        busy = self.busy_s
+        busy["estimator"] += t1 - t0
+        busy["ttr"] += t2 - t1
+        busy["warning"] += time.perf_counter() - t2
+        self.cycles += 1
+        return CycleResult(est, ttr, state)
+
+    def cost_us(self) -> dict[str, float]:
+        """Mean wall time per cycle of each stage so far [µs]."""
+        n = max(self.cycles, 1)
+        return {k: v / n * 1e6 for k, v in self.busy_s.items()}

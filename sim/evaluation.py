@@ -1,0 +1,259 @@
+"""The estimation accuracy suite behind ``rollover eval``.
+
+Every scenario × every estimator, with sensor noise on, against the plant's truth:
+
+* ``fn_nrmse``: RMS error of each wheel load over the run after ``after_s``,
+  divided by its static load Fc_i; ``fn_nrmse_max`` the worst wheel;
+* ``ltr_rmse``: RMS error of the vehicle LTR; ``ltr_axles_rmse`` of the three
+  axle-group LTRs pooled;
+* ``convergence_s``: from a wrong initial state (levels 10 mm, heave 5 mm, roll
+  10 mrad off; velocities 0.1 m/s, 0.05 m/s, 0.02 rad/s off), the time after which
+  the wheel loads stay within 1 % of Fc of a run started right (so the noise floor
+  does not count as convergence error);
+* ``lead_time_s``: the first Warning (level ≥ 2) before the first |LTR_true| ≥ 0.99
+  (positive = early; None when the run never reaches 0.99 or never warns);
+* ``false_alarms``: Warnings entered in a run whose |LTR_true| never exceeds 0.6;
+* ``step_us``: wall time of the estimator's 10 ms cycle [µs]; ``chain_us`` of the
+  whole chain (estimator, TTR, warning).
+
+The robustness table reruns the SMO (and the other estimators) with its parameters
+off — sprung mass ±20 %, CoG height ±15 %, suspension stiffness and damping ±20 % —
+while the plant keeps the true values. The level sensors' zero is the ride height
+of the parameter file's load, so a wrong mass shows up as a level offset, as it
+would on a vehicle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service.estimator import ESTIMATORS
+from service.model import ltr
+from service.params import Vehicle, load_vehicle
+from service.pipeline import RolloverPipeline
+from service.warning import WarningLevel
+from sim.scenarios import SCENARIOS
+from sim.sensed import EstimationData, simulate
+
+log = logging.getLogger(__name__)
+
+AFTER_S = 1.0
+"""Accuracy is scored after this much of each run [s] (initialisation)."""
+LIFT_LTR = 0.99
+FALSE_ALARM_LTR = 0.6
+CONVERGED_FRACTION = 0.01
+WRONG_START = np.array([0.01] * 6 + [0.005, 0.01] + [0.1] * 6 + [0.05, 0.02])
+"""Offsets of the wrong initial state: q̂ [m, m, rad] then q̂̇ [m/s, m/s, rad/s]."""
+QUICK_S = 60.0
+"""``--quick`` caps every run at this length [s] (normal-mix included)."""
+
+
+@dataclass
+class Score:
+    """The accuracy figures of one estimator on one run (see the module docstring)."""
+
+    name: str
+    estimator: str
+    fn_nrmse: list[float]
+    fn_nrmse_max: float
+    ltr_rmse: float
+    ltr_axles_rmse: float
+    convergence_s: float | None
+    lead_time_s: float | None
+    false_alarms: int
+    false_alarm_run: bool
+    max_abs_ltr_true: float
+    max_level: int
+    step_us: float
+    chain_us: float
+    rolled_over: bool
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        """The row of ``eval --json``."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "extra"} | self.extra
+
+
+@dataclass
+class _Run:
+    fn: np.ndarray
+    ltr_axles: np.ndarray
+    ltr_vehicle: np.ndarray
+    levels: np.ndarray
+    t: np.ndarray
+    cost_us: dict[str, float]
+
+
+def _run_chain(
+    vehicle: Vehicle, estimator: str, data: EstimationData, x0: np.ndarray | None = None
+) -> _Run:
+    pipe = RolloverPipeline(vehicle, estimator)
+    if x0 is not None:
+        pipe.estimator.reset(x0)
+    n = len(data.measurements)
+    fn = np.empty((n, 6))
+    la = np.empty((n, 3))
+    lv = np.empty(n)
+    levels = np.empty(n, int)
+    t = np.empty(n)
+    for k, m in enumerate(data.measurements):
+        r = pipe.step(m, 0.01)
+        fn[k] = r.estimate.fn
+        la[k] = r.estimate.ltr_axles
+        lv[k] = r.estimate.ltr_vehicle
+        levels[k] = int(r.warning.level)
+        t[k] = m.t
+    return _Run(fn, la, lv, levels, t, pipe.cost_us())
+
+
+def _convergence(right: np.ndarray, wrong: np.ndarray, t: np.ndarray, fc: np.ndarray) -> float:
+    off = (np.abs(wrong - right) > CONVERGED_FRACTION * fc).any(axis=1)
+    if not off.any():
+        return 0.0
+    last = int(np.nonzero(off)[0][-1])
+    return math.inf if last == len(t) - 1 else float(t[last + 1] - t[0])
+
+
+def score(
+    vehicle: Vehicle, estimator: str, data: EstimationData, *, convergence: bool = True
+) -> Score:
+    """Score one estimator (configured with ``vehicle``) on one sensed run."""
+    run = _run_chain(vehicle, estimator, data)
+    truth = data.truth
+    keep = truth.t >= truth.t[0] + AFTER_S
+    fc = data.fc
+    err = run.fn[keep] - truth.fn[keep]
+    nrmse = np.sqrt(np.mean(err**2, axis=0)) / fc
+    la_true, lv_true = ltr(truth.fn)
+    ltr_rmse = float(np.sqrt(np.nanmean((run.ltr_vehicle[keep] - lv_true[keep]) ** 2)))
+    ltr_axles_rmse = float(np.sqrt(np.nanmean((run.ltr_axles[keep] - la_true[keep]) ** 2)))
+    mag_true = np.nanmax(np.abs(la_true), axis=1)
+    max_true = float(np.nanmax(mag_true)) if len(mag_true) else 0.0
+    warned = run.levels >= int(WarningLevel.WARNING)
+    lead = None
+    lifted = np.nonzero(mag_true >= LIFT_LTR)[0]
+    if len(lifted) and warned.any():
+        lead = float(truth.t[lifted[0]] - run.t[np.argmax(warned)])
+    entered = int(np.count_nonzero(warned[1:] & ~warned[:-1]) + int(warned[0]))
+    false_run = max_true <= FALSE_ALARM_LTR
+    conv = None
+    if convergence:
+        x0 = np.concatenate([data.measurements[0].q, np.zeros(8)]) + WRONG_START
+        wrong = _run_chain(vehicle, estimator, data, x0=x0)
+        right = run
+        conv = _convergence(right.fn, wrong.fn, run.t, fc)
+    return Score(
+        name=data.name,
+        estimator=estimator,
+        fn_nrmse=[float(x) for x in nrmse],
+        fn_nrmse_max=float(nrmse.max()),
+        ltr_rmse=ltr_rmse,
+        ltr_axles_rmse=ltr_axles_rmse,
+        convergence_s=conv,
+        lead_time_s=lead,
+        false_alarms=entered if false_run else 0,
+        false_alarm_run=false_run,
+        max_abs_ltr_true=max_true,
+        max_level=int(run.levels.max(initial=0)),
+        step_us=run.cost_us["estimator"],
+        chain_us=sum(run.cost_us.values()),
+        rolled_over=data.rolled_over,
+    )
+
+
+def evaluate(
+    scenarios: Iterable[str] | None = None,
+    estimators: Iterable[str] | None = None,
+    *,
+    seed: int = 1,
+    quick: bool = False,
+) -> list[Score]:
+    """Every scenario × every estimator (default: all of both)."""
+    vehicle = load_vehicle()
+    rows = []
+    for name in scenarios or SCENARIOS:
+        duration = min(SCENARIOS[name].duration_s, QUICK_S) if quick else None
+        data = simulate(name, seed, duration, vehicle=vehicle)
+        for est in estimators or ESTIMATORS:
+            log.info("eval: %s / %s", name, est)
+            rows.append(score(vehicle, est, data))
+    return rows
+
+
+MISMATCHES: dict[str, dict[str, float]] = {
+    "Ms +20%": {"sprung": 1.2},
+    "Ms -20%": {"sprung": 0.8},
+    "h_cg +15%": {"h_cg": 1.15},
+    "h_cg -15%": {"h_cg": 0.85},
+    "ks,cs +20%": {"susp": 1.2},
+    "ks,cs -20%": {"susp": 0.8},
+}
+"""The robustness table: how the estimator's parameters are off from the plant's."""
+
+
+def mismatched(v: Vehicle, sprung: float = 1.0, h_cg: float = 1.0, susp: float = 1.0) -> Vehicle:
+    """A copy of ``v`` with its sprung mass, CoG height or suspension rates scaled.
+
+    The CoG height keeps the roll axis (h_rc) below it; Ix scales with the mass.
+    """
+    axles = tuple(
+        dataclasses.replace(
+            a, load_kg=a.mu_kg + sprung * a.sprung_kg, ks=a.ks * susp, cs=a.cs * susp
+        )
+        for a in v.axles
+    )
+    return dataclasses.replace(
+        v, axles=axles, Ix=v.Ix * sprung, h_cg=max(v.h_rc + 0.1, v.h_cg * h_cg)
+    )
+
+
+def robustness(
+    scenarios: Iterable[str] = ("straight-iso-c", "lane-change", "double-lane-change"),
+    estimators: Iterable[str] = ("smo",),
+    *,
+    seed: int = 1,
+    quick: bool = False,
+) -> list[dict[str, Any]]:
+    """The mismatch table: each case × scenario × estimator, plant at the true values."""
+    true = load_vehicle()
+    rows = []
+    for case, scales in MISMATCHES.items():
+        wrong = mismatched(true, **scales)
+        for name in scenarios:
+            duration = min(SCENARIOS[name].duration_s, QUICK_S) if quick else None
+            data = simulate(name, seed, duration, vehicle=true, estimator_vehicle=wrong)
+            for est in estimators:
+                s = score(wrong, est, data, convergence=False)
+                rows.append(
+                    {
+                        "case": case,
+                        "name": name,
+                        "estimator": est,
+                        "fn_nrmse_max": s.fn_nrmse_max,
+                        "ltr_rmse": s.ltr_rmse,
+                    }
+                )
+    return rows
+
+
+def summary(rows: list[Score]) -> dict[str, Any]:
+    """Per estimator: worst NRMSE, worst LTR RMSE, false alarms, median step cost."""
+    out: dict[str, Any] = {}
+    for est in sorted({r.estimator for r in rows}):
+        mine = [r for r in rows if r.estimator == est]
+        conv = [r.convergence_s for r in mine if r.convergence_s is not None]
+        out[est] = {
+            "fn_nrmse_max": max(r.fn_nrmse_max for r in mine),
+            "ltr_rmse_max": max(r.ltr_rmse for r in mine),
+            "false_alarms": sum(r.false_alarms for r in mine),
+            "convergence_s_max": max(conv) if conv else None,
+            "step_us_median": float(np.median([r.step_us for r in mine])),
+        }
+    return out

@@ -1,0 +1,100 @@
+"""The eval suite and the per-cycle chain: metrics on real runs, the CLI contract."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from service.estimator import ESTIMATORS
+from service.pipeline import RolloverPipeline
+from service.warning import WarningLevel
+from sim.evaluation import _convergence, mismatched, score
+from sim.sensed import simulate
+
+
+@pytest.fixture(scope="module")
+def j_turn():
+    return simulate("j-turn", seed=1)
+
+
+def test_every_estimator_runs_in_the_chain(vehicle, j_turn):
+    """The estimators are interchangeable behind the protocol: same chain, same outputs."""
+    for name in ESTIMATORS:
+        pipe = RolloverPipeline(vehicle, name)
+        levels = [pipe.step(m, 0.01).warning.level for m in j_turn.measurements]
+        assert max(levels) >= WarningLevel.WARNING, name
+        assert pipe.cycles == len(j_turn.measurements)
+        assert all(v >= 0 for v in pipe.cost_us().values())
+
+
+def test_j_turn_warns_before_lift_off(vehicle, j_turn):
+    s = score(vehicle, "smo", j_turn)
+    assert j_turn.rolled_over and s.max_abs_ltr_true == 1.0
+    assert s.lead_time_s is not None and s.lead_time_s > 0.2
+    assert not s.false_alarm_run and s.false_alarms == 0
+    assert s.convergence_s is not None and s.convergence_s < 0.5
+
+
+def test_ordinary_driving_gives_no_false_alarm(vehicle):
+    data = simulate("lane-change", seed=2)
+    s = score(vehicle, "smo", data, convergence=False)
+    assert s.false_alarm_run and s.false_alarms == 0 and s.max_level < WarningLevel.WARNING
+    assert s.lead_time_s is None
+    assert 0 < s.fn_nrmse_max < 0.1 and s.ltr_rmse < 0.05
+
+
+def test_convergence_is_the_last_excursion():
+    t = np.arange(100) * 0.01
+    right = np.zeros((100, 6))
+    wrong = right.copy()
+    wrong[:30] = 10.0  # off until 0.29 s
+    wrong[50] = 0.5  # inside 1 % of Fc = 1 N: not an excursion
+    assert _convergence(right, wrong, t, np.full(6, 100.0)) == pytest.approx(0.30)
+    wrong[-1] = 10.0
+    assert _convergence(right, wrong, t, np.full(6, 100.0)) == np.inf
+
+
+def test_mismatched_parameters(vehicle):
+    heavy = mismatched(vehicle, sprung=1.2)
+    assert heavy.Ms == pytest.approx(1.2 * vehicle.Ms)
+    assert [a.mu_kg for a in heavy.axles] == [a.mu_kg for a in vehicle.axles]
+    stiff = mismatched(vehicle, susp=0.8)
+    assert stiff.axles[2].ks == pytest.approx(0.8 * vehicle.axles[2].ks)
+    assert mismatched(vehicle, h_cg=0.85).h_cg == pytest.approx(0.85 * vehicle.h_cg)
+
+
+def test_eval_cli_json_contract():
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "eval",
+            "--scenarios",
+            "pothole",
+            "--estimators",
+            "smo,naive",
+            "--quick",
+            "--no-robustness",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    rows = out["scenarios"]
+    assert [(x["name"], x["estimator"]) for x in rows] == [("pothole", "smo"), ("pothole", "naive")]
+    for key in ("fn_nrmse_max", "ltr_rmse", "lead_time_s", "false_alarms", "step_us"):
+        assert key in rows[0]
+    assert set(out["summary"]) == {"smo", "naive"}
+    bad = subprocess.run(
+        [sys.executable, "-m", "service.cli", "eval", "--estimators", "kalman"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 2 and "unknown estimator 'kalman'" in bad.stderr
