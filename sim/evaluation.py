@@ -51,6 +51,8 @@ FALSE_ALARM_LTR = 0.6
 CONVERGED_FRACTION = 0.01
 WRONG_START = np.array([0.01] * 6 + [0.005, 0.01] + [0.1] * 6 + [0.05, 0.02])
 """Offsets of the wrong initial state: q̂ [m, m, rad] then q̂̇ [m/s, m/s, rad/s]."""
+CONVERGENCE_WINDOW_S = 10.0
+"""The wrong-start run covers only the first seconds of a run [s]."""
 QUICK_S = 60.0
 """``--quick`` caps every run at this length [s] (normal-mix included)."""
 
@@ -92,18 +94,23 @@ class _Run:
 
 
 def _run_chain(
-    vehicle: Vehicle, estimator: str, data: EstimationData, x0: np.ndarray | None = None
+    vehicle: Vehicle,
+    estimator: str,
+    data: EstimationData,
+    x0: np.ndarray | None = None,
+    n: int | None = None,
 ) -> _Run:
+    """Run the whole chain over the first n measurements (default: all)."""
     pipe = RolloverPipeline(vehicle, estimator)
     if x0 is not None:
         pipe.estimator.reset(x0)
-    n = len(data.measurements)
+    n = len(data.measurements) if n is None else min(n, len(data.measurements))
     fn = np.empty((n, 6))
     la = np.empty((n, 3))
     lv = np.empty(n)
     levels = np.empty(n, int)
     t = np.empty(n)
-    for k, m in enumerate(data.measurements):
+    for k, m in enumerate(data.measurements[:n]):
         r = pipe.step(m, 0.01)
         fn[k] = r.estimate.fn
         la[k] = r.estimate.ltr_axles
@@ -146,9 +153,10 @@ def score(
     conv = None
     if convergence:
         x0 = np.concatenate([data.measurements[0].q, np.zeros(8)]) + WRONG_START
-        wrong = _run_chain(vehicle, estimator, data, x0=x0)
-        right = run
-        conv = _convergence(right.fn, wrong.fn, run.t, fc)
+        n = round(CONVERGENCE_WINDOW_S / 0.01)
+        wrong = _run_chain(vehicle, estimator, data, x0=x0, n=n)
+        k = len(wrong.t)
+        conv = _convergence(run.fn[:k], wrong.fn, run.t[:k], fc)
     return Score(
         name=data.name,
         estimator=estimator,
