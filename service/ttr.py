@@ -91,6 +91,7 @@ from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 from numba import njit
 
+from service.derived import quasi_static
 from service.errors import ConfigError
 from service.estimator import Estimate
 from service.model import CT, FC, GEO, IZ, KT, N_DOF, S, Y, derivatives, model_arrays
@@ -102,6 +103,8 @@ SOURCE_MODEL = "model"
 SOURCE_TREND = "trend"
 SOURCE_NONE = "none"
 _WARN_EVERY_S = 10.0
+SCREEN_LTR = 0.5
+"""The model is always run once some |LTR_j| reaches this (the Caution level) [-]."""
 """Rate limit of the divergence warning in the real-time loop [s]."""
 
 
@@ -256,7 +259,11 @@ class TtrConfig:
     measurement [-]; trend_psd: spectral density of the LTR trend filter [1/s³];
     trend_sigmas: a rise must exceed this many σ of the rate estimate [-];
     trend_min_rate: and this rate [1/s]; trend_min_ltr: the trend gives a TTR only
-    for groups with |LTR_j| at least this [-].
+    for groups with |LTR_j| at least this [-]; screen_overshoot: the model is not run
+    (TTR none) while every |LTR_j| is below the Caution level 0.5 and even this
+    multiple of the quasi-static LTR at the largest a_y the prediction could
+    extrapolate to stays below 1 [-] (a step response overshoots its steady value by
+    less than 2×; 0 runs the model every time).
     """
 
     horizon_s: float = 3.0
@@ -275,6 +282,7 @@ class TtrConfig:
     trend_sigmas: float = 3.0
     trend_min_rate: float = 0.02
     trend_min_ltr: float = 0.3
+    screen_overshoot: float = 2.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -290,7 +298,13 @@ class TtrConfig:
                 continue
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ConfigError(f"{key} must be a finite number, got {v!r}")
-            if f.name in ("ay_extrapolate_s", "trend_min_rate", "fine_s", "trend_min_ltr"):
+            if f.name in (
+                "ay_extrapolate_s",
+                "trend_min_rate",
+                "fine_s",
+                "trend_min_ltr",
+                "screen_overshoot",
+            ):
                 if v < 0:
                     raise ConfigError(f"{key} must be >= 0, got {v!r}")
             elif v <= 0:
@@ -483,6 +497,8 @@ class TtrPredictor:
         self._geo = arrays.wheel[:, S] * arrays.wheel[:, GEO]
         self._kt = arrays.wheel[:, KT].copy()
         self._y = arrays.wheel[:, Y].copy()
+        self._ltr_per_ay = float(np.max(np.abs(quasi_static(vehicle, 1.0)[1])))
+        """Quasi-static |LTR| of the worst group per m/s² of a_y [s²/m] (MODEL.md §4)."""
         self.trend = LtrTrend(cfg)
         self.ay_filter = TrendFilter(
             1, cfg.ay_noise, cfg.ay_psd, value_sigma0=cfg.ay_noise, rate_sigma0=1.0
@@ -529,6 +545,14 @@ class TtrPredictor:
         if ay * rate <= 0.0:
             return 0.0
         return max(-cfg.ay_rate_max, min(cfg.ay_rate_max, rate))
+
+    def _far_from_rollover(self, e: Estimate, ay: float) -> bool:
+        """True when no rollover is possible within the horizon (``screen_overshoot``)."""
+        cfg = self.config
+        if cfg.screen_overshoot <= 0.0 or not np.all(np.abs(e.ltr_axles) < SCREEN_LTR):
+            return False
+        reach = min(cfg.ay_limit, abs(ay) + abs(self.extrapolation_rate(ay)) * cfg.ay_extrapolate_s)
+        return cfg.screen_overshoot * reach * self._ltr_per_ay < 1.0
 
     def predict_model(
         self, q: np.ndarray, qd: np.ndarray, u: np.ndarray, ay: float, ay_rate: float = 0.0
@@ -580,7 +604,10 @@ class TtrPredictor:
         ay_now = self.ay_filter.value(0) if self.ay_filter.started else ay
         u = self._road(estimate, ay_now) if usable else None
         result = math.nan
-        if u is not None:
+        if u is not None and self._far_from_rollover(estimate, ay_now):
+            result = math.inf
+            self._model_ttr, self._model_t = result, estimate.t
+        elif u is not None:
             if self._cycle % cfg.model_every == 0 or not math.isfinite(self._model_t):
                 result = self.predict_model(q, qd, u, ay_now, self.extrapolation_rate(ay_now))
                 if math.isfinite(result) or math.isinf(result):

@@ -275,3 +275,26 @@ def test_horizon_caps_the_prediction(vehicle, srt):
 def test_default_vehicle_file_loads(vehicle):
     """The packaged file (with or without a [warning] table) gives a working predictor."""
     assert TtrPredictor(load_vehicle(ROOT / "service" / "vehicle.toml")).config.horizon_s > 0
+
+
+def test_screen_skips_the_model_only_far_from_rollover(vehicle, srt):
+    """Straight driving: the model is not run (no cost), TTR none. At 0.45·SRT the
+    screen (2 × quasi-static LTR < 1) fails and the model runs; at a Caution-level
+    LTR it always runs."""
+    fn = model_arrays(vehicle).wheel[:, FC]
+    pred = TtrPredictor(vehicle)
+    for k in range(50):
+        assert (
+            pred.update(estimate_at(vehicle, k * DT, np.zeros(8), np.zeros(8), fn), 0.3, DT) is None
+        )
+    assert math.isnan(pred.model_us), "far from rollover the model never ran"
+    pred.update(estimate_at(vehicle, 0.5, np.zeros(8), np.zeros(8), fn), 0.55 * srt, DT)
+    assert math.isfinite(pred.model_us)
+    loaded = fn.copy()
+    loaded[4:] = [0.4 * fn[4], 1.6 * fn[5]]  # trailer LTR 0.6 at a_y ~ 0
+    cold = TtrPredictor(vehicle)
+    cold.update(estimate_at(vehicle, 0.0, np.zeros(8), np.zeros(8), loaded), 0.0, DT)
+    assert math.isfinite(cold.model_us)
+    off = TtrPredictor(vehicle, config=TtrConfig(screen_overshoot=0.0))
+    off.update(estimate_at(vehicle, 0.0, np.zeros(8), np.zeros(8), fn), 0.3, DT)
+    assert math.isfinite(off.model_us)
