@@ -10,12 +10,16 @@ from __future__ import annotations
 import logging
 import os
 import platform
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 from service.can import bench_decode
+from service.drivelog import read_topic_arrays
 from service.params import load_vehicle
-from sim.offline import simulate_scenario
+from service.topics import TOPICS
+from sim.offline import simulate_scenario, write_drive
 from sim.scenarios import get_scenario
 
 log = logging.getLogger(__name__)
@@ -36,17 +40,40 @@ def machine() -> str:
 
 
 def bench_sim(quick: bool = False) -> dict[str, float]:
-    """sim_realtime_factor: plant, road and inputs of ``normal-mix`` (1 h, quick: 5 min)."""
+    """The simulator on ``normal-mix`` (1 h; quick: 5 min), after a 20 s warm-up run.
+
+    ``sim_realtime_factor`` [-] is end to end, what ``rollover sim --out`` does:
+    road, manoeuvre, plant, sensors, CAN frames, ``/truth`` and ``/can/tx``
+    written to an MCAP drive log in a temporary directory, finished and
+    fsynced (``sim_hour_s`` [s]: the same as wall time per simulated hour).
+    ``plant_realtime_factor`` [-] is the plant with its road and inputs alone,
+    no sinks. ``sim_log_mb_per_hour`` [MB, 10⁶ B] is the size of the drive log
+    per simulated hour; ``sim_log_read_truth_msgs_per_s`` [1/s] reads every
+    ``/truth`` field of that log back through the bulk path of analysis
+    (:func:`service.drivelog.read_topic_arrays`).
+    """
     vehicle = load_vehicle()
     scenario = get_scenario("normal-mix")
-    simulate_scenario(scenario.build(0, 20.0), vehicle, [])  # compile / warm caches
     duration = 300.0 if quick else 3600.0
-    t0 = time.perf_counter()
-    summary = simulate_scenario(scenario.build(0, duration), vehicle, [])
-    elapsed = time.perf_counter() - t0  # includes building the road and the manoeuvre
+    with tempfile.TemporaryDirectory(prefix="rollover-bench-") as tmp:
+        out = Path(tmp) / "normal-mix.mcap"
+        write_drive(scenario.build(0, 20.0), vehicle, out)  # compile / warm caches
+        t0 = time.perf_counter()
+        plant = simulate_scenario(scenario.build(0, duration), vehicle, [])
+        plant_elapsed = time.perf_counter() - t0  # includes building the road and the manoeuvre
+        t0 = time.perf_counter()
+        summary = write_drive(scenario.build(0, duration), vehicle, out)
+        elapsed = time.perf_counter() - t0
+        size_mb = out.stat().st_size / 1e6
+        t0 = time.perf_counter()
+        truth = read_topic_arrays(out, "/truth", list(TOPICS["/truth"].schema["properties"]))
+        read_elapsed = time.perf_counter() - t0
     return {
         "sim_realtime_factor": summary.simulated_s / elapsed,
         "sim_hour_s": elapsed * 3600.0 / summary.simulated_s,
+        "plant_realtime_factor": plant.simulated_s / plant_elapsed,
+        "sim_log_mb_per_hour": size_mb * 3600.0 / summary.simulated_s,
+        "sim_log_read_truth_msgs_per_s": len(truth["log_time_ns"]) / read_elapsed,
     }
 
 

@@ -1,19 +1,38 @@
 """The drive log: an MCAP file of JSON messages on the topics of :mod:`service.topics`.
 
-:class:`DriveLogWriter` wraps mcap's :class:`~mcap.writer.Writer` the way its
-lifecycle asks (start → register → add → finish) as a context manager, and
-bounds what a crash can lose: a background thread ends the open chunk and
-fsyncs the file every ``flush_interval_s`` of wall-clock time, and a chunk is
-also ended (and synced) as soon as it reaches ``chunk_size``. A process killed
-with SIGKILL therefore loses at most the last ``flush_interval_s`` of
-messages; a power cut, that plus one fsync.
+:class:`DriveLogWriter` has the lifecycle of mcap's :class:`~mcap.writer.Writer`
+(start → register → add → finish) as a context manager, and bounds what a
+crash can lose: a background thread ends the open chunk and fsyncs the file
+every ``flush_interval_s`` of wall-clock time, and a chunk is also ended (and
+synced) as soon as it reaches ``chunk_size``. A process killed with SIGKILL
+therefore loses at most the last ``flush_interval_s`` of messages; a power
+cut, that plus one fsync.
+
+The file is laid out exactly as mcap's ``Writer`` lays it out (schema and
+channel records in the chunk after their registration, a message index per
+channel after each chunk, metadata outside chunks, the summary with repeated
+schemas and channels, statistics, chunk and metadata indexes and summary
+offsets), and every record but the message records is written by mcap's own
+record classes (:mod:`mcap.records`); with lz4 or no compression the bytes
+are mcap's (a test). Message records are packed here in bulk:
+``Writer.add_message`` costs about 5 µs a message (a dataclass and six
+``struct.pack`` calls per record, an index entry as a tuple), a quarter of
+the simulator's time budget at its 510 messages per simulated second; one
+``struct.pack`` and a few list appends cost about 0.3 µs. zstd runs at level
+1, not mcap's 3: on drive logs it is twice as fast (3 against 6 ms per 1 MB
+chunk) and compresses better (3.5:1 against 3.2:1). Messages are JSON by
+orjson (about 1 µs for a ``/truth`` message; the stdlib encoder took 20 µs).
+:meth:`DriveLogWriter.write_many` appends a batch under one lock, and
+:meth:`DriveLogWriter.write_encoded` a batch already encoded by
+:func:`encode_json`.
 
 :class:`DriveLogReader` reads a finished file through its summary and chunk
 index, and salvages an unfinished, truncated or damaged one by a sequential
 scan: every complete chunk that passes its CRC is returned, a ``logging``
 warning says how much was recovered, and truncation never raises.
 :func:`read_topic_arrays` is the bulk path for offline analysis (one topic,
-NumPy columns).
+NumPy columns); in a finished file it picks that topic's messages out of each
+chunk through the message indexes instead of walking every record.
 
 Times: ``log_time_ns`` is integer nanoseconds on the caller's timebase
 (monotonic for the service); message fields follow CLI.md (SI units).
@@ -22,7 +41,6 @@ Times: ``log_time_ns`` is integer nanoseconds on the caller's timebase
 import io
 import json
 import logging
-import math
 import os
 import struct
 import threading
@@ -30,18 +48,31 @@ import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal, Self
+from typing import IO, Any, Literal, Self
 
 import lz4.frame
 import numpy as np
+import orjson
 import zstandard
-from mcap.data_stream import ReadDataStream
+from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Metadata
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from mcap.summary import Summary
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+from mcap.writer import LIBRARY_IDENTIFIER
 
 from service import __version__
 from service.errors import LogError
@@ -50,41 +81,307 @@ from service.topics import MESSAGE_ENCODING, SCHEMA_ENCODING, TOPICS
 logger = logging.getLogger(__name__)
 
 Compression = Literal["zstd", "lz4", "none"]
-_COMPRESSION = {
-    "zstd": CompressionType.ZSTD,
-    "lz4": CompressionType.LZ4,
-    "none": CompressionType.NONE,
-}
+_COMPRESSIONS = ("zstd", "lz4", "none")
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD = struct.Struct("<BQ")  # every record: opcode, length of the body [bytes]
 _MESSAGE = struct.Struct("<H4xQ")  # message body: channel id, (sequence), log time [ns]
 _MESSAGE_HEAD = 22  # message body bytes before the data: channel 2, sequence 4, times 8 + 8
+_MESSAGE_RECORD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish time
 _CHUNK_HEAD = struct.Struct("<16xQII")  # chunk body: (start, end), uncompressed size, CRC, len
 _FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary start, summary offset start, CRC
 _KNOWN_OPCODES = frozenset(Opcode)
-_NO_SIZE_TRIGGER = 2**62  # mcap's own chunk-size trigger is off: DriveLogWriter ends chunks
 
-
-def _nonfinite_to_null(value: Any) -> Any:
-    """``value`` with every NaN and ±∞ replaced by None (JSON has no such numbers)."""
-    if isinstance(value, float | np.floating):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {key: _nonfinite_to_null(item) for key, item in value.items()}
-    if isinstance(value, list | tuple | np.ndarray):
-        return [_nonfinite_to_null(item) for item in value]
-    return value
+_JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 
 
 def _json_default(value: Any) -> Any:
-    """JSON form of the NumPy values a caller may pass (arrays, scalars)."""
+    """JSON form of the NumPy values orjson does not take directly (strided arrays, float16…)."""
     if isinstance(value, np.ndarray | np.generic):
         return value.tolist()
     raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
-_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_json_default)
+def encode_json(message: Mapping[str, Any]) -> bytes:
+    """The JSON bytes of a message as the drive log stores them.
+
+    NumPy arrays and scalars are allowed; NaN and ±∞ become ``null`` (JSON has
+    no such numbers; orjson writes them so). Keys that are not ``str`` are
+    written as strings, as the stdlib encoder does (a slower retry).
+
+    :raises TypeError: a value JSON cannot hold (``orjson.JSONEncodeError``).
+    """
+    try:
+        return orjson.dumps(message, default=_json_default, option=_JSON_OPTIONS)
+    except orjson.JSONEncodeError:
+        return orjson.dumps(
+            message, default=_json_default, option=_JSON_OPTIONS | orjson.OPT_NON_STR_KEYS
+        )
+
+
+class _BadLogTime(ValueError):
+    """A log time that an MCAP message record cannot hold (channel id, the time)."""
+
+
+class _McapFile:
+    """The record layer of a chunked MCAP file, laid out as mcap's ``Writer`` does.
+
+    Not thread-safe (the :class:`DriveLogWriter` lock guards it). The open
+    chunk is a list of record byte strings, ``chunk_bytes`` its size [bytes,
+    uncompressed] and ``message_bytes`` the part of it in message records (what
+    a chunk's size limit counts). :meth:`add_messages` packs message records;
+    the channel, log time and offset of each go into three lists, from which
+    :meth:`end_chunk` writes the message index of every channel.
+    """
+
+    def __init__(self, stream: IO[bytes], compression: Compression, profile: str, library: str):
+        self._stream = stream
+        self._compression = "" if compression == "none" else compression
+        self._compress = {
+            "zstd": zstandard.ZstdCompressor(level=1).compress,
+            "lz4": lz4.frame.compress,
+            "none": None,
+        }[compression]
+        self.chunk_bytes = 0
+        self.message_bytes = 0
+        self._parts: list[bytes] = []
+        self._chunk_channels: list[int] = []
+        self._chunk_times: list[int] = []
+        self._chunk_offsets: list[int] = []
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._channel_counts: dict[int, int] = {}
+        self._message_count = 0
+        self._start_ns = 0
+        self._end_ns = 0
+        self._metadata_count = 0
+        stream.write(MAGIC)
+        self._write_records(Header(profile, library))
+
+    def _write_records(self, *records: Any) -> int:
+        """Write records outside any chunk; their total length [bytes]."""
+        builder = RecordBuilder()
+        for record in records:
+            record.write(builder)
+        data = builder.end()
+        self._stream.write(data)
+        return len(data)
+
+    def _add_to_chunk(self, record: Any) -> None:
+        builder = RecordBuilder()
+        record.write(builder)
+        data = builder.end()
+        self._parts.append(data)
+        self.chunk_bytes += len(data)
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        """A new schema (its record goes into the open chunk); its id, from 1."""
+        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        self._add_to_chunk(schema)
+        return schema.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+        """A new channel (its record goes into the open chunk); its id, from 1."""
+        channel = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            metadata={},
+            schema_id=schema_id,
+        )
+        self._channels.append(channel)
+        self._add_to_chunk(channel)
+        return channel.id
+
+    @property
+    def chunk_messages(self) -> int:
+        """Messages in the open chunk."""
+        return len(self._chunk_offsets)
+
+    def add_messages(
+        self,
+        channel_ids: Sequence[int],
+        log_times_ns: Sequence[int],
+        data: Sequence[bytes],
+        start: int,
+        limit: int,
+    ) -> int:
+        """Append message records ``start``, ``start + 1``, … (publish time = log time [ns]).
+
+        Stops after the message that brings ``message_bytes`` to ``limit``
+        (the caller ends the chunk) or after the last; returns the index of the
+        next message to add.
+
+        :raises _BadLogTime: a log time that is not an integer in 0 ≤ t < 2⁶⁴;
+            the messages before it are added.
+        """
+        pack = _MESSAGE_RECORD.pack
+        append = self._parts.append
+        offsets = self._chunk_offsets
+        position = self.chunk_bytes
+        message_bytes = self.message_bytes
+        end = start
+        try:  # channel_ids may be the shorter (a prefix up to a bad topic)
+            for channel_id, log_time_ns, payload in zip(
+                channel_ids[start:], log_times_ns[start:], data[start:], strict=False
+            ):
+                append(
+                    pack(
+                        Opcode.MESSAGE,
+                        _MESSAGE_HEAD + len(payload),
+                        channel_id,
+                        0,
+                        log_time_ns,
+                        log_time_ns,
+                    )
+                )
+                append(payload)
+                offsets.append(position)
+                size = _MESSAGE_RECORD.size + len(payload)
+                position += size
+                message_bytes += size
+                end += 1
+                if message_bytes >= limit:
+                    break
+        except struct.error as exc:
+            raise _BadLogTime(channel_ids[end], log_times_ns[end]) from exc
+        finally:
+            self._chunk_channels += channel_ids[start:end]
+            self._chunk_times += log_times_ns[start:end]
+            self.chunk_bytes = position
+            self.message_bytes = message_bytes
+        return end
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record, outside any chunk, and its index entry."""
+        offset = self._stream.tell()
+        length = self._write_records(Metadata(name=name, metadata=data))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+        self._metadata_count += 1
+
+    def end_chunk(self) -> None:
+        """Write the open chunk and its message indexes, if it holds a message.
+
+        Schema and channel records registered since the last chunk stay in the
+        open chunk until a message follows them, as in mcap's ``Writer``.
+        """
+        if not self._chunk_offsets:
+            return
+        records = b"".join(self._parts)
+        channels = np.array(self._chunk_channels, dtype=np.uint16)
+        times = np.array(self._chunk_times, dtype=np.uint64)
+        at = np.array(self._chunk_offsets, dtype=np.uint64)
+        start_ns, end_ns = int(times.min()), int(times.max())
+        compressed = self._compress(records) if self._compress is not None else records
+        chunk = Chunk(
+            compression=self._compression,
+            data=compressed,
+            message_start_time=start_ns,
+            message_end_time=end_ns,
+            uncompressed_crc=zlib.crc32(records),
+            uncompressed_size=len(records),
+        )
+        chunk_start = self._stream.tell()
+        chunk_length = self._write_records(chunk)
+        index_start = self._stream.tell()
+        offsets: dict[int, int] = {}
+        index_parts = []
+        position = index_start
+        ids, first = np.unique(channels, return_index=True)
+        for channel_id in ids[np.argsort(first)].tolist():  # in order of first message
+            mine = channels == channel_id
+            body = np.column_stack((times[mine], at[mine])).astype("<u8").tobytes()
+            head = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), channel_id, len(body))
+            offsets[channel_id] = position
+            position += len(head) + len(body)
+            index_parts += (head, body)
+            self._channel_counts[channel_id] = (
+                self._channel_counts.get(channel_id, 0) + len(body) // 16
+            )
+        self._stream.write(b"".join(index_parts))
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=start_ns,
+                message_end_time=end_ns,
+                chunk_start_offset=chunk_start,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=position - index_start,
+                compression=self._compression,
+                compressed_size=len(compressed),
+                uncompressed_size=len(records),
+            )
+        )
+        if self._message_count == 0:
+            self._start_ns, self._end_ns = start_ns, end_ns
+        else:
+            self._start_ns = min(self._start_ns, start_ns)
+            self._end_ns = max(self._end_ns, end_ns)
+        self._message_count += len(self._chunk_offsets)
+        self._parts = []
+        self._chunk_channels = []
+        self._chunk_times = []
+        self._chunk_offsets = []
+        self.chunk_bytes = 0
+        self.message_bytes = 0
+
+    def finish(self) -> None:
+        """End the chunk; write the data end, the summary, the footer and the closing magic."""
+        self.end_chunk()
+        self._write_records(DataEnd(data_section_crc=0))
+        summary_start = self._stream.tell()
+        statistics = Statistics(
+            message_count=self._message_count,
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=0,
+            metadata_count=self._metadata_count,
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._start_ns,
+            message_end_time=self._end_ns,
+            channel_message_counts=dict(self._channel_counts),
+        )
+        groups: list[tuple[int, Sequence[Any]]] = [
+            (Opcode.SCHEMA, self._schemas),
+            (Opcode.CHANNEL, self._channels),
+            (Opcode.STATISTICS, [statistics]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.ATTACHMENT_INDEX, []),
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        ]
+        builder = RecordBuilder()
+        offsets = []
+        for opcode, records in groups:
+            group_start = builder.count
+            for record in records:
+                record.write(builder)
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + group_start,
+                    group_length=builder.count - group_start,
+                )
+            )
+        summary_offset_start = summary_start + builder.count
+        for offset in offsets:
+            offset.write(builder)
+        summary = builder.end()
+        footer_head = struct.pack(  # the summary CRC covers the footer up to the CRC itself
+            "<BQQQ", Opcode.FOOTER, _FOOTER.size - _RECORD.size, summary_start, summary_offset_start
+        )
+        crc = zlib.crc32(footer_head, zlib.crc32(summary))
+        self._stream.write(summary)
+        self._write_records(
+            Footer(
+                summary_start=summary_start,
+                summary_offset_start=summary_offset_start,
+                summary_crc=crc,
+            )
+        )
+        self._stream.write(MAGIC)
 
 
 class DriveLogWriter:
@@ -92,8 +389,8 @@ class DriveLogWriter:
 
     :param path: the ``.mcap`` file to create (truncated if it exists).
     :param compression: chunk compression, ``"zstd"``, ``"lz4"`` or ``"none"``.
-    :param chunk_size: a chunk is ended once its uncompressed messages reach
-        this size [bytes].
+    :param chunk_size: a chunk is ended once its uncompressed message records
+        reach this size [bytes].
     :param flush_interval_s: the open chunk is ended and the file fsynced at
         least this often [s of wall-clock time]; the most a crash can lose.
     :param profile: the MCAP header profile.
@@ -113,7 +410,7 @@ class DriveLogWriter:
         profile: str = "rollover",
     ) -> None:
         self.path = Path(path)
-        if compression not in _COMPRESSION:
+        if compression not in _COMPRESSIONS:
             raise LogError(f"{self.path}: unknown compression {compression!r}")
         if chunk_size <= 0 or not flush_interval_s > 0:
             raise LogError(
@@ -126,13 +423,10 @@ class DriveLogWriter:
             self._file = open(self.path, "wb")  # noqa: SIM115 -- closed by finish()
         except OSError as exc:
             raise LogError(f"{self.path}: cannot create drive log: {exc.strerror}") from exc
-        self._writer = Writer(
-            self._file, chunk_size=_NO_SIZE_TRIGGER, compression=_COMPRESSION[compression]
-        )
-        self._writer.start(profile, f"rollover-warning/{__version__} {LIBRARY_IDENTIFIER}")
+        library = f"rollover-warning/{__version__} {LIBRARY_IDENTIFIER}"
+        self._mcap = _McapFile(self._file, compression, profile, library)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._chunk_bytes = 0  # message bytes in the open chunk
         self._unsynced = False  # bytes handed to the OS but not yet fsynced
         self._closed = False
         self._error: OSError | None = None  # raised from the sync thread
@@ -162,28 +456,84 @@ class DriveLogWriter:
         schemas mark the fields where that is expected (``"default": null``).
 
         :param topic: one of :data:`service.topics.TOPICS`.
-        :param log_time_ns: log (and publish) time [ns], 0 ≤ t < 2⁶⁴.
+        :param log_time_ns: log (and publish) time [ns], an integer 0 ≤ t < 2⁶⁴.
         :raises LogError: unknown topic, bad time, a value JSON cannot hold,
             a closed writer or a failed disk write.
         """
-        try:
+        self.write_many(((topic, log_time_ns, message),))
+
+    def write_many(self, messages: Iterable[tuple[str, int, Mapping[str, Any]]]) -> None:
+        """Append ``(topic, log_time_ns, message)`` items in order, as :meth:`write` does each.
+
+        One lock and one pass for the batch, and a chunk may end inside it as
+        between :meth:`write` calls. On an error (see :meth:`write`) the items
+        before the bad one are written, the rest are not.
+        """
+        topics: list[str] = []
+        log_times: list[int] = []
+        data: list[bytes] = []
+        error: LogError | None = None
+        for topic, log_time_ns, message in messages:
             try:
-                text = _ENCODER.encode(message)
-            except ValueError:  # a NaN or ±∞: rare, so only then walk the message
-                text = _ENCODER.encode(_nonfinite_to_null(message))
-        except (TypeError, ValueError, RecursionError) as exc:
-            raise LogError(f"{self.path}: message on {topic} is not valid JSON: {exc}") from exc
-        data = text.encode()
-        if not 0 <= log_time_ns < 2**64:
-            raise LogError(f"{self.path}: log time {log_time_ns} ns on {topic} is out of range")
+                encoded = encode_json(message)
+            except (TypeError, ValueError, RecursionError) as exc:
+                error = LogError(f"{self.path}: message on {topic} is not valid JSON: {exc}")
+                error.__cause__ = exc
+                break
+            topics.append(topic)
+            log_times.append(log_time_ns)
+            data.append(encoded)
+        self.write_encoded(topics, log_times, data)
+        if error is not None:
+            raise error
+
+    def write_encoded(
+        self, topics: str | Sequence[str], log_times_ns: Sequence[int], data: Sequence[bytes]
+    ) -> None:
+        """Append messages already encoded by :func:`encode_json`: ``data[i]`` at
+        ``log_times_ns[i]`` [ns] on ``topics[i]`` (or all on ``topics``, one topic).
+
+        The bulk path of the simulator: a producer that encodes each message
+        as it builds it keeps no Python containers alive for the batch, so
+        the garbage collector stays idle. The bytes are not checked here.
+
+        :raises LogError: as :meth:`write`; the messages before the bad one are written.
+        """
+        if isinstance(topics, str):
+            topics = [topics] * len(data)
+        if not len(topics) == len(log_times_ns) == len(data):
+            raise LogError(
+                f"{self.path}: {len(topics)} topics, {len(log_times_ns)} times and "
+                f"{len(data)} messages"
+            )
         with self._lock:
             self._check_open()
-            channel_id = self._channels.get(topic) or self._register(topic)
-            self._writer.add_message(channel_id, log_time_ns, data, log_time_ns)
-            self._chunk_bytes += len(data) + _RECORD.size + _MESSAGE_HEAD
-            if self._chunk_bytes >= self._chunk_size:
-                self._end_chunk()
-                self._sync_now.set()
+            channels = self._channels
+            error: LogError | None = None
+            channel_ids: list[int] = []
+            try:
+                for topic in topics:
+                    channel_ids.append(channels.get(topic) or self._register(topic))
+            except LogError as exc:
+                error = exc  # the messages before it are written
+            done = 0
+            while done < len(channel_ids):
+                try:
+                    done = self._mcap.add_messages(
+                        channel_ids, log_times_ns, data, done, self._chunk_size
+                    )
+                except _BadLogTime as exc:
+                    channel_id, bad = exc.args
+                    topic = next(t for t, i in channels.items() if i == channel_id)
+                    raise LogError(
+                        f"{self.path}: log time {bad!r} ns on {topic} is out of range "
+                        "(an integer 0 ≤ t < 2⁶⁴)"
+                    ) from exc
+                if self._mcap.message_bytes >= self._chunk_size:
+                    self._end_chunk()
+                    self._sync_now.set()
+            if error is not None:
+                raise error
 
     def write_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Add a metadata record (e.g. ``"scenario"`` → ``{"name": …, "seed": …}``); synced at once.
@@ -194,8 +544,12 @@ class DriveLogWriter:
             raise LogError(f"{self.path}: metadata {name!r} must map str to str: {data!r}")
         with self._lock:
             self._check_open()
-            self._writer.add_metadata(name, dict(data))  # written outside any chunk
-            self._file.flush()
+            try:
+                self._mcap.add_metadata(name, dict(data))  # written outside any chunk
+                self._file.flush()
+            except OSError as exc:
+                self._error = exc
+                raise LogError(f"{self.path}: drive log write failed: {exc.strerror}") from exc
             self._unsynced = True
         self._sync_now.set()
 
@@ -217,7 +571,7 @@ class DriveLogWriter:
         self._sync_now.set()
         self._syncer.join()
         try:
-            self._writer.finish()
+            self._mcap.finish()
             self._file.flush()
             os.fsync(self._file.fileno())
         except OSError as exc:
@@ -239,24 +593,20 @@ class DriveLogWriter:
         schema_id = self._schemas.get(spec.schema_name)
         if schema_id is None:
             schema = json.dumps(spec.schema, separators=(",", ":")).encode()
-            schema_id = self._writer.register_schema(spec.schema_name, SCHEMA_ENCODING, schema)
+            schema_id = self._mcap.register_schema(spec.schema_name, SCHEMA_ENCODING, schema)
             self._schemas[spec.schema_name] = schema_id
-        channel_id = self._writer.register_channel(topic, MESSAGE_ENCODING, schema_id)
+        channel_id = self._mcap.register_channel(topic, MESSAGE_ENCODING, schema_id)
         self._channels[topic] = channel_id
         return channel_id
 
     def _end_chunk(self) -> None:
-        """End the open chunk (if it holds a message) and hand every byte to the OS; lock held.
-
-        ``Writer.flush()`` (mcap ≥ 1.6) is the one way mcap's Python writer ends a
-        chunk before its size trigger; it also flushes the file object.
-        """
+        """End the open chunk (if it holds a message) and hand every byte to the OS; lock held."""
         try:
-            self._writer.flush()
+            self._mcap.end_chunk()
+            self._file.flush()
         except OSError as exc:
             self._error = exc
             raise LogError(f"{self.path}: drive log write failed: {exc.strerror}") from exc
-        self._chunk_bytes = 0
         self._unsynced = True
 
     def _fsync(self, fd: int) -> None:
@@ -279,7 +629,7 @@ class DriveLogWriter:
                 if self._closed or self._error is not None:
                     return
                 try:
-                    if self._chunk_bytes and not chunk_full:
+                    if self._mcap.chunk_messages and not chunk_full:
                         self._end_chunk()
                 except LogError:
                     logger.exception("%s: drive log sync failed; writes will fail", self.path)
@@ -415,7 +765,7 @@ class DriveLogReader:
         """Yield ``(topic, log_time_ns, message)`` for every message (on ``topics``, if given)."""
         for batch in self._chunks(topics):
             for topic, log_time, data in batch:
-                yield topic, log_time, json.loads(data)
+                yield topic, log_time, orjson.loads(data)
 
     def topics(self) -> dict[str, int]:
         """Topic → number of messages (a salvaged file is scanned, without JSON decoding)."""
@@ -469,7 +819,7 @@ class DriveLogReader:
         parts: dict[str, list[np.ndarray]] = {field: [] for field in fields}
         for batch in self._chunks([topic]):
             times.extend(log_time for _, log_time, _ in batch)
-            decoded = json.loads(b"[" + b",".join(data for _, _, data in batch) + b"]")
+            decoded = orjson.loads(b"[" + b",".join(data for _, _, data in batch) + b"]")
             for field, (dtype, shape) in layout.items():
                 # one array per chunk: keeps few Python objects alive (the GC stays cheap)
                 try:
@@ -580,22 +930,51 @@ class DriveLogReader:
     def _indexed_chunks(
         self, summary: Summary, wanted: frozenset[str] | None
     ) -> Iterator[list[tuple[str, int, bytes]]]:
-        """Chunks found through the index, skipping those without a wanted channel."""
+        """Chunks found through the index, skipping those without a wanted channel.
+
+        With ``wanted`` topics, a chunk's messages are picked through its
+        message index (no walk over the records of other topics, e.g. the
+        /can/tx frames between /truth samples); a message index that does not
+        match the chunk's records (it is outside every CRC) falls back to the
+        walk, with a warning.
+        """
         channels = {ch.id: ch.topic for ch in summary.channels.values()}
         wanted_ids = None if wanted is None else {i for i, t in channels.items() if t in wanted}
         for index in sorted(summary.chunk_indexes, key=lambda i: i.chunk_start_offset):
             offsets = index.message_index_offsets
             if wanted_ids is not None and offsets and wanted_ids.isdisjoint(offsets):
                 continue
+            use_index = wanted_ids is not None and bool(offsets)
             self._file.seek(index.chunk_start_offset)
-            record = self._file.read(index.chunk_length)
+            record = self._file.read(
+                index.chunk_length + (index.message_index_length if use_index else 0)
+            )
             try:
                 if len(record) < _RECORD.size or _RECORD.unpack_from(record) != (
                     Opcode.CHUNK,
                     index.chunk_length - _RECORD.size,
                 ):
                     raise _CorruptChunk("the index points to no chunk")
-                batch, _ = _chunk_messages(_decompress(record[_RECORD.size :]), channels, wanted)
+                records = _decompress(record[_RECORD.size : index.chunk_length])
+                batch = None
+                if use_index:
+                    assert wanted_ids is not None
+                    region_start = index.chunk_start_offset + index.chunk_length
+                    picks = {
+                        ch: at - region_start for ch, at in offsets.items() if ch in wanted_ids
+                    }
+                    batch = _indexed_messages(
+                        records, memoryview(record)[index.chunk_length :], picks, channels
+                    )
+                    if batch is None:
+                        logger.warning(
+                            "%s: message index of the chunk at byte %d does not match it; "
+                            "reading the chunk record by record",
+                            self.path,
+                            index.chunk_start_offset,
+                        )
+                if batch is None:
+                    batch, _ = _chunk_messages(records, channels, wanted)
             except _CorruptChunk as exc:
                 logger.warning(
                     "%s: chunk at byte %d (log time %d..%d ns) is corrupt (%s); skipped",
@@ -607,6 +986,61 @@ class DriveLogReader:
                 )
                 continue
             yield batch
+
+
+def _gather_u64(buffer: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The little-endian uint64 at each byte offset ``at`` of a uint8 ``buffer``."""
+    return buffer[at[:, None] + np.arange(8)].view("<u8").reshape(-1)
+
+
+def _indexed_messages(
+    records: bytes, region: memoryview, picks: dict[int, int], channels: dict[int, str]
+) -> list[tuple[str, int, bytes]] | None:
+    """The (topic, log time [ns], JSON bytes) of the messages of the channels in ``picks``
+    (channel id → offset [bytes] of its message index record in ``region``), in
+    file order; None when an index does not agree with the records (then walk them).
+    """
+    try:
+        parts = []
+        for channel_id, at in picks.items():
+            opcode, _, indexed_channel, length = struct.unpack_from("<BQHI", region, at)
+            if opcode != Opcode.MESSAGE_INDEX or indexed_channel != channel_id or length % 16:
+                return None
+            entries = np.frombuffer(region, "<u8", length // 8, at + 15).reshape(-1, 2)
+            parts.append((np.full(len(entries), channel_id, np.uint16), entries))
+    except (struct.error, ValueError):
+        return None
+    if not parts:
+        return []
+    channel = np.concatenate([c for c, _ in parts])
+    entries = np.concatenate([e for _, e in parts])
+    order = np.argsort(entries[:, 1], kind="stable")
+    channel, times, at = channel[order], entries[order, 0], entries[order, 1]
+    buffer = np.frombuffer(records, np.uint8)
+    if at.size and (at.max() > len(records) - _RECORD.size - _MESSAGE_HEAD):
+        return None
+    at = at.astype(np.intp)
+    opcode = buffer[at]
+    length = _gather_u64(buffer, at + 1)
+    channel_at = buffer[at + 9].astype(np.uint16) | (buffer[at + 10].astype(np.uint16) << 8)
+    log_time = _gather_u64(buffer, at + 15)
+    end = at + _RECORD.size + length.astype(np.intp)
+    if not (
+        np.all(opcode == Opcode.MESSAGE)
+        and np.all(channel_at == channel)
+        and np.all(log_time == times)
+        and np.all(length >= _MESSAGE_HEAD)
+        and np.all(end <= len(records))
+    ):
+        return None
+    start = at + _RECORD.size + _MESSAGE_HEAD
+    topics = [channels.get(c) for c in channel.tolist()]
+    if None in topics:
+        return None
+    return [
+        (topic, t, records[a:b])
+        for topic, t, a, b in zip(topics, times.tolist(), start.tolist(), end.tolist(), strict=True)
+    ]
 
 
 def read_topic_arrays(

@@ -3,7 +3,9 @@
 :class:`SensorFrameEncoder` takes what :meth:`sim.sensors.SensorModel.sample`
 returns for one plant chunk (per input message: send times [s] and signal
 values in the contract units of CAN.md) and turns it into the frames on the
-bus, bit-exact, through the project's codec (:class:`service.can.FrameEncoder`):
+bus, bit-exact, through the project's codec (the batch path
+:meth:`service.can.FrameEncoder.encode_many`, numpy over all frames of one
+message in the chunk, bit-identical to :meth:`~service.can.FrameEncoder.encode`):
 
 * every input message of CAN.md: ``SuspensionLevelTractor``,
   ``SuspensionLevelTrailer``, ``BodyMotion`` (these three with E2E Profile 1,
@@ -21,7 +23,9 @@ bus, bit-exact, through the project's codec (:class:`service.can.FrameEncoder`):
   lets them onto the bus). A frame's timestamp is the sensor's send time [s]
   (no bus transmission delay is added).
 
-Frames are :class:`service.topics.Frame` tuples, ready for
+:meth:`SensorFrameEncoder.encode_batch` gives a chunk's frames as columns
+(:class:`FrameBatch`); :meth:`SensorFrameEncoder.encode` as
+:class:`service.topics.Frame` tuples, ready for
 :func:`service.topics.frame_to_record` (``/can/tx``) or a python-can
 ``Message`` (:func:`to_can_message`, e.g. for a candump ``-L`` log).
 """
@@ -30,12 +34,15 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from typing import Final
 
 import can
 import numpy as np
+import numpy.typing as npt
 
 from service.can import CanDatabase, FrameEncoder
+from service.can.encoder import payload_bytes
 from service.errors import EncodeError
 from service.topics import Frame
 from sim.sensors import MessageSamples
@@ -50,6 +57,32 @@ INPUT_MESSAGES: Final = (
     "VDC2",
 )
 """The input messages of CAN.md, in table order."""
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FrameBatch:
+    """The frames of one chunk in bus order, as columns.
+
+    ``timestamps_s``: send times [s] (float64); ``arbitration_ids``: 29-bit
+    identifiers (int64); ``data``: the payloads. All frames are extended
+    data frames (no error frames).
+    """
+
+    timestamps_s: npt.NDArray[np.float64]
+    arbitration_ids: npt.NDArray[np.int64]
+    data: list[bytes]
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def frames(self) -> list[Frame]:
+        """The frames as :class:`~service.topics.Frame` tuples."""
+        return [
+            Frame(t, can_id, True, False, data)
+            for t, can_id, data in zip(
+                self.timestamps_s.tolist(), self.arbitration_ids.tolist(), self.data, strict=True
+            )
+        ]
 
 
 class SensorFrameEncoder:
@@ -97,32 +130,39 @@ class SensorFrameEncoder:
         [s], values in the DBC units). Raises :class:`EncodeError` for a
         message that is not sent or a signal the message does not have.
         """
-        keyed: list[tuple[float, int, int, bytes]] = []
+        return self.encode_batch(samples).frames()
+
+    def encode_batch(self, samples: Mapping[str, MessageSamples]) -> FrameBatch:
+        """:meth:`encode` as columns: the same frames in the same order."""
+        times: list[npt.NDArray[np.float64]] = []
+        ids: list[npt.NDArray[np.int64]] = []
+        seqs: list[npt.NDArray[np.int64]] = []
+        data: list[bytes] = []
         for name, ms in samples.items():
             if name not in self._ids:
                 raise EncodeError(
                     f"sensor samples of {name!r}, which is not sent (sent: {list(self.messages)})"
                 )
-            can_id = self._ids[name]
-            for seq, (t, data) in enumerate(
-                zip(ms.t.tolist(), self._payloads(name, ms), strict=True)
-            ):
-                keyed.append((t, can_id, seq, data))
-            self.frames_sent[name] += len(ms.t)
-        keyed.sort()
-        return [Frame(t, can_id, True, False, data) for t, can_id, _, data in keyed]
+            t = np.asarray(ms.t, dtype=np.float64)
+            data += payload_bytes(self._payloads(name, ms))
+            times.append(t)
+            ids.append(np.full(t.size, self._ids[name], dtype=np.int64))
+            seqs.append(np.arange(t.size, dtype=np.int64))
+            self.frames_sent[name] += t.size
+        if not data:
+            return FrameBatch(np.empty(0), np.empty(0, dtype=np.int64), [])
+        t_all, id_all = np.concatenate(times), np.concatenate(ids)
+        order = np.lexsort((np.concatenate(seqs), id_all, t_all))  # last key sorts first
+        return FrameBatch(t_all[order], id_all[order], [data[i] for i in order.tolist()])
 
-    def _payloads(self, name: str, ms: MessageSamples) -> list[bytes]:
+    def _payloads(self, name: str, ms: MessageSamples) -> npt.NDArray[np.uint8]:
         """Encode every frame of one message (E2E counters advance in send order)."""
         limits = self._limits[name]
         unknown = set(ms.values) - set(limits)
         if unknown:
             raise EncodeError(f"message {name} has no signal(s) {sorted(unknown)}")
-        names = list(ms.values)
-        columns = [self._saturate(name, s, ms.values[s], *limits[s]).tolist() for s in names]
-        rows = zip(*columns, strict=True) if names else (() for _ in range(len(ms.t)))
-        encode = self.encoder.encode
-        return [encode(name, dict(zip(names, row, strict=True)), fill_missing=True) for row in rows]
+        columns = {s: self._saturate(name, s, x, *limits[s]) for s, x in ms.values.items()}
+        return self.encoder.encode_many(name, columns, len(ms.t), fill_missing=True)
 
     def _saturate(
         self,

@@ -25,11 +25,11 @@ import numpy as np
 from can.io import CanutilsLogWriter
 
 from service.can import CanDatabase, load_database
-from service.drivelog import DriveLogWriter
+from service.drivelog import DriveLogWriter, encode_json
 from service.errors import LogError
 from service.model import ltr
 from service.params import Vehicle
-from service.topics import Frame, frame_to_record
+from service.topics import frame_to_record
 from sim.frames import SensorFrameEncoder, to_can_message
 from sim.plant import Plant, PlantChunk, RunLog
 from sim.scenarios import ScenarioRun
@@ -83,42 +83,51 @@ class SimSummary:
         }
 
 
-def _none_if_nan(rows: list[Any]) -> list[Any]:
-    return [None if isinstance(x, float) and math.isnan(x) else x for x in rows]
-
-
 def truth_messages(c: PlantChunk) -> Iterator[tuple[int, dict[str, Any]]]:
-    """(log time [ns], ``/truth`` message) for every sample of a chunk (CLI.md fields)."""
+    """(log time [ns], ``/truth`` message) for every sample of a chunk (CLI.md fields).
+
+    Vector fields are NumPy rows (views into the chunk's arrays), which the
+    drive log writes as JSON arrays; an undefined LTR (an axle group without
+    load) is NaN here and ``null`` in the log. Rows rather than lists: a chunk
+    turned into lists is thousands of containers that outlive a garbage
+    collection and then make full collections frequent.
+    """
     axles, veh = ltr(c.fn)
     cols = zip(
+        _times_ns(c.t).tolist(),
         c.t.tolist(),
-        c.q.tolist(),
-        c.qd.tolist(),
-        c.fn.tolist(),
-        axles.tolist(),
+        c.q,
+        c.qd,
+        c.fn,
+        axles,
         veh.tolist(),
-        c.u.tolist(),
+        c.u,
         c.ay.tolist(),
         c.speed.tolist(),
-        c.lifted.tolist(),
+        c.lifted,
         strict=True,
     )
-    for t, q, qd, fn, la, lv, u, ay, v, lifted in cols:
+    for t_ns, t, q, qd, fn, la, lv, u, ay, v, lifted in cols:
         yield (
-            round(t * 1e9),
+            t_ns,
             {
                 "t": t,
                 "q": q,
                 "qd": qd,
                 "fn": fn,
-                "ltr_axles": _none_if_nan(la),
-                "ltr_vehicle": None if math.isnan(lv) else lv,
+                "ltr_axles": la,
+                "ltr_vehicle": lv,
                 "u": u,
                 "ay": ay,
                 "speed": v,
                 "lifted": lifted,
             },
         )
+
+
+def _times_ns(t_s: np.ndarray) -> np.ndarray:
+    """Times [s] as integer nanoseconds, ``round(t * 1e9)`` element by element (int64)."""
+    return np.rint(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64)
 
 
 ChunkSink = Callable[[PlantChunk], None]
@@ -188,43 +197,57 @@ class DriveRecorder:
         self.candump = candump
         self.count = 0
         """Frames recorded [-]."""
-        self._pending: list[tuple[int, Frame]] = []
+        self._pending_ns = np.empty(0, dtype=np.int64)
+        """Log times [ns] of the ``/can/tx`` messages held back to a later chunk."""
+        self._pending_data: list[bytes] = []
+        """Those messages, JSON-encoded."""
 
     def __call__(self, chunk: PlantChunk) -> None:
         """Sense one chunk, encode its frames and record everything up to the chunk's end."""
-        frames = self.frames.encode(self.sensors.sample(chunk))
-        self.count += len(frames)
+        batch = self.frames.encode_batch(self.sensors.sample(chunk))
+        self.count += len(batch)
         if self.candump is not None:
-            for f in frames:
+            for f in batch.frames():
                 self.candump.on_message_received(to_can_message(f, CANDUMP_CHANNEL))
         if self.drive_log is None:
             return
-        pending = self._pending + [(round(f.timestamp_s * 1e9), f) for f in frames]
-        pending.sort(key=lambda p: p[0])  # stable: keeps the order of equal times
-        k = 0
-        write = self.drive_log.write
-        horizon_ns = -1
-        for t_ns, msg in truth_messages(chunk):
-            while k < len(pending) and pending[k][0] < t_ns:
-                self._write_frame(*pending[k])
-                k += 1
-            write("/truth", t_ns, msg)
-            horizon_ns = t_ns
-        while k < len(pending) and pending[k][0] <= horizon_ns:
-            self._write_frame(*pending[k])
-            k += 1
-        self._pending = pending[k:]
-
-    def _write_frame(self, t_ns: int, f: Frame) -> None:
-        assert self.drive_log is not None
-        self.drive_log.write("/can/tx", t_ns, frame_to_record(*f))
+        frame_ns = _times_ns(batch.timestamps_s)
+        frame_data = [  # encoded at once: only bytes stay alive until written
+            encode_json(frame_to_record(t, can_id, True, False, data))
+            for t, can_id, data in zip(
+                batch.timestamps_s.tolist(), batch.arbitration_ids.tolist(), batch.data, strict=True
+            )
+        ]
+        pending_ns = np.concatenate([self._pending_ns, frame_ns])
+        pending_data = self._pending_data + frame_data
+        by_time = np.argsort(pending_ns, kind="stable")  # keeps the order of equal times
+        truth_ns = _times_ns(chunk.t)
+        truth_data = [encode_json(msg) for _, msg in truth_messages(chunk)]
+        horizon_ns = truth_ns[-1] if truth_ns.size else -1
+        k = int(np.searchsorted(pending_ns[by_time], horizon_ns, side="right"))
+        due, later = by_time[:k], by_time[k:]
+        # truth first: the stable sort puts a sample before the frames of its own time
+        keys = np.concatenate([truth_ns, pending_ns[due]])
+        data = truth_data + [pending_data[i] for i in due.tolist()]
+        order = np.argsort(keys, kind="stable")
+        topics = np.where(order < truth_ns.size, "/truth", "/can/tx").tolist()
+        self.drive_log.write_encoded(
+            topics, keys[order].tolist(), [data[i] for i in order.tolist()]
+        )
+        self._pending_ns = pending_ns[later]
+        self._pending_data = [pending_data[i] for i in later.tolist()]
 
     def close(self) -> None:
         """Write the frames still held back (those after the last truth sample)."""
         if self.drive_log is not None:
-            for t_ns, f in self._pending:
-                self._write_frame(t_ns, f)
-        self._pending = []
+            order = np.argsort(self._pending_ns, kind="stable").tolist()
+            self.drive_log.write_encoded(
+                "/can/tx",
+                self._pending_ns[order].tolist(),
+                [self._pending_data[i] for i in order],
+            )
+        self._pending_ns = np.empty(0, dtype=np.int64)
+        self._pending_data = []
 
 
 def write_drive(

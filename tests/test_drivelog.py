@@ -4,6 +4,8 @@ Every test writes and reads real files; mcap's own reader serves as the
 independent reference for what a file holds.
 """
 
+import io
+import itertools
 import json
 import logging
 import math
@@ -25,10 +27,17 @@ from hypothesis import strategies as st
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Chunk, Message
+from mcap.records import Chunk, Message, MessageIndex
 from mcap.stream_reader import CRCValidationError, breakup_chunk
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from service.drivelog import DriveLogReader, DriveLogWriter, read_topic_arrays
+from service import __version__
+from service.drivelog import (
+    DriveLogReader,
+    DriveLogWriter,
+    encode_json,
+    read_topic_arrays,
+)
 from service.errors import LogError
 from service.topics import (
     JSON_SCHEMA_DIALECT,
@@ -326,6 +335,100 @@ def test_round_trip_every_topic(
     assert {index.compression for index in summary.chunk_indexes} == {expected}
 
 
+def mcap_writer_copy(path: Path, messages, compression: str) -> bytes:
+    """What mcap's own Writer writes for ``write_log(path, messages)``: the same message
+    bytes, registrations on first use and each chunk ended where the drive log ended it."""
+    ends = set(itertools.accumulate(len(times) for _, _, times in chunk_layout(path)))
+    out = io.BytesIO()
+    kinds = {"lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+    writer = Writer(out, chunk_size=2**62, compression=kinds[compression])
+    writer.start("rollover", f"rollover-warning/{__version__} {LIBRARY_IDENTIFIER}")
+    writer.add_metadata("scenario", SCENARIO)
+    schemas: dict[str, int] = {}
+    channels: dict[str, int] = {}
+    for i, (topic, log_time, message) in enumerate(messages, 1):
+        if topic not in channels:
+            spec = TOPICS[topic]
+            if spec.schema_name not in schemas:
+                schema = json.dumps(spec.schema, separators=(",", ":")).encode()
+                schemas[spec.schema_name] = writer.register_schema(
+                    spec.schema_name, "jsonschema", schema
+                )
+            channels[topic] = writer.register_channel(topic, "json", schemas[spec.schema_name])
+        writer.add_message(channels[topic], log_time, encode_json(message), log_time)
+        if i in ends:
+            writer.flush()
+    writer.finish()
+    return out.getvalue()
+
+
+@pytest.mark.parametrize("compression", ["lz4", "none"])
+def test_file_is_byte_for_byte_what_mcaps_writer_writes(tmp_path: Path, compression: str) -> None:
+    """The drive log packs message records and indexes itself (mcap's add_message is slow);
+    the file must still be exactly mcap's. (zstd: another level than mcap's, same layout.)"""
+    path = tmp_path / "drive.mcap"
+    messages = sample_messages(300)
+    write_log(path, messages, compression=compression, chunk_size=8 * 1024)
+    assert len(chunk_layout(path)) > 10
+    assert path.read_bytes() == mcap_writer_copy(path, messages, compression)
+
+
+def test_zstd_file_passes_mcaps_crc_checks_with_the_message_indexes(tmp_path: Path) -> None:
+    path = tmp_path / "drive.mcap"
+    messages = sample_messages(300)
+    write_log(path, messages, chunk_size=8 * 1024)
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        got = [(c.topic, m.log_time, json.loads(m.data)) for _, c, m in reader.iter_messages()]
+        assert summary.statistics.message_count == len(messages)
+        for index in summary.chunk_indexes:
+            for channel_id, offset in index.message_index_offsets.items():
+                f.seek(offset + 9)
+                entries = MessageIndex.read(ReadDataStream(f)).records
+                f.seek(index.chunk_start_offset + 9)
+                records = breakup_chunk(Chunk.read(ReadDataStream(f)))
+                at = {r.log_time for r in records if getattr(r, "channel_id", 0) == channel_id}
+                assert {t for t, _ in entries} == at
+    assert got == [(t, ns, json.loads(json.dumps(m))) for t, ns, m in messages]
+
+
+def test_write_many_and_write_encoded_write_what_write_does(tmp_path: Path) -> None:
+    messages = sample_messages(200)
+    with DriveLogWriter(tmp_path / "many.mcap", chunk_size=8 * 1024) as log:
+        log.write_metadata("scenario", SCENARIO)
+        log.write_many(messages[:150])
+        log.write_many(iter(messages[150:]))
+    with DriveLogWriter(tmp_path / "encoded.mcap", chunk_size=8 * 1024) as log:
+        log.write_metadata("scenario", SCENARIO)
+        log.write_encoded(
+            [t for t, _, _ in messages],
+            [ns for _, ns, _ in messages],
+            [encode_json(m) for _, _, m in messages],
+        )
+        log.write_encoded("/status", [10**12], [encode_json({"t": 1.0, "state": "x"})])
+    assert read_all(tmp_path / "many.mcap") == messages
+    assert read_all(tmp_path / "encoded.mcap")[:-1] == messages
+    assert len(chunk_layout(tmp_path / "many.mcap")) > 10
+
+
+def test_a_bad_item_in_a_batch_stops_it_after_the_good_ones(tmp_path: Path) -> None:
+    path = tmp_path / "drive.mcap"
+    good = [m for m in sample_messages(5) if m[0] == "/truth"]
+    data = encode_json(good[0][2])
+    with DriveLogWriter(path) as log:
+        with pytest.raises(LogError, match="/status"):
+            log.write_many([*good[:2], ("/status", 9, {"t": object()}), good[2]])
+        with pytest.raises(LogError, match="/nope"):
+            log.write_encoded(["/truth", "/nope", "/truth"], [10, 11, 12], [data] * 3)
+        with pytest.raises(LogError, match="out of range"):
+            log.write_encoded("/truth", [13, -1, 14], [data] * 3)
+        with pytest.raises(LogError, match="3 topics, 2 times"):
+            log.write_encoded(["/truth"] * 3, [15, 16], [data] * 3)
+    assert [ns for _, ns, _ in read_all(path)] == [good[0][1], good[1][1], 10, 13]
+
+
 def test_compression_shrinks_the_file(tmp_path: Path) -> None:
     sizes = {}
     for compression in COMPRESSIONS:
@@ -417,6 +520,30 @@ def test_topic_arrays_match_messages(tmp_path: Path) -> None:
     warning = read_topic_arrays(path, "/warning", ["level", "name"])
     assert warning["level"].dtype == np.int64
     assert set(warning["name"].tolist()) <= set(WARNING_NAMES)
+
+
+def test_topic_arrays_survive_a_damaged_message_index(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """One topic is read through the message indexes, which no CRC covers: an index
+    that does not match its chunk is noticed and the chunk walked instead."""
+    path = tmp_path / "drive.mcap"
+    messages = sample_messages(150)
+    write_log(path, messages, chunk_size=8 * 1024)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    truth_id = next(c.id for c in summary.channels.values() if c.topic == "/truth")
+    index = sorted(summary.chunk_indexes, key=lambda i: i.chunk_start_offset)[2]
+    data = bytearray(path.read_bytes())
+    data[index.message_index_offsets[truth_id] + 15 + 8] ^= 0x10  # the first entry's offset
+    path.write_bytes(bytes(data))
+    truth = [(ns, m) for topic, ns, m in messages if topic == "/truth"]
+    with caplog.at_level(logging.WARNING):
+        arrays = read_topic_arrays(path, "/truth", ["t", "q"])
+    np.testing.assert_array_equal(arrays["log_time_ns"], [ns for ns, _ in truth])
+    np.testing.assert_array_equal(arrays["q"], [m["q"] for _, m in truth])
+    assert "message index of the chunk" in caplog.text
 
 
 def test_topic_arrays_reject_unknown_and_object_fields(tmp_path: Path) -> None:

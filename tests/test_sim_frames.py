@@ -17,7 +17,7 @@ import can
 import numpy as np
 import pytest
 
-from service.can import FrameParser, load_database
+from service.can import FrameEncoder, FrameParser, load_database
 from service.drivelog import DriveLogReader
 from service.errors import EncodeError
 from service.params import load_vehicle
@@ -369,3 +369,46 @@ def test_frames_held_back_past_the_chunk_end_keep_log_time_order(tmp_path):
     assert len(frames) == summary.frames == 4 * 1200 + 120
     assert frames[-1]["timestamp"] == pytest.approx(11.99 + 0.035)
     assert summary.frames_by_message["CCVS1"] == 120 and summary.saturated == {}
+
+
+def reference_frames(enc: FrameEncoder, chunk: dict[str, MessageSamples]) -> list[tuple]:
+    """One chunk's frames one at a time through FrameEncoder.encode, sorted by (time, ID)."""
+    keyed = []
+    for name, ms in chunk.items():
+        layout = enc.database.message(name)
+        limits = {
+            s.name: (s.raw_min * s.scale + s.offset, s.raw_max * s.scale + s.offset)
+            for s in layout.signals
+        }
+        for i, t in enumerate(ms.t.tolist()):
+            values = {
+                sig: float(np.clip(x[i], *limits[sig])) if not np.isnan(x[i]) else None
+                for sig, x in ms.values.items()
+            }
+            data = enc.encode(name, values, fill_missing=True)
+            keyed.append((t, enc.arbitration_id(name), i, data))
+    keyed.sort()
+    return [(t, can_id, True, False, data) for t, can_id, _, data in keyed]
+
+
+def test_batch_frames_are_the_frames_of_the_single_frame_encoder(db):
+    """Real sensor samples, chunk after chunk (counters across chunks), a value pushed out
+    of range (saturated) and dropped samples (NaN): bit-exact, same order."""
+    nominal = load_vehicle()
+    run = get_scenario("lane-change").build(3, 25.0)
+    model = SensorModel(
+        nominal, run.actual_vehicle(nominal), run.manoeuvre, run.sensors, dbc_resolution(db), 3
+    )
+    chunks: list[dict[str, MessageSamples]] = []
+    simulate_scenario(run, nominal, [lambda c: chunks.append(model.sample(c))], chunk_s=4.0)
+    assert len(chunks) > 5
+    roll = chunks[1]["BodyMotion"].values["RollAngle"]
+    roll[::7] = np.nan
+    roll[3] = 99.0
+    batch, ref = SensorFrameEncoder(db), FrameEncoder(db)
+    for chunk in chunks:
+        columns = batch.encode_batch(chunk)
+        assert columns.frames() == reference_frames(ref, chunk)
+        assert np.all(np.diff(columns.timestamps_s) >= 0)
+    assert batch.saturated == {("BodyMotion", "RollAngle"): 1}
+    assert batch.encoder.next_counter("BodyMotion") == ref.next_counter("BodyMotion") != 0
