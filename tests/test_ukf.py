@@ -323,7 +323,9 @@ def test_measurement_noise_is_the_sensor_models(vehicle):
 
 def test_ukf_table_from_the_vehicle_file(tmp_path):
     """A real file with a [ukf] table: values apply; bad ones name the key."""
-    text = DEFAULT_TOML.read_text(encoding="utf-8")
+    full = DEFAULT_TOML.read_text(encoding="utf-8")
+    text = full[: full.index("\n[ukf]")]  # the packaged file without its own [ukf] table
+    assert "[ukf]" not in text and "[warning]" in text
     good = tmp_path / "good.toml"
     good.write_text(text + "\n[ukf]\nsubsteps = 4\nlevel_noise_m = 0.8e-3\n", encoding="utf-8")
     est = UkfEstimator(load_vehicle(good))
