@@ -15,12 +15,17 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from service.can import bench_decode
 from service.drivelog import read_topic_arrays
+from service.estimator import ESTIMATORS, Estimator, Measurement, make_estimator
 from service.params import load_vehicle
+from service.pipeline import RolloverPipeline
 from service.topics import TOPICS
 from sim.offline import simulate_scenario, write_drive
 from sim.scenarios import get_scenario
+from sim.sensed import simulate
 
 log = logging.getLogger(__name__)
 
@@ -82,10 +87,44 @@ def bench_can(quick: bool = False) -> dict[str, float]:
     return bench_decode(n_frames=20_000 if quick else 50_000, repeat=3 if quick else 5)
 
 
+def _median_step_us(estimator: Estimator, data: list[Measurement], repeat: int) -> float:
+    """Median over ``repeat`` passes of the mean cost of one step on ``data`` [µs]."""
+    runs = []
+    for _ in range(repeat):
+        estimator.reset()
+        t0 = time.perf_counter()
+        for m in data:
+            estimator.step(m, 0.01)
+        runs.append((time.perf_counter() - t0) / len(data) * 1e6)
+    return float(np.median(runs))
+
+
+def bench_estimators(quick: bool = False) -> dict[str, float]:
+    """observer_step_us, ukf_step_us, naive_step_us: one 10 ms cycle each on the same
+    sensed lane change, same run (after a warm-up pass that compiles); ttr_update_us
+    and pipeline_us: the TTR stage and the whole chain behind the SMO."""
+    vehicle = load_vehicle()
+    data = simulate("lane-change", 1, 10.0 if quick else 20.0, vehicle=vehicle).measurements
+    repeat = 3 if quick else 5
+    out = {}
+    for name in ESTIMATORS:
+        est = make_estimator(name, vehicle)
+        _median_step_us(est, data[:50], 1)
+        out[f"{'observer' if name == 'smo' else name}_step_us"] = _median_step_us(est, data, repeat)
+    pipe = RolloverPipeline(vehicle, "smo")
+    for m in data:
+        pipe.step(m, 0.01)
+    cost = pipe.cost_us()
+    out["ttr_update_us"] = cost["ttr"]
+    out["pipeline_us"] = sum(cost.values())
+    out["ukf_vs_observer"] = out["ukf_step_us"] / out["observer_step_us"]
+    return out
+
+
 def run_all(quick: bool = False) -> dict[str, Any]:
     """Every benchmark, in one dict."""
     out: dict[str, Any] = {"machine": machine()}
-    for bench in (bench_can, bench_sim):
+    for bench in (bench_estimators, bench_can, bench_sim):
         log.info("bench: %s", bench.__name__)
         out.update(bench(quick))
     return out

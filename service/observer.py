@@ -246,8 +246,15 @@ def smo_outputs(
 
 # Rows of the packed observer state and slices of the packed outputs.
 X1, X2, S1, V2, YP = range(5)
-_QD, _QDD, _FN, _U, _LTR = slice(0, 8), slice(8, 16), slice(16, 22), slice(22, 28), slice(28, 31)
-N_OUT = 31
+_QD, _QDD, _FN, _U, _LTR, _Q = (
+    slice(0, 8),
+    slice(8, 16),
+    slice(16, 22),
+    slice(22, 28),
+    slice(28, 31),
+    slice(31, 39),
+)
+N_OUT = 39
 
 
 @njit(cache=True)
@@ -256,7 +263,6 @@ def smo_step(
     y: np.ndarray,
     am_prev: float,
     am: float,
-    ay: float,
     dt: float,
     n_sub: int,
     g: np.ndarray,
@@ -268,9 +274,10 @@ def smo_step(
 
     st (5, 8): rows x̂1, x̂2, s1, v2 and the previous measurement; y (8,): this
     cycle's measurement, or anything non-finite for a missing one, in which case the
-    state is held. Runs :func:`smo_cycle` (n_sub sub-steps) and writes out (31,):
-    q̂̇ = x̃2, q̂̈ = f + v2, F̂n, û, LTR per group. Returns the vehicle LTR [-] and
-    whether y (and am) were usable.
+    state is held; am_prev, am: lateral specific force [m/s²] at the start and end
+    of the cycle. Runs :func:`smo_cycle` (n_sub sub-steps) and writes out (39,):
+    q̂̇ = x̃2, q̂̈ = f + v2, F̂n, û, LTR per group, the measured q in force. Returns the
+    vehicle LTR [-] and whether y (and am) were usable.
     """
     f = np.zeros(N_DOF)
     usable = np.isfinite(am)
@@ -285,6 +292,10 @@ def smo_step(
     for j in range(N_DOF):
         out[j] = st[X2, j] + g[0, j] * st[S1, j]
         out[8 + j] = f[j] + st[V2, j]
+    out[31:39] = st[YP]
+    th = st[YP, 7]
+    # the centripetal a_y from the specific force (Measurement.lateral_acceleration)
+    ay = (am - sc[G] * np.sin(th)) / np.cos(th) if np.isfinite(am) else 0.0
     return smo_outputs(st[YP], st[V2], ay, w, out[16:22], out[22:28], out[28:31]), usable
 
 
@@ -332,14 +343,12 @@ class SlidingModeObserver:
             st[X1] = st[YP] = m.q
             self._am = am
             self._started = True
-        ay = m.lateral_acceleration(self.vehicle.g) if math.isfinite(am) else 0.0
         out = np.empty(N_OUT)
         veh, usable = smo_step(
             st,
             m.q,
             self._am,
             am,
-            ay,
             dt,
             self.gains.substeps if m.fresh and self._started else 0,
             self._g,
@@ -353,7 +362,7 @@ class SlidingModeObserver:
         valid = fresh and m.t - self._t_start >= self.gains.converge_s
         return Estimate(
             t=m.t,
-            q=st[YP].copy(),
+            q=out[_Q],
             qd=out[_QD],
             qdd=out[_QDD],
             fn=out[_FN],
