@@ -23,13 +23,11 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from service.errors import LogError
+from service.warning import LEVEL_NAMES
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
-
-WARNING_NAMES = ("None", "Caution", "Warning", "Critical")
-"""Names of warning levels 0..3, as in the VAL_ table of ``RolloverWarning`` (CAN.md)."""
 
 
 @dataclass(frozen=True)
@@ -164,7 +162,7 @@ TOPICS: dict[str, Topic] = {
                         "maximum": 3,
                         "description": "0 None, 1 Caution, 2 Warning, 3 Critical",
                     },
-                    "name": {"type": "string", "enum": list(WARNING_NAMES)},
+                    "name": {"type": "string", "enum": list(LEVEL_NAMES)},
                     "ltr": _undefined_or_number("signed LTR of the critical axle group [-]"),
                     "ttr": _TTR,
                     "axle": {

@@ -42,10 +42,10 @@ from service.errors import LogError
 from service.topics import (
     JSON_SCHEMA_DIALECT,
     TOPICS,
-    WARNING_NAMES,
     frame_to_record,
     record_to_frame,
 )
+from service.warning import LEVEL_NAMES as WARNING_NAMES
 
 REPO = Path(__file__).parent.parent
 COMPRESSIONS = ["zstd", "lz4", "none"]
