@@ -430,30 +430,8 @@ class IsoRoad(_TabulatedRoad):
         return _hermite(self._table, self.dx, self._map(x))
 
 
-def iso8608_road(
-    road_class: str,
-    length_m: float,
-    seed: int,
-    *,
-    coherence_nc: float = 0.05,
-    n_min: float = 0.01,
-    n_max: float = 3.0,
-    dx: float = 0.05,
-    gd_n0: float | None = None,
-    beyond: Beyond = "raise",
-) -> IsoRoad:
-    """Generate an ISO 8608 random two-track road; see :class:`IsoRoad` for the arguments."""
-    return IsoRoad(
-        road_class,
-        length_m,
-        seed,
-        coherence_nc=coherence_nc,
-        n_min=n_min,
-        n_max=n_max,
-        dx=dx,
-        gd_n0=gd_n0,
-        beyond=beyond,
-    )
+iso8608_road = IsoRoad
+"""Generate an ISO 8608 random two-track road (the function-style name of :class:`IsoRoad`)."""
 
 
 def iso8608_coherence(n: npt.ArrayLike, n_c: float) -> FloatArray:
