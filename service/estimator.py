@@ -4,7 +4,11 @@ naive estimate are interchangeable behind it (in the service, ``eval`` and ``ana
 Like filterpy's filters, an estimator keeps its state on the object; one call of
 :meth:`Estimator.step` consumes one sensor cycle (10 ms) and returns the estimate.
 A measurement with missing entries (NaN) is accepted: the estimator predicts
-through it and reports ``valid = False`` while it cannot be trusted.
+through it (a dropped 10 ms frame changes nothing a warning depends on), and the
+estimate stays valid while the inputs are fresh. ``valid = False`` means the
+estimate cannot be trusted: an input is stale (``Measurement.fresh`` False: a
+message missed for three cycles, or failing its checks) or the estimator has not
+converged yet. The warning state machine suppresses warnings exactly then.
 """
 
 from __future__ import annotations
@@ -62,6 +66,22 @@ class Estimate:
     ltr_vehicle: float
     u: np.ndarray
     valid: bool
+
+    @classmethod
+    def invalid(cls, m: Measurement) -> Estimate:
+        """The estimate of a cycle with none: every figure NaN, ``valid`` False."""
+        nan8, nan6 = np.full(8, np.nan), np.full(6, np.nan)
+        return cls(
+            m.t,
+            np.array(m.q, float),
+            nan8,
+            nan8.copy(),
+            nan6,
+            np.full(3, np.nan),
+            math.nan,
+            nan6.copy(),
+            False,
+        )
 
 
 class Estimator(Protocol):

@@ -18,9 +18,9 @@ unsprung inertial force mu_i·z̈_w,i plus the damper error of the q̇ estimate:
 bound on what a model-based estimator must beat. It has no road estimate (u is
 NaN) and no accelerations (q̈ is NaN).
 
-A missing entry (NaN) holds that coordinate's last value and its q̇; the estimate of
-the cycle is then ``valid = False``, as it is while the measurement is not fresh
-and for the first ``warmup`` cycles (the filter settling, 3·τ).
+A missing entry (NaN) holds that coordinate's last value and its q̇ (the protocol's
+predict-through); the estimate is ``valid = False`` while the measurement is not
+fresh and for the first ``warmup`` cycles (the filter settling, 3·τ).
 """
 
 from __future__ import annotations
@@ -162,7 +162,7 @@ class NaiveEstimator:
         )
         self._cycles += 1
         self.missing += missing
-        valid = bool(m.fresh and missing == 0 and self._cycles > self.warmup(dt))
+        valid = bool(m.fresh and self._cycles > self.warmup(dt))
         return Estimate(
             m.t,
             self._q.copy(),

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from service.errors import ConfigError
+from service.errors import ConfigError, EstimationError
 from service.estimator import Estimate, Measurement
 from service.model import (
     FC,
@@ -273,30 +273,49 @@ def smo_step(
     """The whole cycle in one compiled call.
 
     st (5, 8): rows x̂1, x̂2, s1, v2 and the previous measurement; y (8,): this
-    cycle's measurement, or anything non-finite for a missing one, in which case the
-    state is held; am_prev, am: lateral specific force [m/s²] at the start and end
-    of the cycle. Runs :func:`smo_cycle` (n_sub sub-steps) and writes out (39,):
-    q̂̇ = x̃2, q̂̈ = f + v2, F̂n, û, LTR per group, the measured q in force. Returns the
-    vehicle LTR [-] and whether y (and am) were usable.
+    cycle's measurement, a missing (non-finite) entry held at its last value;
+    am_prev, am: lateral specific force [m/s²] at the start and end of the cycle (a
+    missing am is held too). Runs :func:`smo_cycle` (n_sub sub-steps; 0 skips it: not
+    started, or the inputs are stale) and writes out (39,): q̂̇ = x̃2, q̂̈ = f + v2, F̂n,
+    û, LTR per group, the measured q in force. Returns the vehicle LTR [-] and
+    whether y and am were complete.
     """
     f = np.zeros(N_DOF)
-    usable = np.isfinite(am)
-    for j in range(N_DOF):
-        usable = usable and np.isfinite(y[j])
-    if usable and n_sub > 0:
+    complete = np.isfinite(am)
+    y_use = y.copy()
+    for j in range(N_DOF):  # a missing entry is held at its last value (predict through)
+        if not np.isfinite(y[j]):
+            y_use[j] = st[YP, j]
+            complete = False
+    am_use = am if np.isfinite(am) else am_prev
+    if n_sub > 0:
         fs = np.empty(N_WHEELS)
         smo_cycle(
-            st[X1], st[X2], st[S1], st[V2], st[YP], y, am_prev, am, dt, n_sub, g, w, sc, f, fs
+            st[X1],
+            st[X2],
+            st[S1],
+            st[V2],
+            st[YP],
+            y_use,
+            am_prev,
+            am_use,
+            dt,
+            n_sub,
+            g,
+            w,
+            sc,
+            f,
+            fs,
         )
-        st[YP] = y
+        st[YP] = y_use
     for j in range(N_DOF):
         out[j] = st[X2, j] + g[0, j] * st[S1, j]
         out[8 + j] = f[j] + st[V2, j]
     out[31:39] = st[YP]
     th = st[YP, 7]
     # the centripetal a_y from the specific force (Measurement.lateral_acceleration)
-    ay = (am - sc[G] * np.sin(th)) / np.cos(th) if np.isfinite(am) else 0.0
-    return smo_outputs(st[YP], st[V2], ay, w, out[16:22], out[22:28], out[28:31]), usable
+    ay = (am_use - sc[G] * np.sin(th)) / np.cos(th)
+    return smo_outputs(st[YP], st[V2], ay, w, out[16:22], out[22:28], out[28:31]), complete
 
 
 class SlidingModeObserver:
@@ -329,22 +348,27 @@ class SlidingModeObserver:
         self._started = x0 is not None
         self._am = 0.0
         self._t_start: float | None = None
+        self.incomplete = 0
+        """Cycles whose measurement had missing entries (held) since the reset."""
         if x0 is not None:
+            x0 = np.asarray(x0, float)
+            if x0.shape != (2 * N_DOF,) or not np.isfinite(x0).all():
+                raise EstimationError(f"smo: x0 must be 16 finite numbers, got {x0!r}")
             self._st[X1] = self._st[YP] = x0[:N_DOF]
             self._st[X2] = x0[N_DOF:]
 
     def step(self, m: Measurement, dt: float) -> Estimate:
         """One 10 ms cycle: sub-stepped SMO, then F̂n, LTR and û."""
         st = self._st
-        if self._t_start is None:
-            self._t_start = m.t
         am = m.ay_meas
         if not self._started and math.isfinite(am) and np.isfinite(m.q).all():
             st[X1] = st[YP] = m.q
             self._am = am
             self._started = True
+        if self._started and self._t_start is None:
+            self._t_start = m.t
         out = np.empty(N_OUT)
-        veh, usable = smo_step(
+        veh, complete = smo_step(
             st,
             m.q,
             self._am,
@@ -356,10 +380,12 @@ class SlidingModeObserver:
             self.m.scalar,
             out,
         )
-        fresh = m.fresh and usable
-        if fresh:
+        if self._started and math.isfinite(am):
             self._am = am
-        valid = fresh and m.t - self._t_start >= self.gains.converge_s
+        self.incomplete += not complete
+        valid = (
+            m.fresh and self._t_start is not None and m.t - self._t_start >= self.gains.converge_s
+        )
         return Estimate(
             t=m.t,
             q=out[_Q],

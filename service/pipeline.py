@@ -6,15 +6,22 @@ One object, one call per 10 ms sensor cycle; the onboard service, ``eval`` and
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from service.errors import EstimationError
 from service.estimator import Estimate, Estimator, Measurement, make_estimator
 from service.params import Vehicle
 from service.ttr import TtrPredictor
 from service.warning import WarningEvent, WarningState, WarningStateMachine
+
+log = logging.getLogger(__name__)
+
+ERROR_LOG_EVERY_S = 10.0
+"""Rate limit of the estimator-failure log in the real-time loop [s]."""
 
 
 @dataclass
@@ -48,6 +55,9 @@ class RolloverPipeline:
         self.ttr = TtrPredictor(vehicle)
         self.warning = WarningStateMachine.from_vehicle(vehicle, on_event=on_event)
         self.cycles = 0
+        self.errors = 0
+        """Cycles whose estimator step failed (and was reset)."""
+        self._error_logged_t = -math.inf
         self.busy_s = {"estimator": 0.0, "ttr": 0.0, "warning": 0.0}
         """Wall time spent in each stage since construction [s] (cost per cycle)."""
 
@@ -60,9 +70,23 @@ class RolloverPipeline:
     def step(self, m: Measurement, dt: float) -> CycleResult:
         """One sensor cycle of length dt [s]."""
         t0 = time.perf_counter()
-        est = self.estimator.step(m, dt)
+        try:
+            est = self.estimator.step(m, dt)
+        except EstimationError as exc:  # e.g. a diverged filter: start over, report invalid
+            if m.t >= self._error_logged_t + ERROR_LOG_EVERY_S:
+                self._error_logged_t = m.t
+                log.error(
+                    "%s: %s; estimator reset (repeats silenced for %.0f s)",
+                    self.estimator.name,
+                    exc,
+                    ERROR_LOG_EVERY_S,
+                )
+            self.errors += 1
+            self.estimator.reset()
+            est = Estimate.invalid(m)
         t1 = time.perf_counter()
-        ay = m.lateral_acceleration(self.vehicle.g) if math.isfinite(m.ay_meas) else 0.0
+        # NaN when the IMU sample is missing: the TTR's a_y filter predicts through it
+        ay = m.lateral_acceleration(self.vehicle.g)
         ttr = self.ttr.update(est, ay, dt)  # every cycle: its filters must not freeze
         t2 = time.perf_counter()
         state = self.warning.update(m.t, est.ltr_axles, ttr, est.valid, ltr_vehicle=est.ltr_vehicle)

@@ -103,9 +103,9 @@ SOURCE_MODEL = "model"
 SOURCE_TREND = "trend"
 SOURCE_NONE = "none"
 _WARN_EVERY_S = 10.0
+"""Rate limit of the divergence warning in the real-time loop [s]."""
 SCREEN_LTR = 0.5
 """The model is always run once some |LTR_j| reaches this (the Caution level) [-]."""
-"""Rate limit of the divergence warning in the real-time loop [s]."""
 
 
 # --------------------------------------------------------------------------- kernel
@@ -547,12 +547,20 @@ class TtrPredictor:
         return max(-cfg.ay_rate_max, min(cfg.ay_rate_max, rate))
 
     def _far_from_rollover(self, e: Estimate, ay: float) -> bool:
-        """True when no rollover is possible within the horizon (``screen_overshoot``)."""
+        """True when no rollover is possible within the horizon (``screen_overshoot``).
+
+        Conservative: the present load transfer (whatever its cause: turn,
+        crossfall, payload offset, road) plus the whole quasi-static LTR of the
+        largest reachable a_y — the part of the present LTR that a_y explains is
+        counted twice — amplified by the overshoot factor, must stay below 1.
+        """
         cfg = self.config
-        if cfg.screen_overshoot <= 0.0 or not np.all(np.abs(e.ltr_axles) < SCREEN_LTR):
+        mags = np.abs(e.ltr_axles)
+        if cfg.screen_overshoot <= 0.0 or not np.all(mags < SCREEN_LTR):
             return False
-        reach = min(cfg.ay_limit, abs(ay) + abs(self.extrapolation_rate(ay)) * cfg.ay_extrapolate_s)
-        return cfg.screen_overshoot * reach * self._ltr_per_ay < 1.0
+        rate = abs(self.extrapolation_rate(ay))
+        reach = min(cfg.ay_limit, abs(ay) + rate * cfg.ay_extrapolate_s)
+        return cfg.screen_overshoot * (float(mags.max()) + reach * self._ltr_per_ay) < 1.0
 
     def predict_model(
         self, q: np.ndarray, qd: np.ndarray, u: np.ndarray, ay: float, ay_rate: float = 0.0
@@ -592,16 +600,17 @@ class TtrPredictor:
             self.ay_rate = self.ay_filter.rate(0)
         q = np.asarray(estimate.q, float)
         qd = np.asarray(estimate.qd, float)
+        # the filtered a_y (the raw one carries the IMU noise into the hold; a missing
+        # sample, NaN, is predicted through by the filter)
+        ay_now = self.ay_filter.value(0) if self.ay_filter.started else ay
         usable = (
             estimate.valid
-            and math.isfinite(ay)
+            and math.isfinite(ay_now)
             and q.shape == (N_DOF,)
             and qd.shape == (N_DOF,)
             and bool(np.isfinite(q).all())
             and bool(np.isfinite(qd).all())
         )
-        # the filtered a_y (the raw one carries the IMU noise into the hold)
-        ay_now = self.ay_filter.value(0) if self.ay_filter.started else ay
         u = self._road(estimate, ay_now) if usable else None
         result = math.nan
         if u is not None and self._far_from_rollover(estimate, ay_now):

@@ -46,9 +46,8 @@ the covariance update are filterpy's own.
 
 Measurement: the eight measured coordinates y = q (linear, h(x) = x[:8]). Missing
 entries (NaN) give a reduced measurement (the available rows of h and R); none at
-all gives ``update(None)`` (predict only). Either way the estimate of that cycle
-has ``valid = False`` (the protocol's rule) and :attr:`UkfEstimator.missing` counts
-the entries.
+all gives ``update(None)`` (predict only), and :attr:`UkfEstimator.missing` counts
+the entries; the estimate stays valid while the inputs are fresh (the protocol).
 
 Noise (all in the ``[ukf]`` table of the vehicle file, defaults below):
 
@@ -81,7 +80,7 @@ Fn_i = max(0, Fc_i + s_i·ΔFgeo_j + kt_i·(u_i − z − y_i·sin θ + q_i)) ov
 posterior sigma points, below ``valid_fn_sigma``·Fc_i (default 0.25; from P0 it is
 ≈ 1, the filter's steady state at 80 km/h on the design road is 0.08–0.10, so the
 flag marks the start-up, about 40 ms, and long sensor gaps) — and whenever the
-measurement is not fresh or has missing entries. A lifted wheel (Fn = 0 at every
+measurement is not fresh. A lifted wheel (Fn = 0 at every
 sigma point) counts as known, though its road state is then unobservable.
 
 Accuracy limit. Fn follows the road under the tyre at once, but the sensors see a
@@ -489,7 +488,7 @@ class UkfEstimator:
         fn = np.empty(N_WHEELS)
         axles = np.empty(3)
         veh = _outputs(x, ay, self.arrays.wheel, self.arrays.scalar, qdd, fn, axles)
-        valid = bool(m.fresh and n_missing == 0 and self.converged(ay))
+        valid = bool(m.fresh and self.converged(ay))
         return Estimate(
             m.t, x[:N_DOF].copy(), x[N_DOF:IU].copy(), qdd, fn, axles, veh, x[IU:].copy(), valid
         )

@@ -178,13 +178,13 @@ class WarningEvent:
         return self.level.label
 
     def to_message(self) -> dict[str, Any]:
-        """The JSON message of ``/warning`` (CLI.md). The schema has no null for
-        ``ltr``: with no critical axle (sensor fault) it is sent as 0.0 with axle 3."""
+        """The JSON message of ``/warning`` (CLI.md). With no critical axle (sensor
+        fault) ``ltr`` is NaN, written as null by the drive log (never a made-up 0)."""
         return {
             "t": self.t,
             "level": int(self.level),
             "name": self.name,
-            "ltr": self.ltr if math.isfinite(self.ltr) else 0.0,
+            "ltr": self.ltr,
             "ttr": self.ttr,
             "axle": self.axle,
         }
@@ -296,7 +296,8 @@ class WarningStateMachine:
             self.sensor_fault = True
             return self._emit(t, prev, math.nan, ltr_vehicle, ttr_out, AXLE_NONE)
         self.sensor_fault = False
-        mags = np.where(finite, np.abs(la), -1.0)
+        # a group with no load at all (NaN LTR) in a valid estimate is airborne: |LTR| 1
+        mags = np.where(finite, np.abs(la), 1.0)
         axle = int(np.argmax(mags))
         mag = float(mags[axle])
         tt = math.inf if ttr_out is None else ttr_out

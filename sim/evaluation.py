@@ -40,7 +40,7 @@ from service.params import Vehicle, load_vehicle
 from service.pipeline import RolloverPipeline
 from service.warning import WarningLevel
 from sim.scenarios import SCENARIOS
-from sim.sensed import EstimationData, simulate
+from sim.sensed import EstimationData, fn_nrmse, ltr_axle_rmse, ltr_rmse, simulate
 
 log = logging.getLogger(__name__)
 
@@ -134,13 +134,9 @@ def score(
     """Score one estimator (configured with ``vehicle``) on one sensed run."""
     run = _run_chain(vehicle, estimator, data)
     truth = data.truth
-    keep = truth.t >= truth.t[0] + AFTER_S
     fc = data.fc
-    err = run.fn[keep] - truth.fn[keep]
-    nrmse = np.sqrt(np.mean(err**2, axis=0)) / fc
-    la_true, lv_true = ltr(truth.fn)
-    ltr_rmse = float(np.sqrt(np.nanmean((run.ltr_vehicle[keep] - lv_true[keep]) ** 2)))
-    ltr_axles_rmse = float(np.sqrt(np.nanmean((run.ltr_axles[keep] - la_true[keep]) ** 2)))
+    nrmse = fn_nrmse(run, data, AFTER_S)
+    la_true, _ = ltr(truth.fn)
     mag_true = np.nanmax(np.abs(la_true), axis=1)
     max_true = float(np.nanmax(mag_true)) if len(mag_true) else 0.0
     warned = run.levels >= int(WarningLevel.WARNING)
@@ -162,8 +158,8 @@ def score(
         estimator=estimator,
         fn_nrmse=[float(x) for x in nrmse],
         fn_nrmse_max=float(nrmse.max()),
-        ltr_rmse=ltr_rmse,
-        ltr_axles_rmse=ltr_axles_rmse,
+        ltr_rmse=ltr_rmse(run, data, AFTER_S),
+        ltr_axles_rmse=float(np.sqrt(np.mean(ltr_axle_rmse(run, data, AFTER_S) ** 2))),
         convergence_s=conv,
         lead_time_s=lead,
         false_alarms=entered if false_run else 0,

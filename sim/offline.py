@@ -263,7 +263,7 @@ def write_drive(
 
     out: the MCAP drive log (``/truth`` and ``/can/tx``), or None; candump: the
     candump ``-L`` log of the same frames, or None (at least one is needed);
-    sensors: the sensor figures (default: the scenario's,
+    sensors: the sensor figures (default: :class:`SensorSpec`'s,
     :meth:`SensorSpec.noiseless` for perfect sensors); database: the DBC
     (default: the packaged one). The sensor models are seeded with the run's
     seed. Raises :class:`LogError` when a file cannot be created.
@@ -271,7 +271,7 @@ def write_drive(
     if out is None and candump is None:
         raise LogError("write_drive needs an MCAP file (out) or a candump log (candump)")
     db = database if database is not None else load_database()
-    spec = sensors if sensors is not None else run.sensors
+    spec = sensors if sensors is not None else SensorSpec()
     actual = run.actual_vehicle(nominal)
     model = SensorModel(nominal, actual, run.manoeuvre, spec, dbc_resolution(db), run.seed)
     frames = SensorFrameEncoder(db)

@@ -10,8 +10,9 @@ the steer axle (wheelbase / speed), and the lateral acceleration.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 
 import numpy as np
@@ -29,7 +30,6 @@ from sim.road import (
     Road,
     iso8608_road,
 )
-from sim.sensors import SensorSpec
 
 FADE_IN_S = 1.0
 """The road is eased in over the first second, so that a run starts at rest."""
@@ -56,7 +56,6 @@ class ScenarioRun:
     manoeuvre: mv.Manoeuvre
     road: Road
     payload_kg: float = 0.0
-    sensors: SensorSpec = field(default_factory=SensorSpec)
 
     def actual_vehicle(self, nominal: Vehicle) -> Vehicle:
         """The plant's true vehicle: the nominal one with the payload change added."""
@@ -120,7 +119,7 @@ class Scenario:
     def build(self, seed: int = 0, duration_s: float | None = None) -> ScenarioRun:
         """The scenario for this seed and duration (default: its own) [s]."""
         duration = self.duration_s if duration_s is None else float(duration_s)
-        if not duration > 0:
+        if not 0 < duration < math.inf:
             raise ScenarioError(f"scenario {self.name}: duration must be > 0 s, got {duration}")
         manoeuvre, road = self.build_fn(seed, duration)
         return ScenarioRun(self.name, seed, duration, manoeuvre, road, self.payload_kg)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -218,28 +219,6 @@ def simulate(
     return EstimationData(name, seed, nominal, actual, chunk, meas, run_log.rolled_over)
 
 
-def scenario_pairs(
-    name: str,
-    seed: int = 0,
-    duration_s: float | None = None,
-    *,
-    spec: SensorSpec | None = None,
-    vehicle: Vehicle | None = None,
-    resolution: Mapping[tuple[str, str], tuple[float, float]] | None = None,
-    sensor_seed: int | None = None,
-) -> Iterator[tuple[Measurement, Truth]]:
-    """(Measurement, Truth) pairs of a scenario run; arguments as for :func:`simulate`."""
-    return simulate(
-        name,
-        seed,
-        duration_s,
-        spec=spec,
-        vehicle=vehicle,
-        resolution=resolution,
-        sensor_seed=sensor_seed,
-    ).pairs()
-
-
 @dataclass
 class EstimateSeries:
     """An estimator's outputs over a run, stacked: fn (n, 6) [N], q, qd, qdd (n, 8),
@@ -274,7 +253,16 @@ def run_estimator(est: Estimator, data: EstimationData, dt: float = CYCLE) -> Es
     return stack([est.step(m, dt) for m in data.measurements])
 
 
-def fn_nrmse(est: EstimateSeries, data: EstimationData, after_s: float = 1.0) -> np.ndarray:
+class LoadSeries(Protocol):
+    """What the accuracy figures read of a run: fn (n, 6) [N], ltr_axles (n, 3),
+    ltr_vehicle (n,) [-] (an :class:`EstimateSeries`, or eval's own record)."""
+
+    fn: np.ndarray
+    ltr_axles: np.ndarray
+    ltr_vehicle: np.ndarray
+
+
+def fn_nrmse(est: LoadSeries, data: EstimationData, after_s: float = 1.0) -> np.ndarray:
     """RMS wheel-load error over the cycles after ``after_s`` [s], divided by the
     static load Fc_i, per wheel (6,) [-] (CLI.md ``fn_nrmse``)."""
     keep = data.truth.t >= data.truth.t[0] + after_s
@@ -282,14 +270,15 @@ def fn_nrmse(est: EstimateSeries, data: EstimationData, after_s: float = 1.0) ->
     return np.sqrt(np.mean(err**2, axis=0)) / data.fc
 
 
-def ltr_rmse(est: EstimateSeries, data: EstimationData, after_s: float = 1.0) -> float:
-    """RMS error of the vehicle LTR after ``after_s`` [s] [-]."""
+def ltr_rmse(est: LoadSeries, data: EstimationData, after_s: float = 1.0) -> float:
+    """RMS error of the vehicle LTR after ``after_s`` [s] [-] (airborne cycles, with no
+    LTR, left out)."""
     keep = data.truth.t >= data.truth.t[0] + after_s
     _, veh = ltr(data.truth.fn[keep])
-    return float(np.sqrt(np.mean((est.ltr_vehicle[keep] - veh) ** 2)))
+    return float(np.sqrt(np.nanmean((est.ltr_vehicle[keep] - veh) ** 2)))
 
 
-def ltr_axle_rmse(est: EstimateSeries, data: EstimationData, after_s: float = 1.0) -> np.ndarray:
+def ltr_axle_rmse(est: LoadSeries, data: EstimationData, after_s: float = 1.0) -> np.ndarray:
     """RMS error of each axle group's LTR after ``after_s`` [s] (3,) [-]; cycles where
     either side has no LTR (a group airborne) are left out."""
     keep = data.truth.t >= data.truth.t[0] + after_s

@@ -111,3 +111,21 @@ def test_config_file_supplies_options_and_cli_wins(tmp_path):
     cfg.write_text('scenarioo = "pothole"\n')
     r = rollover("sim", "--config", cfg, check=False)
     assert r.returncode == 2 and "unknown option 'scenarioo'" in r.stderr
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("sim", "--scenario", "j-turn", "--seed", "-1", "--out", "x.mcap"),
+        ("sim", "--scenario", "j-turn", "--duration", "inf", "--out", "x.mcap"),
+        ("sim", "--scenario", "j-turn", "--duration", "soon", "--out", "x.mcap"),
+        ("eval", "--scenarios", ","),
+        ("eval", "--seed", "x"),
+    ],
+)
+def test_bad_values_exit_2_with_one_line(args, tmp_path):
+    r = subprocess.run(
+        [*ROLLOVER, *args], capture_output=True, text=True, timeout=120, cwd=tmp_path
+    )
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not list(tmp_path.iterdir())

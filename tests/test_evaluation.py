@@ -98,3 +98,48 @@ def test_eval_cli_json_contract():
         timeout=60,
     )
     assert bad.returncode == 2 and "unknown estimator 'kalman'" in bad.stderr
+
+
+def test_a_dropped_frame_does_not_flicker_the_warning(vehicle, j_turn):
+    """One missing 10 ms frame (NaN entries and a missing a_y, inputs still fresh) in the
+    middle of a warning changes neither the level nor the TTR source's input much."""
+    import dataclasses
+
+    clean = [dataclasses.replace(m, q=m.q.copy()) for m in j_turn.measurements]
+    dropped = [dataclasses.replace(m, q=m.q.copy()) for m in j_turn.measurements]
+    pipe = RolloverPipeline(vehicle, "smo")
+    levels_clean = [pipe.step(m, 0.01).warning.level for m in clean]
+    warned = [k for k, lv in enumerate(levels_clean) if lv >= WarningLevel.WARNING]
+    assert warned
+    for k in warned[2:-2:3]:
+        dropped[k].q[:] = np.nan
+        dropped[k] = dataclasses.replace(dropped[k], ay_meas=np.nan)
+    pipe = RolloverPipeline(vehicle, "smo")
+    levels_dropped = [pipe.step(m, 0.01).warning.level for m in dropped]
+    assert levels_dropped == levels_clean
+
+
+def test_an_estimator_failure_is_reported_invalid_and_recovered(vehicle, j_turn):
+    class Failing:
+        name = "failing"
+
+        def __init__(self):
+            self.inner = RolloverPipeline(vehicle, "naive").estimator
+            self.calls = 0
+
+        def reset(self, x0=None):
+            self.inner.reset(x0)
+
+        def step(self, m, dt):
+            self.calls += 1
+            if self.calls == 50:
+                from service.errors import EstimationError
+
+                raise EstimationError("non-finite state")
+            return self.inner.step(m, dt)
+
+    pipe = RolloverPipeline(vehicle, Failing())
+    out = [pipe.step(m, 0.01) for m in j_turn.measurements[:120]]
+    assert not out[49].estimate.valid and np.isnan(out[49].estimate.fn).all()
+    assert out[49].warning.sensor_fault and pipe.errors == 1
+    assert out[-1].estimate.valid

@@ -135,7 +135,8 @@ def test_missing_entries_hold_and_are_reported(rough, vehicle):
     fresh = np.array([m.fresh for m in meas])
     assert np.all(np.isfinite(out.fn))
     warm = est.warmup(DT)
-    np.testing.assert_array_equal(out.valid[warm:], (~has_nan & fresh)[warm:])
+    np.testing.assert_array_equal(out.valid[warm:], fresh[warm:])  # predicted through
+    assert has_nan.sum() >= 11  # the holes were there, and stayed valid
     np.testing.assert_array_equal(out.q[50:60, 2], out.q[49, 2])  # held
     assert est.missing == sum(int(np.isnan(m.q).sum()) for m in meas) >= 18
 

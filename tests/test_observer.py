@@ -4,7 +4,7 @@ bounded errors under noise, road reconstruction, wheel loads against the plant."
 import numpy as np
 import pytest
 
-from service.errors import ConfigError
+from service.errors import ConfigError, EstimationError
 from service.estimator import Measurement, make_estimator
 from service.model import ltr
 from service.observer import ObserverGains, SlidingModeObserver, smo_cycle, smo_cycle_reference
@@ -97,19 +97,33 @@ def test_steady_turn_ltr_is_unbiased(vehicle):
     assert axles_true.mean(0).min() > 0.4, "a real turn (0.2 g)"
 
 
-def test_missing_inputs_predict_through_and_report_invalid(vehicle):
+def test_missing_entries_are_predicted_through_stale_inputs_are_invalid(vehicle):
+    """A dropped frame (NaN entries, inputs still fresh) is held at its last value and
+    the estimate stays valid; stale inputs (fresh = False) make it invalid."""
     obs = make_estimator("smo", vehicle)
-    q = np.zeros(8)
     for k in range(100):
+        q = np.full(8, 1e-4 * k)
         e = obs.step(Measurement(k * 0.01, q, 0.0), 0.01)
     assert e.valid
-    bad = q.copy()
+    bad = np.full(8, 1e-4 * 100)
     bad[3] = np.nan
-    e = obs.step(Measurement(1.0, bad, 0.0), 0.01)
-    assert not e.valid and np.isfinite(e.fn).all()
-    e = obs.step(Measurement(1.01, q, 0.0, fresh=False), 0.01)
+    e = obs.step(Measurement(1.0, bad, np.nan), 0.01)
+    assert e.valid and np.isfinite(e.fn).all()
+    assert e.q[3] == pytest.approx(1e-4 * 99) and e.q[2] == pytest.approx(1e-4 * 100)
+    assert obs.incomplete == 1
+    e = obs.step(Measurement(1.01, np.full(8, 0.0101), 0.0, fresh=False), 0.01)
     assert not e.valid
-    assert obs.step(Measurement(1.02, q, 0.0), 0.01).valid
+    assert obs.step(Measurement(1.02, np.full(8, 0.0102), 0.0), 0.01).valid
+
+
+def test_convergence_wait_starts_with_the_first_usable_measurement(vehicle):
+    obs = make_estimator("smo", vehicle)
+    gap = np.full(8, np.nan)
+    for k in range(100):  # one second with nothing usable
+        assert not obs.step(Measurement(k * 0.01, gap, np.nan), 0.01).valid
+    assert not obs.step(Measurement(1.0, np.zeros(8), 0.0), 0.01).valid
+    with pytest.raises(EstimationError, match="x0"):
+        obs.reset(np.full(16, np.nan))
 
 
 def test_gain_table_validation():

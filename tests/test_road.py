@@ -5,7 +5,6 @@ from __future__ import annotations
 import itertools
 import math
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -160,16 +159,13 @@ def test_seeds() -> None:
     assert np.corrcoef(a.grid_elevation[0], c.grid_elevation[0])[0, 1] < 0.3
 
 
-def test_long_road_is_fast() -> None:
-    """An hour at 25 m/s: 90 km at 0.05 m, 1.8 M samples per track."""
-    best = math.inf
-    for _ in range(2):
-        t0 = time.perf_counter()
-        road = iso8608_road("C", 90_000.0, seed=1)
-        best = min(best, time.perf_counter() - t0)
+def test_long_road_builds() -> None:
+    """An hour at 25 m/s: 90 km at 0.05 m, 1.8 M samples per track (its speed is part
+    of `rollover bench`'s simulation figure, not asserted here)."""
+    road = iso8608_road("C", 90_000.0, seed=1)
     assert road.length_m >= 90_000.0
     assert road.grid_elevation.shape[1] >= 1_800_000
-    assert best < 2.0, f"building a 90 km road took {best:.2f} s"
+    assert np.isfinite(road.elevation(np.array([0.0, 45_000.0, 89_999.0]))).all()
 
 
 def test_domain_raise_and_wrap() -> None:

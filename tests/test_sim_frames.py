@@ -108,7 +108,7 @@ def sensor_samples(seed: int, duration: float, resolution):
     nominal = load_vehicle()
     run = get_scenario(SCENARIO).build(seed, duration)
     model = SensorModel(
-        nominal, run.actual_vehicle(nominal), run.manoeuvre, run.sensors, resolution, run.seed
+        nominal, run.actual_vehicle(nominal), run.manoeuvre, SensorSpec(), resolution, run.seed
     )
     chunks: list[dict[str, MessageSamples]] = []
     simulate_scenario(run, nominal, [lambda c: chunks.append(model.sample(c))])
@@ -397,7 +397,7 @@ def test_batch_frames_are_the_frames_of_the_single_frame_encoder(db):
     nominal = load_vehicle()
     run = get_scenario("lane-change").build(3, 25.0)
     model = SensorModel(
-        nominal, run.actual_vehicle(nominal), run.manoeuvre, run.sensors, dbc_resolution(db), 3
+        nominal, run.actual_vehicle(nominal), run.manoeuvre, SensorSpec(), dbc_resolution(db), 3
     )
     chunks: list[dict[str, MessageSamples]] = []
     simulate_scenario(run, nominal, [lambda c: chunks.append(model.sample(c))], chunk_s=4.0)

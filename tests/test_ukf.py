@@ -247,13 +247,15 @@ def test_at_rest_it_stays_at_the_static_loads(vehicle):
 
 def test_missing_entries_are_survived_and_reported(runs, vehicle, caplog):
     """NaN entries (single wheels, a whole 200 ms blackout) do not crash the filter:
-    those cycles are invalid, counted, logged, and it recovers afterwards."""
+    they are predicted through (a single missing entry keeps the estimate valid while
+    the inputs are fresh), counted, logged, and it recovers afterwards."""
     d = runs["lane-change"]
     meas = [dataclasses.replace(m, q=m.q.copy()) for m in d.measurements[:600]]
     holes = np.zeros(len(meas), bool)
+    single = np.zeros(len(meas), bool)
     for k in range(0, 600, 7):
         meas[k].q[3] = np.nan
-        holes[k] = True
+        holes[k] = single[k] = k > 20
     for k in range(300, 320):
         meas[k].q[:] = np.nan
         meas[k].ay_meas = np.nan
@@ -263,7 +265,8 @@ def test_missing_entries_are_survived_and_reported(runs, vehicle, caplog):
     with caplog.at_level(logging.WARNING, logger="service.ukf"):
         out = stack([est.step(m, DT) for m in meas])
     assert np.all(np.isfinite(out.fn))
-    assert not out.valid[holes].any()
+    single &= ~np.isin(np.arange(len(meas)), np.arange(300, 330))
+    assert out.valid[single].mean() > 0.95
     assert est.missing == n_nan_in
     assert any("missing" in r.getMessage() for r in caplog.records)
     clean = run_estimator(

@@ -115,22 +115,26 @@ def test_invalid_input_suppresses_and_flags_then_recovers():
     back = run(m, [0.75] * 10, t0=0.4)
     assert back[0].level == W and back[0].changed and not back[0].sensor_fault
     assert [(round(e.t, 6), e.level) for e in events] == [(0.0, W), (0.1, N), (0.4, W)]
-    assert events[1].to_message() == {
+    msg = events[1].to_message()
+    assert math.isnan(msg.pop("ltr"))  # no critical axle: null in the log, not 0.0
+    assert msg == {
         "t": 0.1,
         "level": 0,
         "name": "None",
-        "ltr": 0.0,
         "ttr": None,
         "axle": 3,
     }
 
 
-def test_all_nan_ltr_is_a_fault_but_one_airborne_group_is_skipped():
+def test_all_nan_ltr_is_a_fault_but_one_airborne_group_is_critical():
+    """A group carrying no load at all in a valid estimate has lifted both wheels:
+    |LTR| = 1, Critical on that axle (its signed LTR is undefined: NaN, not a number)."""
     m = WarningStateMachine()
     s = m.update(0.0, [np.nan, np.nan, np.nan], None, True)
     assert s.sensor_fault and s.level == N
     s = m.update(0.01, [np.nan, 0.3, -0.55], None, True)
-    assert not s.sensor_fault and s.axle == 2 and s.ltr_critical == -0.55 and s.level == C
+    assert not s.sensor_fault and s.axle == 0 and s.level == X
+    assert math.isnan(s.ltr_critical)
 
 
 def test_critical_axle_and_sign():
@@ -195,50 +199,15 @@ def test_config_from_vehicle(vehicle):
         WarningStateMachine.from_vehicle(bad)
 
 
-def test_proposed_toml_table_parses(tmp_path):
-    """The [warning] table proposed for service/vehicle.toml loads and equals the
-    defaults (so adding it changes nothing)."""
+def test_packaged_tables_equal_the_defaults():
+    """The [warning] and [warning.ttr] tables of service/vehicle.toml load and equal the
+    code defaults (the file documents them; editing one side alone fails here)."""
     from service.ttr import TtrConfig
 
-    text = (ROOT / "service" / "vehicle.toml").read_text(encoding="utf-8")
-    if "[warning]" not in text:
-        text += PROPOSED_TABLE
-    path = tmp_path / "vehicle.toml"
-    path.write_text(text, encoding="utf-8")
-    v = load_vehicle(path)
+    v = load_vehicle(ROOT / "service" / "vehicle.toml")
+    assert "warning" in v.sections and "ttr" in v.sections["warning"]
     assert WarningConfig.from_vehicle(v) == WarningConfig()
     assert TtrConfig.from_vehicle(v) == TtrConfig()
-
-
-PROPOSED_TABLE = """
-[warning]
-caution_ltr = 0.5
-warning_ltr = 0.7
-critical_ltr = 0.85
-warning_ttr_s = 1.5
-critical_ttr_s = 0.75
-ltr_hysteresis = 0.05
-ttr_hysteresis = 0.10
-min_hold_s = 0.5
-
-[warning.ttr]
-horizon_s = 3.0
-step_s = 0.01
-fine_s = 0.5
-coarse_step_s = 0.02
-model_every = 1
-ay_rate_hold = true
-ay_rate_max = 5.0
-ay_extrapolate_s = 1.0
-ay_limit = 7.85
-ay_noise = 0.05
-ay_psd = 1.0
-trend_noise = 0.02
-trend_psd = 0.005
-trend_sigmas = 3.0
-trend_min_rate = 0.02
-trend_min_ltr = 0.3
-"""
 
 
 samples = st.tuples(

@@ -46,7 +46,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     """The top-level parser and each subcommand's parser."""
     parser = _Parser(prog="rollover", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"rollover {__version__}")
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="debug log output")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     subs = {}
     for name, module in COMMANDS.items():
@@ -81,7 +81,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser, subs = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO,
+        level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )

@@ -10,6 +10,8 @@ from service.estimator import ESTIMATORS
 from sim.evaluation import evaluate, robustness, summary
 from sim.scenarios import SCENARIOS
 
+from . import options
+
 HELP = "estimation accuracy suite: scenarios x estimators (smo, ukf, naive) vs ground truth"
 
 
@@ -17,6 +19,8 @@ def _names(text: str | None, known: list[str], what: str) -> list[str] | None:
     if text is None:
         return None
     names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise ConfigError(f"no {what} named in {text!r}")
     for n in names:
         if n not in known:
             raise ConfigError(f"unknown {what} '{n}' (known: {', '.join(known)})")
@@ -27,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``eval``."""
     p.add_argument("--scenarios", help="comma-separated scenario names (default: all)")
     p.add_argument("--estimators", help="comma-separated: smo,ukf,naive (default: all)")
-    p.add_argument("--seed", type=int, default=1, help="road and sensor seed")
+    p.add_argument("--seed", type=options.seed, default=1, help="road and sensor seed")
     p.add_argument("--quick", action="store_true", help="cap every run at 60 s")
     p.add_argument("--no-robustness", action="store_true", help="skip the mismatch table")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -12,14 +12,18 @@ from sim.offline import write_drive
 from sim.scenarios import get_scenario
 from sim.sensors import SensorSpec
 
+from . import options
+
 HELP = "simulate a scenario offline and write the drive log (MCAP) and/or a candump log"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``sim``."""
     p.add_argument("--scenario", help="scenario name (see 'rollover scenarios')")
-    p.add_argument("--duration", type=float, help="simulated time [s] (default: the scenario's)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (road, sensors)")
+    p.add_argument(
+        "--duration", type=options.seconds, help="simulated time [s] (default: the scenario's)"
+    )
+    p.add_argument("--seed", type=options.seed, default=0, help="random seed (road, sensors)")
     p.add_argument(
         "--out",
         type=Path,
