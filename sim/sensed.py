@@ -1,20 +1,19 @@
-"""Sensed runs: a scenario run on the plant, seen through the sensor model.
+"""Sensed runs: a scenario run on the plant, seen through the sensors and the bus.
 
-Shared by `rollover eval` and the estimator tests (UKF, naive, sliding mode observer). A scenario is
-simulated on the plant (its true vehicle, with the plant refinements), the sensor
-model samples every input message from it (noise, bias, dropouts, latency of
-:class:`sim.sensors.SensorSpec`), and each 10 ms cycle becomes one
-:class:`service.estimator.Measurement` in SI units (level mm → m, roll deg → rad,
-heave mm → m, speed km/h → m/s) paired with the plant's truth at the instant the
-frames measured.
+Shared by ``rollover eval`` and the estimator tests (UKF, naive, sliding mode
+observer). A scenario is simulated on the plant (its true vehicle, with the plant
+refinements); the sensor model samples every input message from it (noise, bias,
+DBC quantisation, dropouts, latency of :class:`sim.sensors.SensorSpec`); the samples
+are encoded into CAN frames and decoded by the service's own live parser (E2E,
+counters, timeouts), and each 10 ms cycle becomes one
+:class:`service.estimator.Measurement` (:func:`service.inputs.measurement`, SI
+units), paired with the plant's truth at the instant the frames measured.
 
 Alignment: the sensors of one cycle all sample the plant at t_k and send ``latency_s``
-later; the measurement carries the send time t_k + latency [s], the truth t_k. A
-dropped frame leaves its entries NaN (the level frames of the tractor and the trailer
-and the body-motion frame cover q; VDC2 carries the lateral specific force); the
-speed from CCVS1 (100 ms) is held between frames. ``fresh`` is False while any of
-these messages is older than ``timeout_cycles`` of its own cycle (CAN health), so a
-single dropped 10 ms frame gives NaN entries with ``fresh`` still True.
+later; the measurement is read at t_k + latency [s], the truth is at t_k. A dropped
+frame leaves its message's last values in place (the parser never invents values);
+``fresh`` is False while a message is stale (three cycles missed) or recovering
+(three good frames after a fault or at start), as in the service.
 
 Typical use::
 
@@ -28,22 +27,21 @@ for the accuracy figures of CLI.md (``eval``).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
-from service.can import load_database
+from service.can import CanDatabase, FrameParser, load_database
 from service.estimator import Estimate, Estimator, Measurement
+from service.inputs import INPUT_MESSAGES, measurement
 from service.model import ltr, model_arrays
 from service.params import Vehicle, load_vehicle
+from sim.frames import SensorFrameEncoder
 from sim.plant import Plant, PlantChunk
 from sim.scenarios import get_scenario
 from sim.sensors import (
-    CYCLE_S,
-    LEVEL_SIGNALS,
     MessageSamples,
     SensorModel,
     SensorSpec,
@@ -52,13 +50,6 @@ from sim.sensors import (
 
 CYCLE = 0.01
 """Sensor cycle of the level, body-motion and VDC2 frames [s]."""
-_Q_SOURCES = (
-    [("SuspensionLevelTractor", s, 1e-3) for s in LEVEL_SIGNALS["SuspensionLevelTractor"]]
-    + [("SuspensionLevelTrailer", s, 1e-3) for s in LEVEL_SIGNALS["SuspensionLevelTrailer"]]
-    + [("BodyMotion", "Heave", 1e-3), ("BodyMotion", "RollAngle", math.pi / 180.0)]
-)
-"""(message, signal, factor to SI) for q1..q6, z, θ, in the order of q."""
-_HEALTH = ("SuspensionLevelTractor", "SuspensionLevelTrailer", "BodyMotion", "VDC2", "CCVS1")
 
 
 @dataclass(frozen=True)
@@ -129,52 +120,26 @@ class EstimationData:
             yield m, self.truth_at(k)
 
 
-def measurements_from_samples(
-    chunk: PlantChunk,
-    msgs: Mapping[str, MessageSamples],
-    latency_s: float,
-    *,
-    timeout_cycles: float = 3.0,
+def measurements_via_can(
+    chunk: PlantChunk, msgs: Mapping[str, MessageSamples], latency_s: float, db: CanDatabase
 ) -> list[Measurement]:
-    """Turn the sensor model's frames (CAN units) into one SI Measurement per plant sample.
-
-    chunk: the plant samples the frames were taken from (100 Hz); msgs: the output of
-    :meth:`SensorModel.sample` for that chunk; latency_s: the transport latency of the
-    spec [s]; timeout_cycles: a message older than this many of its cycles is stale.
-    """
-    n = len(chunk.t)
-    t0 = float(chunk.t[0])
-
-    def index(msg: str) -> np.ndarray:
-        return np.round((msgs[msg].t - latency_s - t0) / CYCLE).astype(np.int64)
-
-    q = np.full((n, 8), np.nan)
-    for col, (msg, sig, factor) in enumerate(_Q_SOURCES):
-        q[index(msg), col] = msgs[msg].values[sig] * factor
-    ay = np.full(n, np.nan)
-    ay[index("VDC2")] = msgs["VDC2"].values["LateralAcceleration"]
-    speed_at = np.full(n, np.nan)
-    speed_at[index("CCVS1")] = msgs["CCVS1"].values["WheelBasedVehicleSpeed"] / 3.6
-    # hold the 100 ms speed between frames
-    have = np.isfinite(speed_at)
-    last = np.where(have, np.arange(n), -1)
-    np.maximum.accumulate(last, out=last)
-    speed = np.where(last >= 0, speed_at[np.maximum(last, 0)], np.nan)
-
-    fresh = np.ones(n, bool)
-    for msg in _HEALTH:
-        got = np.zeros(n, bool)
-        got[index(msg)] = True
-        seen = np.where(got, np.arange(n), -1)
-        np.maximum.accumulate(seen, out=seen)
-        age = (np.arange(n) - seen) * CYCLE
-        fresh &= (seen >= 0) & (age <= timeout_cycles * CYCLE_S[msg] + 1e-9)
-
-    ts = chunk.t + latency_s
-    return [
-        Measurement(float(ts[k]), q[k].copy(), float(ay[k]), float(speed[k]), bool(fresh[k]))
-        for k in range(n)
-    ]
+    """The sensor samples of ``chunk`` as the service sees them: encoded into frames
+    (E2E counters running), decoded and supervised by the live
+    :class:`~service.can.parser.FrameParser`, and read once per cycle by
+    :func:`service.inputs.measurement` at t_k + latency [s] — one measurement per
+    plant sample, through exactly the code the onboard service runs."""
+    frames = SensorFrameEncoder(db).encode_batch(msgs)
+    parser = FrameParser(db, INPUT_MESSAGES)
+    ticks = chunk.t + latency_s
+    out = []
+    k = 0
+    ts, ids, data = frames.timestamps_s.tolist(), frames.arbitration_ids.tolist(), frames.data
+    for tick in ticks.tolist():
+        while k < len(ts) and ts[k] <= tick + 1e-9:
+            parser.update(ts[k], ids[k], data[k])
+            k += 1
+        out.append(measurement(parser, tick))
+    return out
 
 
 def simulate(
@@ -184,7 +149,6 @@ def simulate(
     *,
     spec: SensorSpec | None = None,
     vehicle: Vehicle | None = None,
-    resolution: Mapping[tuple[str, str], tuple[float, float]] | None = None,
     sensor_seed: int | None = None,
     estimator_vehicle: Vehicle | None = None,
 ) -> EstimationData:
@@ -193,8 +157,7 @@ def simulate(
     duration_s: run length [s] (default: the scenario's own); spec: sensor noise
     figures (default :class:`SensorSpec` defaults, noise on; ``SensorSpec.noiseless()``
     for perfect sensors); vehicle: the nominal vehicle (default: the packaged one);
-    resolution: quantisation, (message, signal) → (scale, offset) (default: the
-    DBC's); sensor_seed: seed of the sensor noise (default ``seed``);
+    sensor_seed: seed of the sensor noise (default ``seed``);
     estimator_vehicle: the parameter set the estimators will be given, whose load
     defines the level sensors' zero (default: ``vehicle``; the robustness table
     passes a mismatched one while the plant keeps ``vehicle``).
@@ -204,18 +167,17 @@ def simulate(
     run = get_scenario(name).build(seed, duration_s)
     actual = run.actual_vehicle(nominal)
     chunk, run_log = Plant(actual).simulate(run.inputs(nominal), run.duration_s)
-    if resolution is None:
-        resolution = dbc_resolution(load_database())
+    db = load_database()
     sensors = SensorModel(
         estimator_vehicle if estimator_vehicle is not None else nominal,
         actual,
         run.manoeuvre,
         spec,
-        dict(resolution),
+        dbc_resolution(db),
         seed if sensor_seed is None else sensor_seed,
     )
     msgs = sensors.sample(chunk)
-    meas = measurements_from_samples(chunk, msgs, spec.latency_s)
+    meas = measurements_via_can(chunk, msgs, spec.latency_s, db)
     return EstimationData(name, seed, nominal, actual, chunk, meas, run_log.rolled_over)
 
 

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from service.inputs import LEVEL_SIGNALS
 from service.params import Vehicle
 from sim.manoeuvre import Manoeuvre
 from sim.plant import PlantChunk
@@ -28,15 +29,6 @@ from sim.plant import PlantChunk
 if TYPE_CHECKING:  # pragma: no cover
     from service.can import CanDatabase
 
-LEVEL_SIGNALS = {
-    "SuspensionLevelTractor": (
-        "LevelFrontLeft",
-        "LevelFrontRight",
-        "LevelRearLeft",
-        "LevelRearRight",
-    ),
-    "SuspensionLevelTrailer": ("LevelTrailerLeft", "LevelTrailerRight"),
-}
 SENSOR_STREAM = 1
 """Spawn key of the sensors' random stream, so that it is independent of the road's
 and the manoeuvre's, which use the run's seed directly."""

@@ -178,29 +178,31 @@ def test_reset_to_a_known_state_differences_at_once(vehicle):
 
 
 def test_estimation_data_converts_the_sensor_units(rough):
-    """The shared helper: with perfect sensors the measurement is the plant's q in SI
-    (mm → m, deg → rad), the specific force a_y·cos θ + g·sin θ and the speed; with
-    the default sensors each cycle is stamped t_k + latency and dropouts are NaN."""
-    clean = simulate(
-        "straight-iso-c", seed=1, duration_s=2.0, spec=SensorSpec.noiseless(), resolution={}
-    )
+    """The shared helper, through the bus: with perfect sensors the measurement is the
+    plant's q in SI (mm → m, deg → rad) to half a DBC step, the specific force
+    a_y·cos θ + g·sin θ and the speed (CCVS1 held between its 100 ms frames); fresh
+    once the parser has seen three good frames of every input; with the default
+    sensors each cycle is read at t_k + latency, and a dropped frame keeps its
+    message's last values (never NaN, never made up)."""
+    clean = simulate("straight-iso-c", seed=1, duration_s=2.0, spec=SensorSpec.noiseless())
     c = clean.truth
     q = np.array([m.q for m in clean.measurements])
-    np.testing.assert_allclose(q, c.q, rtol=1e-12, atol=1e-15)
+    steps = np.array([0.05e-3] * 6 + [0.1e-3, math.radians(0.001)])  # DBC resolutions
+    assert np.all(np.abs(q - c.q)[1:] <= steps / 2 + 1e-12)
     ay = np.array([m.ay_meas for m in clean.measurements])
     g = clean.nominal.g
     np.testing.assert_allclose(
-        ay, c.ay * np.cos(c.q[:, 7]) + g * np.sin(c.q[:, 7]), rtol=1e-12, atol=1e-12
+        ay, c.ay * np.cos(c.q[:, 7]) + g * np.sin(c.q[:, 7]), atol=0.5 / 2048 + 1e-12
     )
     speed = np.array([m.speed for m in clean.measurements])
-    np.testing.assert_allclose(speed, c.speed, rtol=1e-12)  # CCVS1 held between frames
-    assert all(m.fresh for m in clean.measurements)
+    np.testing.assert_allclose(speed, c.speed, atol=0.5 / 256 / 3.6 + 1e-12)
+    fresh = np.array([m.fresh for m in clean.measurements])
+    assert fresh[30:].all() and not fresh[0], "fresh after the parser's recovery frames"
     pairs = list(rough.pairs())
     assert len(pairs) == len(rough.truth.t)
     m, truth = pairs[10]
     assert m.t == pytest.approx(truth.t + SensorSpec().latency_s)
-    nan_rows = [k for k, mm in enumerate(rough.measurements) if np.isnan(mm.q).any()]
-    assert nan_rows, "the default sensors drop a frame now and then (0.1 %)"
+    assert not any(np.isnan(mm.q).any() for mm in rough.measurements[30:])
     err = np.array([mm.q for mm in rough.measurements]) - rough.truth.q
     spec = SensorSpec()
     np.testing.assert_allclose(np.nanstd(err[:, :6], axis=0), spec.level_noise_mm * 1e-3, rtol=0.1)

@@ -221,7 +221,7 @@ def test_converges_from_a_wrong_initial_state(runs, vehicle):
     wrong = run_estimator(wrong_est, short)
     assert not wrong.valid[0] and not right.valid[0]
     first_valid = int(np.argmax(wrong.valid))
-    assert 0 < first_valid * DT <= 0.1
+    assert 0 < first_valid * DT <= 0.3  # the parser needs 3 good CCVS1 frames (100 ms cycle)
     after = short.truth.t[:300] >= 0.5
     gap = np.abs(wrong.fn[after] - right.fn[after]) / d.fc
     assert gap.max() < 0.005

@@ -1,0 +1,54 @@
+"""From the decoded input frames to the estimators' measurement, in SI units.
+
+The same code for the onboard service, replayed logs and ``eval``: a
+:class:`~service.can.parser.FrameParser` holds the latest good values and the
+health of every input message; once per 10 ms cycle :func:`measurement` turns
+them into a :class:`~service.estimator.Measurement`. A message that dropped one
+frame still holds its last values (the estimators predict through them); one
+that is stale or failing its checks makes the measurement not ``fresh``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from service.can.parser import FrameParser
+from service.estimator import Measurement
+
+DEG = math.pi / 180.0
+LEVEL_SIGNALS = {
+    "SuspensionLevelTractor": (
+        "LevelFrontLeft",
+        "LevelFrontRight",
+        "LevelRearLeft",
+        "LevelRearRight",
+    ),
+    "SuspensionLevelTrailer": ("LevelTrailerLeft", "LevelTrailerRight"),
+}
+"""The level signals of q1..q6, per message, left before right, front to rear."""
+Q_SIGNALS: tuple[tuple[str, str, float], ...] = (
+    *(("SuspensionLevelTractor", s, 1e-3) for s in LEVEL_SIGNALS["SuspensionLevelTractor"]),
+    *(("SuspensionLevelTrailer", s, 1e-3) for s in LEVEL_SIGNALS["SuspensionLevelTrailer"]),
+    ("BodyMotion", "Heave", 1e-3),
+    ("BodyMotion", "RollAngle", DEG),
+)
+"""(message, signal, factor to SI) of q1..q6, z, θ in the order of q: level mm → m,
+heave mm → m, roll deg → rad."""
+INPUT_MESSAGES = ("SuspensionLevelTractor", "SuspensionLevelTrailer", "BodyMotion", "VDC2", "CCVS1")
+"""The messages the estimate depends on (CAN.md inputs)."""
+
+
+def measurement(parser: FrameParser, t: float) -> Measurement:
+    """The measurement of the cycle ending at t [s] (the parser's timebase).
+
+    Timeouts are checked at t first, so a silent bus makes the measurement stale.
+    """
+    parser.check_timeouts(t)
+    health = parser.health
+    q = np.array([health[msg].values.get(sig, math.nan) * k for msg, sig, k in Q_SIGNALS])
+    vdc2 = health["VDC2"].values
+    speed_kmh = health["CCVS1"].values.get("WheelBasedVehicleSpeed", math.nan)
+    fresh = all(health[msg].valid for msg in INPUT_MESSAGES)
+    return Measurement(t, q, vdc2.get("LateralAcceleration", math.nan), speed_kmh / 3.6, fresh)
