@@ -177,6 +177,48 @@ def derivatives(
     assemble_accelerations(q, qd, dft, sc[MSHR] * (ay * cth + sc[G] * sth), w, sc, qdd, fs)
 
 
+@njit(cache=True)
+def rk4_advance(
+    q: np.ndarray,
+    qd: np.ndarray,
+    k1: np.ndarray,
+    u_mid: np.ndarray,
+    ud_mid: np.ndarray,
+    ay_mid: float,
+    u_end: np.ndarray,
+    ud_end: np.ndarray,
+    ay_end: float,
+    h: float,
+    w: np.ndarray,
+    sc: np.ndarray,
+    work: np.ndarray,
+) -> None:
+    """Stages 2–4 of one classical RK4 step of length h [s], (q, qd) advanced in place.
+
+    k1 (8,): the accelerations at the start, which the caller evaluates itself (it
+    needs them and the tyre loads there: plant outputs, lift-off checks); the road
+    (u [m], u̇ [m/s], (6,)) and a_y [m/s²] at the midpoint and the end; work: an
+    (8, 8) scratch array. Shared by the plant, the UKF and the TTR.
+    """
+    k2, k3, k4, v2, v3, v4, qs = work[0], work[1], work[2], work[3], work[4], work[5], work[6]
+    fn = work[7, :N_WHEELS]
+    for j in range(N_DOF):
+        qs[j] = q[j] + 0.5 * h * qd[j]
+        v2[j] = qd[j] + 0.5 * h * k1[j]
+    derivatives(qs, v2, u_mid, ud_mid, ay_mid, w, sc, k2, fn)
+    for j in range(N_DOF):
+        qs[j] = q[j] + 0.5 * h * v2[j]
+        v3[j] = qd[j] + 0.5 * h * k2[j]
+    derivatives(qs, v3, u_mid, ud_mid, ay_mid, w, sc, k3, fn)
+    for j in range(N_DOF):
+        qs[j] = q[j] + h * v3[j]
+        v4[j] = qd[j] + h * k3[j]
+    derivatives(qs, v4, u_end, ud_end, ay_end, w, sc, k4, fn)
+    for j in range(N_DOF):
+        q[j] += h / 6.0 * (qd[j] + 2.0 * v2[j] + 2.0 * v3[j] + v4[j])
+        qd[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+
+
 def accelerations(
     q: np.ndarray, qd: np.ndarray, u: np.ndarray, ud: np.ndarray, ay: float, m: ModelArrays
 ) -> tuple[np.ndarray, np.ndarray]:

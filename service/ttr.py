@@ -94,7 +94,19 @@ from numba import njit
 from service.derived import quasi_static
 from service.errors import ConfigError
 from service.estimator import Estimate
-from service.model import CT, FC, GEO, IZ, KT, N_DOF, S, Y, derivatives, model_arrays
+from service.model import (
+    CT,
+    FC,
+    GEO,
+    IZ,
+    KT,
+    N_DOF,
+    S,
+    Y,
+    derivatives,
+    model_arrays,
+    rk4_advance,
+)
 from service.params import N_GROUPS, N_WHEELS, Vehicle
 
 log = logging.getLogger(__name__)
@@ -189,9 +201,8 @@ def predict_ttr(
     q = q0.copy()
     qd = qd0.copy()
     ud = np.zeros(N_WHEELS)
-    k1a, k2a, k3a, k4a = np.empty(N_DOF), np.empty(N_DOF), np.empty(N_DOF), np.empty(N_DOF)
-    k2v, k3v, k4v = np.empty(N_DOF), np.empty(N_DOF), np.empty(N_DOF)
-    qs, qds = np.empty(N_DOF), np.empty(N_DOF)
+    k1a = np.empty(N_DOF)
+    work = np.empty((8, N_DOF))
     fn = np.empty(N_WHEELS)
     t = 0.0
     hk = h
@@ -214,28 +225,8 @@ def predict_ttr(
         hk = h if k < n_fine else h_coarse
         a1 = _ay_at(t + 0.5 * hk, ay0, ay_rate, extrap_s, cap)
         a2 = _ay_at(t + hk, ay0, ay_rate, extrap_s, cap)
-        for j in range(N_DOF):
-            qs[j] = q[j] + 0.5 * hk * qd[j]
-            qds[j] = qd[j] + 0.5 * hk * k1a[j]
-            k2v[j] = qds[j]
-        derivatives(qs, qds, u, ud, a1, w, sc, k2a, fn)
-        for j in range(N_DOF):
-            qs[j] = q[j] + 0.5 * hk * k2v[j]
-            qds[j] = qd[j] + 0.5 * hk * k2a[j]
-            k3v[j] = qds[j]
-        derivatives(qs, qds, u, ud, a1, w, sc, k3a, fn)
-        for j in range(N_DOF):
-            qs[j] = q[j] + hk * k3v[j]
-            qds[j] = qd[j] + hk * k3a[j]
-            k4v[j] = qds[j]
-        derivatives(qs, qds, u, ud, a2, w, sc, k4a, fn)
-        finite = True
-        for j in range(N_DOF):
-            q[j] += hk / 6.0 * (qd[j] + 2.0 * k2v[j] + 2.0 * k3v[j] + k4v[j])
-            qd[j] += hk / 6.0 * (k1a[j] + 2.0 * k2a[j] + 2.0 * k3a[j] + k4a[j])
-            if not (np.isfinite(q[j]) and np.isfinite(qd[j])):
-                finite = False
-        if not finite:
+        rk4_advance(q, qd, k1a, u, ud, a1, u, ud, a2, hk, w, sc, work)
+        if not (np.isfinite(q).all() and np.isfinite(qd).all()):
             return np.nan
         t += hk
         k += 1

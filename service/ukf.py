@@ -128,6 +128,7 @@ from service.model import (
     derivatives,
     ltr_into,
     model_arrays,
+    rk4_advance,
 )
 from service.params import N_WHEELS, Vehicle
 
@@ -233,30 +234,16 @@ def _rk4(
     qd = x[N_DOF : 2 * N_DOF].copy()
     u = x[IU:].copy()
     ud = np.zeros(N_WHEELS)
-    k1, k2, k3, k4 = np.empty(N_DOF), np.empty(N_DOF), np.empty(N_DOF), np.empty(N_DOF)
-    qs, v2, v3, v4 = np.empty(N_DOF), np.empty(N_DOF), np.empty(N_DOF), np.empty(N_DOF)
+    k1 = np.empty(N_DOF)
     fn = np.empty(N_WHEELS)
+    work = np.empty((8, N_DOF))
     h = dt / n_sub
     for k in range(n_sub):
         a0 = ay0 + (ay1 - ay0) * (k / n_sub)
         am = ay0 + (ay1 - ay0) * ((k + 0.5) / n_sub)
         a1 = ay0 + (ay1 - ay0) * ((k + 1.0) / n_sub)
         derivatives(q, qd, u, ud, a0, w, sc, k1, fn)
-        for j in range(N_DOF):
-            qs[j] = q[j] + 0.5 * h * qd[j]
-            v2[j] = qd[j] + 0.5 * h * k1[j]
-        derivatives(qs, v2, u, ud, am, w, sc, k2, fn)
-        for j in range(N_DOF):
-            qs[j] = q[j] + 0.5 * h * v2[j]
-            v3[j] = qd[j] + 0.5 * h * k2[j]
-        derivatives(qs, v3, u, ud, am, w, sc, k3, fn)
-        for j in range(N_DOF):
-            qs[j] = q[j] + h * v3[j]
-            v4[j] = qd[j] + h * k3[j]
-        derivatives(qs, v4, u, ud, a1, w, sc, k4, fn)
-        for j in range(N_DOF):
-            q[j] += h / 6.0 * (qd[j] + 2.0 * v2[j] + 2.0 * v3[j] + v4[j])
-            qd[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+        rk4_advance(q, qd, k1, u, ud, am, u, ud, a1, h, w, sc, work)
     out[:N_DOF] = q
     out[N_DOF : 2 * N_DOF] = qd
     out[IU:] = u

@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from service.errors import SimulationError
-from service.model import N_DOF, ModelArrays, derivatives, model_arrays
+from service.model import N_DOF, ModelArrays, derivatives, model_arrays, rk4_advance
 from service.params import N_WHEELS, Vehicle
 
 log = logging.getLogger(__name__)
@@ -109,43 +109,23 @@ def _rk4_chunk(
     n = (ay.shape[0] - 1) // 2
     q = x[:N_DOF].copy()
     qd = x[N_DOF:].copy()
-    k1a, k2a, k3a, k4a = np.empty(8), np.empty(8), np.empty(8), np.empty(8)
-    fn = np.empty(6)
-    qs, qds = np.empty(8), np.empty(8)
+    k1 = np.empty(N_DOF)
+    fn = np.empty(N_WHEELS)
+    work = np.empty((8, N_DOF))
     for k in range(n):
         h0, h1, h2 = 2 * k, 2 * k + 1, 2 * k + 2
-        derivatives(q, qd, u[h0], ud[h0], ay[h0], w, sc, k1a, fn)
+        derivatives(q, qd, u[h0], ud[h0], ay[h0], w, sc, k1, fn)
         if k % decim == 0:
             s = k // decim
             out_q[s] = q
             out_qd[s] = qd
-            out_qdd[s] = k1a
+            out_qdd[s] = k1
             out_fn[s] = fn
         if abs(q[7]) > theta_limit:
             x[:N_DOF] = q
             x[N_DOF:] = qd
             return k
-        # stage 2
-        for j in range(8):
-            qs[j] = q[j] + 0.5 * dt * qd[j]
-            qds[j] = qd[j] + 0.5 * dt * k1a[j]
-        k2v = qds.copy()
-        derivatives(qs, qds, u[h1], ud[h1], ay[h1], w, sc, k2a, fn)
-        # stage 3
-        for j in range(8):
-            qs[j] = q[j] + 0.5 * dt * k2v[j]
-            qds[j] = qd[j] + 0.5 * dt * k2a[j]
-        k3v = qds.copy()
-        derivatives(qs, qds, u[h1], ud[h1], ay[h1], w, sc, k3a, fn)
-        # stage 4
-        for j in range(8):
-            qs[j] = q[j] + dt * k3v[j]
-            qds[j] = qd[j] + dt * k3a[j]
-        k4v = qds.copy()
-        derivatives(qs, qds, u[h2], ud[h2], ay[h2], w, sc, k4a, fn)
-        for j in range(8):
-            q[j] += dt / 6.0 * (qd[j] + 2.0 * k2v[j] + 2.0 * k3v[j] + k4v[j])
-            qd[j] += dt / 6.0 * (k1a[j] + 2.0 * k2a[j] + 2.0 * k3a[j] + k4a[j])
+        rk4_advance(q, qd, k1, u[h1], ud[h1], ay[h1], u[h2], ud[h2], ay[h2], dt, w, sc, work)
     x[:N_DOF] = q
     x[N_DOF:] = qd
     return n
