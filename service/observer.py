@@ -275,9 +275,10 @@ def smo_step(
     st (5, 8): rows x̂1, x̂2, s1, v2 and the previous measurement; y (8,): this
     cycle's measurement, a missing (non-finite) entry held at its last value;
     am_prev, am: lateral specific force [m/s²] at the start and end of the cycle (a
-    missing am is held too). Runs :func:`smo_cycle` (n_sub sub-steps; 0 skips it: not
-    started, or the inputs are stale) and writes out (39,): q̂̇ = x̃2, q̂̈ = f + v2, F̂n,
-    û, LTR per group, the measured q in force. Returns the vehicle LTR [-] and
+    missing am is held too). Runs :func:`smo_cycle` (n_sub sub-steps; 0 skips it:
+    not started yet; stale inputs are held and run through, only ``valid`` reflects
+    them) and writes out (39,): q̂̇ = x̃2, q̂̈ = f + v2, F̂n, û, LTR per group, the
+    measured q in force. Returns the vehicle LTR [-] and
     whether y and am were complete.
     """
     f = np.zeros(N_DOF)
@@ -374,7 +375,7 @@ class SlidingModeObserver:
             self._am,
             am,
             dt,
-            self.gains.substeps if m.fresh and self._started else 0,
+            self.gains.substeps if self._started else 0,
             self._g,
             self.m.wheel,
             self.m.scalar,
