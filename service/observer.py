@@ -349,8 +349,8 @@ class SlidingModeObserver:
         self._started = x0 is not None
         self._am = 0.0
         self._t_start: float | None = None
-        self.incomplete = 0
-        """Cycles whose measurement had missing entries (held) since the reset."""
+        self.missing = 0
+        """Measurement entries missing (NaN, held) since the reset, as the baselines count."""
         if x0 is not None:
             x0 = np.asarray(x0, float)
             if x0.shape != (2 * N_DOF,) or not np.isfinite(x0).all():
@@ -383,7 +383,8 @@ class SlidingModeObserver:
         )
         if self._started and math.isfinite(am):
             self._am = am
-        self.incomplete += not complete
+        if not complete:
+            self.missing += int(np.count_nonzero(~np.isfinite(m.q))) + (not math.isfinite(am))
         valid = (
             m.fresh and self._t_start is not None and m.t - self._t_start >= self.gains.converge_s
         )

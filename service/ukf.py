@@ -548,8 +548,8 @@ class UkfEstimator:
         """Count missing entries; log at most every 10 s of measurement time."""
         self.missing += n
         self._missing_since_log += n
-        if t - self._missing_logged_t >= 10.0:
-            log.warning(
+        if t - self._missing_logged_t >= 10.0:  # a dropped frame is normal: info, not warning
+            log.info(
                 "ukf: %d measurement entries missing (NaN) since the last report, "
                 "t = %.3f s; predicting through",
                 self._missing_since_log,

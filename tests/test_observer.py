@@ -110,7 +110,7 @@ def test_missing_entries_are_predicted_through_stale_inputs_are_invalid(vehicle)
     e = obs.step(Measurement(1.0, bad, np.nan), 0.01)
     assert e.valid and np.isfinite(e.fn).all()
     assert e.q[3] == pytest.approx(1e-4 * 99) and e.q[2] == pytest.approx(1e-4 * 100)
-    assert obs.incomplete == 1
+    assert obs.missing == 2  # one level entry, one a_y
     e = obs.step(Measurement(1.01, np.full(8, 0.0101), 0.0, fresh=False), 0.01)
     assert not e.valid
     assert obs.step(Measurement(1.02, np.full(8, 0.0102), 0.0), 0.01).valid

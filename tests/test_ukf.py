@@ -262,7 +262,7 @@ def test_missing_entries_are_survived_and_reported(runs, vehicle, caplog):
         holes[k] = True
     n_nan_in = sum(int(np.isnan(m.q).sum()) for m in meas)
     est = UkfEstimator(vehicle)
-    with caplog.at_level(logging.WARNING, logger="service.ukf"):
+    with caplog.at_level(logging.INFO, logger="service.ukf"):
         out = stack([est.step(m, DT) for m in meas])
     assert np.all(np.isfinite(out.fn))
     single &= ~np.isin(np.arange(len(meas)), np.arange(300, 330))
