@@ -30,7 +30,12 @@ def _names(text: str | None, known: list[str], what: str) -> list[str] | None:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``eval``."""
     p.add_argument("--scenarios", help="comma-separated scenario names (default: all)")
-    p.add_argument("--estimators", help="comma-separated: smo,ukf,naive (default: all)")
+    p.add_argument(
+        "--estimators",
+        "--estimator",
+        dest="estimators",
+        help="comma-separated: smo,ukf,naive (default: all)",
+    )
     p.add_argument("--seed", type=options.seed, default=1, help="road and sensor seed")
     p.add_argument("--quick", action="store_true", help="cap every run at 60 s")
     p.add_argument("--no-robustness", action="store_true", help="skip the mismatch table")
