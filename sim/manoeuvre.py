@@ -78,6 +78,11 @@ def _grid(duration_s: float) -> np.ndarray:
     return np.arange(round(duration_s * GRID_HZ) + 1) / GRID_HZ
 
 
+def _constant(t: np.ndarray, speed_kmh: float) -> np.ndarray:
+    """A constant speed [km/h] on the grid t, in m/s."""
+    return np.full(len(t), kmh(speed_kmh))
+
+
 def _smoothstep(x: np.ndarray) -> np.ndarray:
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
@@ -86,7 +91,7 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
 def straight(duration_s: float, speed_kmh: float) -> Manoeuvre:
     """Constant speed, no lateral acceleration."""
     t = _grid(duration_s)
-    return from_commands(np.full(len(t), kmh(speed_kmh)), np.zeros(len(t)))
+    return from_commands(_constant(t, speed_kmh), np.zeros(len(t)))
 
 
 def steady_turn(
@@ -95,7 +100,7 @@ def steady_turn(
     """ISO 14792-style steady circle: a_y eased in over ramp_s, then held [g]."""
     t = _grid(duration_s)
     ay = ay_g * G * _smoothstep((t - start_s) / ramp_s)
-    return from_commands(np.full(len(t), kmh(speed_kmh)), ay)
+    return from_commands(_constant(t, speed_kmh), ay)
 
 
 def ramp_turn(
@@ -104,7 +109,7 @@ def ramp_turn(
     """a_y rising slowly and linearly (quasi-static) until the vehicle lifts off and rolls."""
     t = _grid(duration_s)
     ay = rate_g_per_s * G * np.maximum(t - start_s, 0.0)
-    return from_commands(np.full(len(t), kmh(speed_kmh)), ay)
+    return from_commands(_constant(t, speed_kmh), ay)
 
 
 def j_turn(
@@ -113,7 +118,7 @@ def j_turn(
     """Step steer (ISO 14793): a_y command rises to ay_g [g] in rise_s and is held."""
     t = _grid(duration_s)
     ay = ay_g * G * _smoothstep((t - start_s) / rise_s)
-    return from_commands(np.full(len(t), kmh(speed_kmh)), ay)
+    return from_commands(_constant(t, speed_kmh), ay)
 
 
 def _sine_pulses(t: np.ndarray, start_s: float, period_s: float, amps: list[float]) -> np.ndarray:
@@ -131,9 +136,7 @@ def lane_change(
 ) -> Manoeuvre:
     """Single lane change (ISO 14791 single sine): one full a_y sine period [g]."""
     t = _grid(duration_s)
-    return from_commands(
-        np.full(len(t), kmh(speed_kmh)), _sine_pulses(t, start_s, period_s, [ay_g * G])
-    )
+    return from_commands(_constant(t, speed_kmh), _sine_pulses(t, start_s, period_s, [ay_g * G]))
 
 
 def double_lane_change(
@@ -149,7 +152,7 @@ def double_lane_change(
     t = _grid(duration_s)
     ay = _sine_pulses(t, start_s, period_s, [ay_g * G])
     ay -= _sine_pulses(t, start_s + period_s + gap_s, period_s, [ay_g * G])
-    return from_commands(np.full(len(t), kmh(speed_kmh)), ay)
+    return from_commands(_constant(t, speed_kmh), ay)
 
 
 def fishhook(
@@ -167,7 +170,7 @@ def fishhook(
     up = _smoothstep((t - start_s) / 0.4)
     over = _smoothstep((t - start_s - first_s) / reverse_s)
     ay = G * (ay1_g * up * (1 - over) - ay2_g * over)
-    return from_commands(np.full(len(t), kmh(speed_kmh)), ay)
+    return from_commands(_constant(t, speed_kmh), ay)
 
 
 def normal_mix(duration_s: float, seed: int) -> Manoeuvre:

@@ -7,11 +7,11 @@ import sys
 import numpy as np
 import pytest
 
-from service.estimator import ESTIMATORS
+from service.estimator import ESTIMATORS, make_estimator
 from service.pipeline import RolloverPipeline
 from service.warning import WarningLevel
 from sim.evaluation import _convergence, mismatched, score
-from sim.sensed import simulate
+from sim.sensed import run_estimator, simulate
 
 
 @pytest.fixture(scope="module")
@@ -27,6 +27,20 @@ def test_every_estimator_runs_in_the_chain(vehicle, j_turn):
         assert max(levels) >= WarningLevel.WARNING, name
         assert pipe.cycles == len(j_turn.measurements)
         assert all(v >= 0 for v in pipe.cost_us().values())
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_estimators_are_deterministic_and_reset_cleanly(vehicle, j_turn, name):
+    """Same inputs, same outputs: a second instance, and the first after reset()."""
+    first = make_estimator(name, vehicle)
+    a = run_estimator(first, j_turn)
+    b = run_estimator(make_estimator(name, vehicle), j_turn)
+    first.reset()
+    c = run_estimator(first, j_turn)
+    for other in (b, c):
+        np.testing.assert_array_equal(a.fn, other.fn)
+        np.testing.assert_array_equal(a.qd, other.qd)
+        np.testing.assert_array_equal(a.valid, other.valid)
 
 
 def test_j_turn_warns_before_lift_off(vehicle, j_turn):

@@ -154,19 +154,6 @@ def test_satisfies_the_estimator_protocol(vehicle):
         NaiveEstimator(vehicle, tau_s=-1.0)
 
 
-def test_deterministic(rough, vehicle):
-    d = dataclasses.replace(rough, measurements=rough.measurements[:500])
-    first = NaiveEstimator(vehicle)
-    a = run_estimator(first, d)
-    b = run_estimator(NaiveEstimator(vehicle), d)
-    first.reset()
-    c = run_estimator(first, d)
-    for other in (b, c):
-        np.testing.assert_array_equal(a.fn, other.fn)
-        np.testing.assert_array_equal(a.qd, other.qd)
-        np.testing.assert_array_equal(a.valid, other.valid)
-
-
 def test_reset_to_a_known_state_differences_at_once(vehicle):
     est = NaiveEstimator(vehicle)
     x0 = np.zeros(16)

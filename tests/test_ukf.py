@@ -295,21 +295,6 @@ def test_satisfies_the_estimator_protocol(vehicle):
         est.reset(np.zeros(3))
 
 
-def test_deterministic(runs, vehicle):
-    d = dataclasses.replace(
-        runs["lane-change"], measurements=runs["lane-change"].measurements[:400]
-    )
-    a_est = UkfEstimator(vehicle)
-    a = run_estimator(a_est, d)
-    b = run_estimator(UkfEstimator(vehicle), d)
-    a_est.reset()
-    c = run_estimator(a_est, d)
-    for other in (b, c):
-        np.testing.assert_array_equal(a.fn, other.fn)
-        np.testing.assert_array_equal(a.qd, other.qd)
-        np.testing.assert_array_equal(a.valid, other.valid)
-
-
 def test_defaults_without_a_ukf_table(vehicle):
     bare = dataclasses.replace(vehicle, sections={})
     assert ukf_config(bare) == UKF_DEFAULTS
