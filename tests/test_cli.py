@@ -121,6 +121,8 @@ def test_config_file_supplies_options_and_cli_wins(tmp_path):
         ("sim", "--scenario", "j-turn", "--duration", "soon", "--out", "x.mcap"),
         ("eval", "--scenarios", ","),
         ("eval", "--seed", "x"),
+        ("eval", "--sensor-rates", "300"),
+        ("eval", "--sensor-rates", "100,-5"),
     ],
 )
 def test_bad_values_exit_2_with_one_line(args, tmp_path):

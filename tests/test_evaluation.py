@@ -92,6 +92,8 @@ def test_eval_cli_json_contract():
             "smo,naive",
             "--quick",
             "--no-robustness",
+            "--sensor-rates",
+            "1000",
             "--json",
         ],
         capture_output=True,
@@ -105,6 +107,10 @@ def test_eval_cli_json_contract():
     for key in ("fn_nrmse_max", "ltr_rmse", "lead_time_s", "false_alarms", "step_us"):
         assert key in rows[0]
     assert set(out["summary"]) == {"smo", "naive"}
+    study = {r["plant"]: r for r in out["sensor_rates"]}
+    assert set(study) == {"refined", "nominal"}
+    assert all(r["name"] == "pothole" and r["rate_hz"] == 1000 for r in study.values())
+    assert study["nominal"]["fn_nrmse_max"] < study["refined"]["fn_nrmse_max"]
     bad = subprocess.run(
         [sys.executable, "-m", "service.cli", "eval", "--estimators", "kalman"],
         capture_output=True,

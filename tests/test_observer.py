@@ -1,6 +1,8 @@
 """The sliding mode observer: fast kernel vs reference, finite-time convergence,
 bounded errors under noise, road reconstruction, wheel loads against the plant."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -8,6 +10,7 @@ from service.errors import ConfigError, EstimationError
 from service.estimator import Measurement, make_estimator
 from service.model import ltr
 from service.observer import ObserverGains, SlidingModeObserver, smo_cycle, smo_cycle_reference
+from sim.rate_study import gains_for_rate, smo_fn_nrmse
 from sim.sensed import fn_nrmse, ltr_rmse, run_estimator, simulate
 from sim.sensors import SensorSpec
 
@@ -85,6 +88,41 @@ def test_wheel_loads_against_the_plant(vehicle, name, nrmse_max, ltr_max):
     smo = run_estimator(SlidingModeObserver(vehicle), data)
     assert fn_nrmse(smo, data).max() < nrmse_max
     assert ltr_rmse(smo, data) < ltr_max
+
+
+@pytest.mark.parametrize("name", ["pothole", "lane-change", "measured-road"])
+def test_wheel_loads_meet_the_2_percent_goal_in_the_papers_setting(vehicle, name):
+    """The paper's setting: the observer's model is the plant's and y = q is measured
+    exactly and fast (1 kHz). There the SMO reaches the 2 % goal; through CAN.md's
+    10 ms frames it cannot (the README's sensor-rate study says why)."""
+    nrmse = smo_fn_nrmse(vehicle, name, 1000.0, refined=False, seed=1, duration_s=20.0)
+    assert nrmse.max() <= 0.02
+
+
+def test_gains_for_rate_speed_up_the_wheel_rows_at_the_same_damping():
+    def omega(g, i):
+        return np.sqrt(g.h1[i] * g.h2[i] / (g.eps1[i] * g.eps2[i]))
+
+    def zeta(g, i):
+        return 0.5 * np.sqrt(g.h1[i] * g.eps2[i] / (g.h2[i] * g.eps1[i]))
+
+    base = ObserverGains()
+    fast = gains_for_rate(base, 1000.0)
+    assert omega(fast, 0) == pytest.approx(8 * omega(base, 0))
+    assert zeta(fast, 0) == pytest.approx(zeta(base, 0))
+    assert fast.tau2[0] == pytest.approx(base.tau2[0] / 8)
+    assert (fast.h1[1:], fast.h2[1:], fast.tau2[1:]) == (base.h1[1:], base.h2[1:], base.tau2[1:])
+    assert gains_for_rate(base, 100.0) == base
+
+
+def test_wheel_load_error_falls_as_the_sensor_rate_rises(vehicle):
+    """Sampling is what limits the SMO at 100 Hz: every faster rate does better."""
+    errs = [
+        smo_fn_nrmse(vehicle, "pothole", rate, refined=False, seed=2, duration_s=10.0).max()
+        for rate in (100.0, 250.0, 500.0, 1000.0)
+    ]
+    assert all(a > b for a, b in itertools.pairwise(errs)), errs
+    assert errs[0] > 2.5 * errs[-1], errs
 
 
 def test_steady_turn_ltr_is_unbiased(vehicle):

@@ -8,6 +8,7 @@ from typing import Any
 from service.errors import ConfigError
 from service.estimator import ESTIMATORS
 from sim.evaluation import evaluate, robustness, summary
+from sim.rate_study import STUDY_SCENARIOS, check_rates, sensor_rate_study
 from sim.scenarios import SCENARIOS
 
 from . import options
@@ -39,6 +40,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=options.seed, default=1, help="road and sensor seed")
     p.add_argument("--quick", action="store_true", help="cap every run at 60 s")
     p.add_argument("--no-robustness", action="store_true", help="skip the mismatch table")
+    p.add_argument(
+        "--sensor-rates",
+        type=options.rates,
+        metavar="HZ,...",
+        help="also run the sensor-rate study (SMO, ideal sensors) at these rates,"
+        " e.g. 100,250,500,1000 (divisors of 2000)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -46,13 +54,25 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run the suite and print the table."""
     scenarios = _names(args.scenarios, list(SCENARIOS), "scenario")
     estimators = _names(args.estimators, list(ESTIMATORS), "estimator")
+    if args.sensor_rates is not None:
+        check_rates(args.sensor_rates)
     rows = evaluate(scenarios, estimators, seed=args.seed, quick=args.quick)
     robust = (
         []
         if args.no_robustness
         else robustness(estimators=estimators or ("smo",), seed=args.seed, quick=args.quick)
     )
-    out = {"scenarios": [r.to_json() for r in rows], "summary": summary(rows), "robustness": robust}
+    study = (
+        []
+        if args.sensor_rates is None
+        else sensor_rate_study(scenarios or STUDY_SCENARIOS, args.sensor_rates, seed=args.seed)
+    )
+    out = {
+        "scenarios": [r.to_json() for r in rows],
+        "summary": summary(rows),
+        "robustness": robust,
+        "sensor_rates": study,
+    }
     if not args.json:
         print(
             f"{'scenario':20s} {'est':6s} {'Fn NRMSE max':>12s} {'LTR RMSE':>9s} "
@@ -75,5 +95,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 print(
                     f"{r['case']:12s} {r['name']:20s} {r['estimator']:6s} "
                     f"{100 * r['fn_nrmse_max']:11.2f}% {r['ltr_rmse']:9.4f}"
+                )
+        if study:
+            print(f"\n{'sensor rate':12s} {'scenario':20s} {'plant':8s} {'SMO Fn NRMSE max':>16s}")
+            for r in study:
+                print(
+                    f"{r['rate_hz']:9.0f} Hz {r['name']:20s} {r['plant']:8s} "
+                    f"{100 * r['fn_nrmse_max']:15.2f}%"
                 )
     return out

@@ -28,3 +28,19 @@ def seconds(text: str) -> float:
     if not 0 < value < math.inf:
         raise argparse.ArgumentTypeError(f"duration must be finite and > 0 s, got {text!r}")
     return value
+
+
+def rates(text: str) -> list[float]:
+    """Comma-separated sensor rates [Hz], each finite and > 0."""
+    out = []
+    for part in text.split(","):
+        try:
+            value = float(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"rates must be comma-separated numbers of Hz, got {text!r}"
+            ) from None
+        if not 0 < value < math.inf:
+            raise argparse.ArgumentTypeError(f"a rate must be finite and > 0 Hz, got {part!r}")
+        out.append(value)
+    return out

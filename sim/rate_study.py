@@ -1,0 +1,139 @@
+"""The sensor-rate study: how accurate the SMO's wheel loads get as the measurement
+approaches the paper's continuous one.
+
+``rollover eval`` scores the estimators through CAN.md's 10 ms frames, and there
+the SMO stays far from the 2 % wheel-load goal on rough roads. This study asks
+what limits it. It measures y = q and the IMU's specific force exactly (no noise,
+bias, quantisation, latency or bus) every ``1/rate_hz`` seconds, for two plants:
+the simulator's refined one (progressive springs, 2:1 dampers, bump stops, tyre
+damping) and the nominal model the observer knows (the paper's setting: the
+observer's model is the plant's). At 100 Hz this isolates the sampling: a road
+change reaches the level signals only through the wheel's double integral, so a
+causal estimate misses the tyre force of the road since the last sample.
+
+The SMO's gains are those of the vehicle file, with the wheel rows' boundary-layer
+observer made faster in proportion to the rate (see :func:`gains_for_rate`). These
+are idealised sensors for a what-if, not the bus contract.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+from service.errors import ConfigError, SimulationError
+from service.estimator import Measurement
+from service.model import model_arrays
+from service.observer import ObserverGains, SlidingModeObserver
+from service.params import Vehicle, load_vehicle
+from sim.plant import Plant, PlantChunk
+from sim.scenarios import get_scenario
+
+log = logging.getLogger(__name__)
+
+BASE_RATE_HZ = 100.0
+"""The sensor rate the vehicle file's gains are designed for (CAN.md's 10 ms) [Hz]."""
+MAX_SPEED_UP = 8.0
+"""The wheel rows' bandwidth grows with the rate up to this factor (2 000 rad/s)."""
+STUDY_SCENARIOS = ("straight-iso-c", "pothole", "measured-road", "lane-change")
+"""The scenarios of issue 4's 2 % goal, the study's default."""
+AFTER_S = 1.0
+"""Accuracy is scored after this much of each run [s]."""
+
+
+def gains_for_rate(gains: ObserverGains, rate_hz: float) -> ObserverGains:
+    """The observer gains for ideal measurements every ``1/rate_hz`` s.
+
+    The wheel rows' linear observer inside the boundary layer has natural frequency
+    ω = √(H1·H2/(ε1·ε2)) and damping ½·√(H1·ε2/(H2·ε1)); scaling H1 and H2 by
+    k = clip(rate/125 Hz, 1, 8) scales ω by k at the same damping (250 rad/s at
+    100 Hz, 2 000 rad/s at 1 kHz); the equivalent-value filters shrink to τ/k and
+    the sub-steps stay 10 per sample (≤ τ/2). A sweep of k = 1, 2, 4, 8 at 100, 250,
+    500 and 1 000 Hz on straight-iso-c and pothole had its minimum there.
+    """
+    k = float(np.clip(rate_hz / 125.0, 1.0, MAX_SPEED_UP))
+
+    def wheel(values: tuple[float, float, float], factor: float) -> tuple[float, float, float]:
+        return (values[0] * factor, values[1], values[2])
+
+    return dataclasses.replace(
+        gains,
+        h1=wheel(gains.h1, k),
+        h2=wheel(gains.h2, k),
+        tau1=wheel(gains.tau1, 1.0 / k),
+        tau2=wheel(gains.tau2, 1.0 / k),
+    )
+
+
+def ideal_measurements(chunk: PlantChunk, g: float) -> list[Measurement]:
+    """Exact measurements of the plant samples: y = q, the specific force
+    a_y·cos θ + g·sin θ [m/s²] and the speed [m/s], fresh, at the sample instants."""
+    th = chunk.q[:, 7]
+    am = chunk.ay * np.cos(th) + g * np.sin(th)
+    return [
+        Measurement(float(t), q, float(a), float(v))
+        for t, q, a, v in zip(chunk.t, chunk.q, am, chunk.speed, strict=True)
+    ]
+
+
+def smo_fn_nrmse(
+    vehicle: Vehicle, name: str, rate_hz: float, *, refined: bool, seed: int, duration_s: float
+) -> np.ndarray:
+    """One cell of the study: the SMO's Fn NRMSE per wheel (6,) [-] on scenario
+    ``name`` measured ideally at ``rate_hz`` [Hz] (a divisor of the plant's 2 kHz),
+    on the refined or the nominal plant."""
+    run = get_scenario(name).build(seed, duration_s)
+    chunk, _ = Plant(vehicle, sample_hz=rate_hz, refinements=refined).simulate(
+        run.inputs(vehicle), run.duration_s
+    )
+    gains = ObserverGains.from_table(vehicle.sections.get("observer", {}), vehicle.source)
+    smo = SlidingModeObserver(vehicle, gains_for_rate(gains, rate_hz))
+    dt = 1.0 / rate_hz
+    fn = np.array([smo.step(m, dt).fn for m in ideal_measurements(chunk, vehicle.g)])
+    keep = chunk.t >= chunk.t[0] + AFTER_S
+    err = fn[keep] - chunk.fn[keep]
+    return np.sqrt(np.mean(err**2, axis=0)) / model_arrays(vehicle).fc
+
+
+def check_rates(rates_hz: Iterable[float]) -> None:
+    """Raise :class:`~service.errors.ConfigError` unless every rate [Hz] divides the
+    plant's integration rate (2 kHz), before any study run starts."""
+    vehicle = load_vehicle()
+    for rate in rates_hz:
+        try:
+            Plant(vehicle, sample_hz=rate)
+        except SimulationError as exc:
+            raise ConfigError(f"sensor rate {rate:g} Hz: {exc}") from None
+
+
+def sensor_rate_study(
+    scenarios: Iterable[str] = STUDY_SCENARIOS,
+    rates_hz: Iterable[float] = (100.0, 250.0, 500.0, 1000.0),
+    *,
+    seed: int = 1,
+    duration_s: float = 30.0,
+) -> list[dict[str, Any]]:
+    """Every scenario × rate × plant (refined, nominal): the SMO's worst-wheel Fn NRMSE."""
+    vehicle = load_vehicle()
+    rows = []
+    for name in scenarios:
+        for rate in rates_hz:
+            for refined in (True, False):
+                log.info("sensor-rate study: %s at %g Hz, %s plant", name, rate, refined)
+                e = smo_fn_nrmse(
+                    vehicle, name, rate, refined=refined, seed=seed, duration_s=duration_s
+                )
+                rows.append(
+                    {
+                        "name": name,
+                        "rate_hz": rate,
+                        "plant": "refined" if refined else "nominal",
+                        "fn_nrmse": e.tolist(),
+                        "fn_nrmse_max": float(e.max()),
+                    }
+                )
+    return rows
