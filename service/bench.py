@@ -15,8 +15,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from service.can import bench_decode
 from service.drivelog import read_topic_arrays
 from service.estimator import ESTIMATORS, Estimator, Measurement, make_estimator
@@ -87,33 +85,39 @@ def bench_can(quick: bool = False) -> dict[str, float]:
     return bench_decode(n_frames=20_000 if quick else 50_000, repeat=3 if quick else 5)
 
 
-def _median_step_us(estimator: Estimator, data: list[Measurement], repeat: int) -> float:
-    """Median over ``repeat`` passes of the mean cost of one step on ``data`` [µs]."""
-    runs = []
-    for _ in range(repeat):
-        estimator.reset()
-        t0 = time.perf_counter()
-        for m in data:
-            estimator.step(m, 0.01)
-        runs.append((time.perf_counter() - t0) / len(data) * 1e6)
-    return float(np.median(runs))
+def _pass_us(estimator: Estimator, data: list[Measurement]) -> float:
+    """The mean cost of one step over one pass of ``data`` from a reset [µs]."""
+    estimator.reset()
+    t0 = time.perf_counter()
+    for m in data:
+        estimator.step(m, 0.01)
+    return (time.perf_counter() - t0) / len(data) * 1e6
 
 
 def bench_estimators(quick: bool = False) -> dict[str, float]:
     """observer_step_us, ukf_step_us, naive_step_us: one 10 ms cycle each on the same
-    sensed lane change, same run (after a warm-up pass that compiles); ttr_update_us
-    and pipeline_us: the TTR stage and the whole chain behind the SMO."""
+    sensed lane change, same run, best of interleaved passes (after a warm-up pass
+    that compiles; the best pass is the least disturbed by other load); ttr_update_us
+    and pipeline_us: the TTR stage and the whole chain behind the SMO (also after a
+    warm-up pass)."""
     vehicle = load_vehicle()
     data = simulate("lane-change", 1, 10.0 if quick else 20.0, vehicle=vehicle).measurements
     repeat = 3 if quick else 5
-    out = {}
-    for name in ESTIMATORS:
-        est = make_estimator(name, vehicle)
-        _median_step_us(est, data[:50], 1)
-        out[f"{'observer' if name == 'smo' else name}_step_us"] = _median_step_us(est, data, repeat)
-    pipe = RolloverPipeline(vehicle, "smo")
-    for m in data:
-        pipe.step(m, 0.01)
+    estimators = {name: make_estimator(name, vehicle) for name in ESTIMATORS}
+    for est in estimators.values():
+        _pass_us(est, data[:50])  # warm-up: compiles
+    passes: dict[str, list[float]] = {name: [] for name in estimators}
+    for _ in range(repeat):  # interleaved, so that a busy spell hits every estimator
+        for name, est in estimators.items():
+            passes[name].append(_pass_us(est, data))
+    out = {
+        f"{'observer' if name == 'smo' else name}_step_us": min(runs)
+        for name, runs in passes.items()
+    }
+    for warm_up in (True, False):  # the first pass loads the compiled kernels
+        pipe = RolloverPipeline(vehicle, "smo")
+        for m in data[:50] if warm_up else data:
+            pipe.step(m, 0.01)
     cost = pipe.cost_us()
     out["ttr_update_us"] = cost["ttr"]
     out["pipeline_us"] = sum(cost.values())

@@ -331,6 +331,8 @@ class SlidingModeObserver:
         self.gains = gains
         self.m = model_arrays(vehicle)
         self._g = np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
+        self._wheel, self._scalar = self.m.wheel, self.m.scalar
+        self._substeps, self._converge_s = gains.substeps, gains.converge_s
         self.reset()
 
     @property
@@ -360,9 +362,9 @@ class SlidingModeObserver:
 
     def step(self, m: Measurement, dt: float) -> Estimate:
         """One 10 ms cycle: sub-stepped SMO, then F̂n, LTR and û."""
-        st = self._st
-        am = m.ay_meas
-        if not self._started and math.isfinite(am) and np.isfinite(m.q).all():
+        st, am = self._st, m.ay_meas
+        finite_am = math.isfinite(am)
+        if not self._started and finite_am and np.isfinite(m.q).all():
             st[X1] = st[YP] = m.q
             self._am = am
             self._started = True
@@ -375,27 +377,16 @@ class SlidingModeObserver:
             self._am,
             am,
             dt,
-            self.gains.substeps if self._started else 0,
+            self._substeps if self._started else 0,
             self._g,
-            self.m.wheel,
-            self.m.scalar,
+            self._wheel,
+            self._scalar,
             out,
         )
-        if self._started and math.isfinite(am):
+        if self._started and finite_am:
             self._am = am
         if not complete:
-            self.missing += int(np.count_nonzero(~np.isfinite(m.q))) + (not math.isfinite(am))
-        valid = (
-            m.fresh and self._t_start is not None and m.t - self._t_start >= self.gains.converge_s
-        )
-        return Estimate(
-            t=m.t,
-            q=out[_Q],
-            qd=out[_QD],
-            qdd=out[_QDD],
-            fn=out[_FN],
-            ltr_axles=out[_LTR],
-            ltr_vehicle=veh,
-            u=out[_U],
-            valid=valid,
-        )
+            self.missing += int(np.count_nonzero(~np.isfinite(m.q))) + (not finite_am)
+        valid = m.fresh and self._t_start is not None and m.t - self._t_start >= self._converge_s
+        # positional, in Estimate's field order: t, q, qd, qdd, fn, ltr_axles, ltr_vehicle, u
+        return Estimate(m.t, out[_Q], out[_QD], out[_QDD], out[_FN], out[_LTR], veh, out[_U], valid)

@@ -25,8 +25,9 @@ Two predictors, the first preferred:
   under 1 ms of TTR (tests/test_ttr.py compares against the 0.5 ms plant). That
   is 175 RK4 steps (700 kernel evaluations) for a 3 s horizon instead of 300.
 
-* **Trend fallback** (:class:`LtrTrend`): a filterpy ``KalmanFilter`` with a
-  constant-velocity model per axle group on [LTR_j, dLTR_j/dt];
+* **Trend fallback** (:class:`LtrTrend`): a constant-velocity Kalman filter per
+  axle group on [LTR_j, dLTR_j/dt] (filterpy's ``KalmanFilter`` equations,
+  compiled in :func:`cv_kalman_step`);
   TTR_j = (1 − |LTR_j|)/(d|LTR_j|/dt) when |LTR_j| is rising significantly (rate
   above ``trend_sigmas`` standard deviations of its estimate and above
   ``trend_min_rate``), TTR = min_j TTR_j, capped at the horizon. Used when the
@@ -87,8 +88,6 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
-from filterpy.common import Q_continuous_white_noise
-from filterpy.kalman import KalmanFilter
 from numba import njit
 
 from service.derived import quasi_static
@@ -335,13 +334,54 @@ class TtrConfig:
 # --------------------------------------------------------------------------- trend
 
 
-class TrendFilter:
-    """Constant-velocity Kalman filters on n independent signals (filterpy).
+@njit(cache=True)
+def cv_kalman_step(
+    x: np.ndarray, p: np.ndarray, z: np.ndarray, dt: float, psd: float, r: float
+) -> None:
+    """One predict + update of n independent constant-velocity Kalman filters, in place.
 
-    State x = [s_1, ṡ_1, …, s_n, ṡ_n]; F, Q rebuilt when dt changes; Q is filterpy's
-    discretised continuous white-acceleration model with spectral density ``psd``
-    [unit²/s³]; R = noise² I [unit²]. A non-finite entry of a measurement is left out
-    of that update (the filter predicts through it).
+    x (n, 2): [value, rate] per signal; p (n, 2, 2): their covariances; z (n,): the
+    measurements (NaN: missing, that filter only predicts); dt [s]; psd: spectral
+    density of the white acceleration [unit²/s³]; r: measurement variance [unit²].
+    These are filterpy's ``KalmanFilter.predict``/``update`` equations for
+    F = [[1, dt], [0, 1]], Q = ``Q_continuous_white_noise(2, dt, psd)``, H = [1, 0],
+    with its Joseph-form covariance update, written out for the 2-state case
+    (tests/test_ttr.py holds the two to 1e-12).
+    """
+    q11, q12, q22 = psd * dt**3 / 3.0, psd * dt**2 / 2.0, psd * dt
+    for k in range(x.shape[0]):
+        v = x[k, 0] + dt * x[k, 1]
+        rate = x[k, 1]
+        p00, p01, p10, p11 = p[k, 0, 0], p[k, 0, 1], p[k, 1, 0], p[k, 1, 1]
+        a00 = p00 + dt * (p01 + p10) + dt * dt * p11 + q11
+        a01 = p01 + dt * p11 + q12
+        a10 = p10 + dt * p11 + q12
+        a11 = p11 + q22
+        if math.isfinite(z[k]):
+            k0 = a00 / (a00 + r)
+            k1 = a10 / (a00 + r)
+            innov = z[k] - v
+            v += k0 * innov
+            rate += k1 * innov
+            b00, b01 = (1.0 - k0) * a00, (1.0 - k0) * a01
+            b10, b11 = a10 - k1 * a00, a11 - k1 * a01
+            a00 = b00 * (1.0 - k0) + k0 * k0 * r
+            a01 = b01 - b00 * k1 + k0 * k1 * r
+            a10 = b10 * (1.0 - k0) + k1 * k0 * r
+            a11 = b11 - b10 * k1 + k1 * k1 * r
+        x[k, 0], x[k, 1] = v, rate
+        p[k, 0, 0], p[k, 0, 1], p[k, 1, 0], p[k, 1, 1] = a00, a01, a10, a11
+
+
+class TrendFilter:
+    """Constant-velocity Kalman filters on n independent signals.
+
+    Per signal, state [s, ṡ]; Q is filterpy's discretised continuous
+    white-acceleration model with spectral density ``psd`` [unit²/s³]; R = noise²
+    [unit²]. A non-finite entry of a measurement is left out of that update (the
+    filter predicts through it). The step is :func:`cv_kalman_step` (filterpy's
+    ``KalmanFilter`` equations, compiled: filterpy's own object costs about 20 µs a
+    step, which made these two filters most of the warning chain's cost).
     """
 
     def __init__(
@@ -356,66 +396,39 @@ class TrendFilter:
         self.n = n
         self.psd = psd
         self.noise = noise
-        self.kf = KalmanFilter(dim_x=2 * n, dim_z=n)
-        self.kf.H = np.zeros((n, 2 * n))
-        self.kf.H[np.arange(n), 2 * np.arange(n)] = 1.0
-        self.kf.R = np.eye(n) * noise**2
-        self._value_sigma0 = value_sigma0
-        self._rate_sigma0 = rate_sigma0
-        self._dt = math.nan
+        self._p0 = np.diag([value_sigma0**2, rate_sigma0**2])
         self.started = False
         self.reset()
 
     def reset(self) -> None:
         """Forget the trend: the next finite measurement initialises the values."""
-        self.kf.x = np.zeros((2 * self.n, 1))
-        p0 = np.tile([self._value_sigma0**2, self._rate_sigma0**2], self.n)
-        self.kf.P = np.diag(p0)
+        self.x = np.zeros((self.n, 2))
+        self.p = np.tile(self._p0, (self.n, 1, 1))
         self.started = False
-
-    def _set_dt(self, dt: float) -> None:
-        if dt == self._dt:
-            return
-        f = np.array([[1.0, dt], [0.0, 1.0]])
-        self.kf.F = np.kron(np.eye(self.n), f)
-        self.kf.Q = Q_continuous_white_noise(
-            dim=2, dt=dt, spectral_density=self.psd, block_size=self.n
-        )
-        self._dt = dt
 
     def update(self, z: np.ndarray, dt: float) -> None:
         """One cycle: predict over dt [s], then update with z (n,) (NaN: missing)."""
         z = np.asarray(z, float).reshape(self.n)
-        ok = np.isfinite(z)
         if not self.started:
+            ok = np.isfinite(z)
             if not ok.any():
                 return
-            self.kf.x[2 * np.arange(self.n), 0] = np.where(ok, z, 0.0)
+            self.x[:, 0] = np.where(ok, z, 0.0)
             self.started = True
             return
-        self._set_dt(dt)
-        self.kf.predict()
-        if ok.all():
-            self.kf.update(z)
-        elif ok.any():
-            rows = np.nonzero(ok)[0]
-            self.kf.update(
-                z[rows].reshape(-1, 1), R=self.kf.R[np.ix_(rows, rows)], H=self.kf.H[rows]
-            )
-        else:
-            self.kf.update(None)
+        cv_kalman_step(self.x, self.p, z, dt, self.psd, self.noise**2)
 
     def value(self, k: int) -> float:
         """Filtered value of signal k."""
-        return float(self.kf.x[2 * k, 0])
+        return float(self.x[k, 0])
 
     def rate(self, k: int) -> float:
         """Filtered rate of signal k [unit/s]."""
-        return float(self.kf.x[2 * k + 1, 0])
+        return float(self.x[k, 1])
 
     def rate_sigma(self, k: int) -> float:
         """Standard deviation of the rate estimate of signal k [unit/s]."""
-        return math.sqrt(float(self.kf.P[2 * k + 1, 2 * k + 1]))
+        return math.sqrt(float(self.p[k, 1, 1]))
 
 
 class LtrTrend:
@@ -640,5 +653,6 @@ __all__ = [
     "TrendFilter",
     "TtrConfig",
     "TtrPredictor",
+    "cv_kalman_step",
     "predict_ttr",
 ]

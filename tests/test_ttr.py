@@ -13,7 +13,14 @@ from service.errors import ConfigError
 from service.estimator import Estimate
 from service.model import FC, ltr, model_arrays
 from service.params import load_vehicle
-from service.ttr import SOURCE_MODEL, SOURCE_TREND, LtrTrend, TtrConfig, TtrPredictor
+from service.ttr import (
+    SOURCE_MODEL,
+    SOURCE_TREND,
+    LtrTrend,
+    TrendFilter,
+    TtrConfig,
+    TtrPredictor,
+)
 from sim.plant import DriveInputs, Plant
 
 DT = 0.01  # estimator cycle [s]
@@ -178,6 +185,41 @@ def ramp_trace(slopes, l0, n, rng, noise=0.02):
     t = np.arange(n) * DT
     clean = np.asarray(l0)[None, :] + t[:, None] * np.asarray(slopes)[None, :]
     return t, clean + rng.normal(0.0, noise, clean.shape)
+
+
+def test_trend_filter_is_filterpys_kalman_filter():
+    """The compiled 2-state step against filterpy's KalmanFilter on the same model:
+    three signals with gaps (NaN entries, whole cycles missing) and a change of dt."""
+    from filterpy.common import Q_continuous_white_noise
+    from filterpy.kalman import KalmanFilter
+
+    noise, psd = 0.02, 0.005
+    ours = TrendFilter(3, noise, psd, value_sigma0=noise, rate_sigma0=1.0)
+    refs = []
+    rng = np.random.default_rng(7)
+    z = rng.normal(0.0, 0.3, (400, 3)) + np.linspace(0, 1, 400)[:, None]
+    z[rng.random((400, 3)) < 0.1] = np.nan
+    z[200:205] = np.nan
+    for k in range(3):
+        kf = KalmanFilter(dim_x=2, dim_z=1)
+        kf.x = np.array([[z[0, k]], [0.0]])
+        kf.P = np.diag([noise**2, 1.0])
+        kf.H = np.array([[1.0, 0.0]])
+        kf.R = np.array([[noise**2]])
+        refs.append(kf)
+    ours.update(z[0], 0.01)
+    for i in range(1, len(z)):
+        dt = 0.01 if i < 300 else 0.02
+        ours.update(z[i], dt)
+        for k, kf in enumerate(refs):
+            kf.F = np.array([[1.0, dt], [0.0, 1.0]])
+            kf.Q = Q_continuous_white_noise(dim=2, dt=dt, spectral_density=psd)
+            kf.predict()
+            kf.update(None if np.isnan(z[i, k]) else z[i, k])
+    for k, kf in enumerate(refs):
+        np.testing.assert_allclose(ours.x[k], kf.x[:, 0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ours.p[k], kf.P, rtol=1e-12, atol=1e-15)
+        assert ours.rate_sigma(k) == pytest.approx(math.sqrt(kf.P[1, 1]), rel=1e-12)
 
 
 def test_kf_trend_recovers_a_noisy_linear_ramp(vehicle):
