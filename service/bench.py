@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import os
 import platform
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -96,8 +97,8 @@ def _pass_us(estimator: Estimator, data: list[Measurement]) -> float:
 
 def bench_estimators(quick: bool = False) -> dict[str, float]:
     """observer_step_us, ukf_step_us, naive_step_us: one 10 ms cycle each on the same
-    sensed lane change, same run, best of interleaved passes (after a warm-up pass
-    that compiles; the best pass is the least disturbed by other load); ttr_update_us
+    sensed lane change, same run: the median of interleaved passes (after a warm-up
+    pass that compiles), so that a busy spell hits every estimator alike; ttr_update_us
     and pipeline_us: the TTR stage and the whole chain behind the SMO (also after a
     warm-up pass)."""
     vehicle = load_vehicle()
@@ -111,7 +112,7 @@ def bench_estimators(quick: bool = False) -> dict[str, float]:
         for name, est in estimators.items():
             passes[name].append(_pass_us(est, data))
     out = {
-        f"{'observer' if name == 'smo' else name}_step_us": min(runs)
+        f"{'observer' if name == 'smo' else name}_step_us": statistics.median(runs)
         for name, runs in passes.items()
     }
     for warm_up in (True, False):  # the first pass loads the compiled kernels

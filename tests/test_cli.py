@@ -31,6 +31,25 @@ def test_params_json_has_the_contract_keys():
     assert len(out["derived"]["hop_hz"]) == 3
 
 
+def test_bench_json_reports_the_figures_with_their_baselines():
+    """Figures are reported, not asserted: only that each is there and a real number."""
+    out = json.loads(rollover("bench", "--quick", "--json").stdout)
+    keys = (
+        "observer_step_us",
+        "ukf_step_us",
+        "ttr_update_us",
+        "pipeline_us",
+        "decode_frames_per_s",
+        "batch_decode_frames_per_s",
+        "cantools_decode_frames_per_s",
+        "sim_realtime_factor",
+    )
+    for key in keys:
+        assert isinstance(out[key], float) and 0 < out[key] < float("inf"), key
+    assert out["ukf_vs_observer"] == pytest.approx(out["ukf_step_us"] / out["observer_step_us"])
+    assert isinstance(out["machine"], str)
+
+
 def test_bad_vehicle_file_gives_one_line_and_exit_2(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(
