@@ -17,30 +17,24 @@ def seed(text: str) -> int:
     return value
 
 
-def seconds(text: str) -> float:
-    """A duration [s]: finite and > 0."""
+def _positive(text: str, what: str, unit: str) -> float:
+    """``text`` as a finite number > 0, else an argparse error naming ``what`` [unit]."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"duration must be a number of seconds, got {text!r}"
+            f"{what} must be a number [{unit}], got {text!r}"
         ) from None
     if not 0 < value < math.inf:
-        raise argparse.ArgumentTypeError(f"duration must be finite and > 0 s, got {text!r}")
+        raise argparse.ArgumentTypeError(f"{what} must be finite and > 0 [{unit}], got {text!r}")
     return value
+
+
+def seconds(text: str) -> float:
+    """A duration [s]: finite and > 0."""
+    return _positive(text, "duration", "s")
 
 
 def rates(text: str) -> list[float]:
     """Comma-separated sensor rates [Hz], each finite and > 0."""
-    out = []
-    for part in text.split(","):
-        try:
-            value = float(part)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"rates must be comma-separated numbers of Hz, got {text!r}"
-            ) from None
-        if not 0 < value < math.inf:
-            raise argparse.ArgumentTypeError(f"a rate must be finite and > 0 Hz, got {part!r}")
-        out.append(value)
-    return out
+    return [_positive(part, "a rate", "Hz") for part in text.split(",")]
