@@ -17,7 +17,8 @@ Every scenario × every estimator, with sensor noise on, against the plant's tru
   whole chain (estimator, TTR, warning).
 
 The robustness table reruns the SMO (and the other estimators) with its parameters
-off — sprung mass ±20 %, CoG height ±15 %, suspension stiffness and damping ±20 % —
+off — sprung mass ±20 %, CoG height ±15 %, suspension stiffness and damping ±20 %
+(each alone, then both together) —
 while the plant keeps the true values. The level sensors' zero is the ride height
 of the parameter file's load, so a wrong mass shows up as a level offset, as it
 would on a vehicle.
@@ -196,21 +197,25 @@ MISMATCHES: dict[str, dict[str, float]] = {
     "Ms -20%": {"sprung": 0.8},
     "h_cg +15%": {"h_cg": 1.15},
     "h_cg -15%": {"h_cg": 0.85},
-    "ks,cs +20%": {"susp": 1.2},
-    "ks,cs -20%": {"susp": 0.8},
+    "ks +20%": {"ks": 1.2},
+    "ks -20%": {"ks": 0.8},
+    "cs +20%": {"cs": 1.2},
+    "cs -20%": {"cs": 0.8},
+    "ks,cs +20%": {"ks": 1.2, "cs": 1.2},
+    "ks,cs -20%": {"ks": 0.8, "cs": 0.8},
 }
 """The robustness table: how the estimator's parameters are off from the plant's."""
 
 
-def mismatched(v: Vehicle, sprung: float = 1.0, h_cg: float = 1.0, susp: float = 1.0) -> Vehicle:
-    """A copy of ``v`` with its sprung mass, CoG height or suspension rates scaled.
+def mismatched(
+    v: Vehicle, sprung: float = 1.0, h_cg: float = 1.0, ks: float = 1.0, cs: float = 1.0
+) -> Vehicle:
+    """A copy of ``v`` with its sprung mass, CoG height, spring or damper rates scaled.
 
     The CoG height keeps the roll axis (h_rc) below it; Ix scales with the mass.
     """
     axles = tuple(
-        dataclasses.replace(
-            a, load_kg=a.mu_kg + sprung * a.sprung_kg, ks=a.ks * susp, cs=a.cs * susp
-        )
+        dataclasses.replace(a, load_kg=a.mu_kg + sprung * a.sprung_kg, ks=a.ks * ks, cs=a.cs * cs)
         for a in v.axles
     )
     return dataclasses.replace(

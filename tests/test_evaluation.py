@@ -74,8 +74,12 @@ def test_mismatched_parameters(vehicle):
     heavy = mismatched(vehicle, sprung=1.2)
     assert heavy.Ms == pytest.approx(1.2 * vehicle.Ms)
     assert [a.mu_kg for a in heavy.axles] == [a.mu_kg for a in vehicle.axles]
-    stiff = mismatched(vehicle, susp=0.8)
-    assert stiff.axles[2].ks == pytest.approx(0.8 * vehicle.axles[2].ks)
+    soft = mismatched(vehicle, ks=0.8)
+    assert soft.axles[2].ks == pytest.approx(0.8 * vehicle.axles[2].ks)
+    assert soft.axles[2].cs == vehicle.axles[2].cs
+    damped = mismatched(vehicle, cs=1.2)
+    assert damped.axles[0].cs == pytest.approx(1.2 * vehicle.axles[0].cs)
+    assert damped.axles[0].ks == vehicle.axles[0].ks
     assert mismatched(vehicle, h_cg=0.85).h_cg == pytest.approx(0.85 * vehicle.h_cg)
 
 
