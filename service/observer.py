@@ -388,5 +388,6 @@ class SlidingModeObserver:
         if not complete:
             self.missing += int(np.count_nonzero(~np.isfinite(m.q))) + (not finite_am)
         valid = m.fresh and self._t_start is not None and m.t - self._t_start >= self._converge_s
-        # positional, in Estimate's field order: t, q, qd, qdd, fn, ltr_axles, ltr_vehicle, u
+        # positional, in Estimate's field order (t, q, qd, qdd, fn, ltr_axles, ltr_vehicle, u,
+        # valid)
         return Estimate(m.t, out[_Q], out[_QD], out[_QDD], out[_FN], out[_LTR], veh, out[_U], valid)

@@ -27,22 +27,26 @@ import numpy as np
 
 from service.errors import ConfigError, SimulationError
 from service.estimator import Measurement
-from service.model import model_arrays
 from service.observer import ObserverGains, SlidingModeObserver
 from service.params import Vehicle, load_vehicle
+from sim.evaluation import AFTER_S
 from sim.plant import Plant, PlantChunk
 from sim.scenarios import get_scenario
+from sim.sensed import EstimationData, fn_nrmse, run_estimator
+from sim.sensors import level_offsets_m
 
 log = logging.getLogger(__name__)
 
-BASE_RATE_HZ = 100.0
-"""The sensor rate the vehicle file's gains are designed for (CAN.md's 10 ms) [Hz]."""
+SPEED_UP_PER_HZ = 1.0 / 125.0
+"""Speed-up of the wheel rows per Hz of sensor rate [1/Hz]: k = rate/125 Hz, clipped
+to [1, MAX_SPEED_UP] (so 100 Hz keeps the vehicle file's gains, 1 kHz gets 8×)."""
 MAX_SPEED_UP = 8.0
 """The wheel rows' bandwidth grows with the rate up to this factor (2 000 rad/s)."""
 STUDY_SCENARIOS = ("straight-iso-c", "pothole", "measured-road", "lane-change")
 """The scenarios of issue 4's 2 % goal, the study's default."""
-AFTER_S = 1.0
-"""Accuracy is scored after this much of each run [s]."""
+MAX_DURATION_S = 60.0
+"""Study runs are the scenario's own length capped at this [s] (eval's ``--quick``
+cap: an hour at 2 kHz would not fit in memory as measurements)."""
 
 
 def gains_for_rate(gains: ObserverGains, rate_hz: float) -> ObserverGains:
@@ -50,12 +54,14 @@ def gains_for_rate(gains: ObserverGains, rate_hz: float) -> ObserverGains:
 
     The wheel rows' linear observer inside the boundary layer has natural frequency
     ω = √(H1·H2/(ε1·ε2)) and damping ½·√(H1·ε2/(H2·ε1)); scaling H1 and H2 by
-    k = clip(rate/125 Hz, 1, 8) scales ω by k at the same damping (250 rad/s at
-    100 Hz, 2 000 rad/s at 1 kHz); the equivalent-value filters shrink to τ/k and
-    the sub-steps stay 10 per sample (≤ τ/2). A sweep of k = 1, 2, 4, 8 at 100, 250,
-    500 and 1 000 Hz on straight-iso-c and pothole had its minimum there.
+    k = clip(rate/125 Hz, 1, 8) scales ω by k at the same damping (the vehicle
+    file's 250 rad/s up to 250 Hz, then in proportion to the rate up to 2 000 rad/s
+    at 1 kHz); the equivalent-value filters shrink to τ/k. The sub-steps per sample
+    are the file's (10): with its τ = 2 ms a sub-step stays ≤ τ/2 at every rate from
+    100 Hz. A sweep of k = 1, 2, 4, 8 at 100, 250, 500 and 1 000 Hz on straight-iso-c
+    and pothole had its minimum there.
     """
-    k = float(np.clip(rate_hz / 125.0, 1.0, MAX_SPEED_UP))
+    k = float(np.clip(rate_hz * SPEED_UP_PER_HZ, 1.0, MAX_SPEED_UP))
 
     def wheel(values: tuple[float, float, float], factor: float) -> tuple[float, float, float]:
         return (values[0] * factor, values[1], values[2])
@@ -69,34 +75,49 @@ def gains_for_rate(gains: ObserverGains, rate_hz: float) -> ObserverGains:
     )
 
 
-def ideal_measurements(chunk: PlantChunk, g: float) -> list[Measurement]:
-    """Exact measurements of the plant samples: y = q, the specific force
-    a_y·cos θ + g·sin θ [m/s²] and the speed [m/s], fresh, at the sample instants."""
+def ideal_measurements(
+    chunk: PlantChunk, g: float, level_offset_m: np.ndarray
+) -> list[Measurement]:
+    """Exact measurements of the plant samples at the sample instants, all fresh: y = q
+    with the level sensors' static offset (6,) [m] added (a payload off the nominal,
+    :func:`sim.sensors.level_offsets_m`), the specific force a_y·cos θ + g·sin θ
+    [m/s²] and the speed [m/s]."""
     th = chunk.q[:, 7]
     am = chunk.ay * np.cos(th) + g * np.sin(th)
+    q = chunk.q.copy()
+    q[:, :6] += level_offset_m
     return [
-        Measurement(float(t), q, float(a), float(v))
-        for t, q, a, v in zip(chunk.t, chunk.q, am, chunk.speed, strict=True)
+        Measurement(float(t), y, float(a), float(v))
+        for t, y, a, v in zip(chunk.t, q, am, chunk.speed, strict=True)
     ]
 
 
+def ideally_sensed(
+    nominal: Vehicle, name: str, rate_hz: float, *, refined: bool, seed: int
+) -> EstimationData:
+    """Scenario ``name`` on the plant (its true vehicle, refined or nominal model),
+    measured ideally every ``1/rate_hz`` s (a divisor of the plant's 2 kHz), for the
+    scenario's own duration capped at :data:`MAX_DURATION_S`."""
+    scenario = get_scenario(name)
+    run = scenario.build(seed, min(scenario.duration_s, MAX_DURATION_S))
+    actual = run.actual_vehicle(nominal)
+    chunk, run_log = Plant(actual, sample_hz=rate_hz, refinements=refined).simulate(
+        run.inputs(nominal), run.duration_s
+    )
+    meas = ideal_measurements(chunk, actual.g, level_offsets_m(nominal, actual))
+    return EstimationData(name, seed, nominal, actual, chunk, meas, run_log.rolled_over)
+
+
 def smo_fn_nrmse(
-    vehicle: Vehicle, name: str, rate_hz: float, *, refined: bool, seed: int, duration_s: float
+    nominal: Vehicle, name: str, rate_hz: float, *, refined: bool, seed: int
 ) -> np.ndarray:
     """One cell of the study: the SMO's Fn NRMSE per wheel (6,) [-] on scenario
-    ``name`` measured ideally at ``rate_hz`` [Hz] (a divisor of the plant's 2 kHz),
-    on the refined or the nominal plant."""
-    run = get_scenario(name).build(seed, duration_s)
-    chunk, _ = Plant(vehicle, sample_hz=rate_hz, refinements=refined).simulate(
-        run.inputs(vehicle), run.duration_s
-    )
-    gains = ObserverGains.from_table(vehicle.sections.get("observer", {}), vehicle.source)
-    smo = SlidingModeObserver(vehicle, gains_for_rate(gains, rate_hz))
-    dt = 1.0 / rate_hz
-    fn = np.array([smo.step(m, dt).fn for m in ideal_measurements(chunk, vehicle.g)])
-    keep = chunk.t >= chunk.t[0] + AFTER_S
-    err = fn[keep] - chunk.fn[keep]
-    return np.sqrt(np.mean(err**2, axis=0)) / model_arrays(vehicle).fc
+    ``name`` measured ideally at ``rate_hz`` [Hz], on the refined or the nominal
+    plant; scored as ``eval`` scores (:func:`sim.sensed.fn_nrmse`)."""
+    data = ideally_sensed(nominal, name, rate_hz, refined=refined, seed=seed)
+    gains = ObserverGains.from_table(nominal.sections.get("observer", {}), nominal.source)
+    smo = SlidingModeObserver(nominal, gains_for_rate(gains, rate_hz))
+    return fn_nrmse(run_estimator(smo, data, 1.0 / rate_hz), data, AFTER_S)
 
 
 def check_rates(rates_hz: Iterable[float]) -> None:
@@ -115,7 +136,6 @@ def sensor_rate_study(
     rates_hz: Iterable[float] = (100.0, 250.0, 500.0, 1000.0),
     *,
     seed: int = 1,
-    duration_s: float = 30.0,
 ) -> list[dict[str, Any]]:
     """Every scenario × rate × plant (refined, nominal): the SMO's worst-wheel Fn NRMSE."""
     vehicle = load_vehicle()
@@ -124,9 +144,7 @@ def sensor_rate_study(
         for rate in rates_hz:
             for refined in (True, False):
                 log.info("sensor-rate study: %s at %g Hz, %s plant", name, rate, refined)
-                e = smo_fn_nrmse(
-                    vehicle, name, rate, refined=refined, seed=seed, duration_s=duration_s
-                )
+                e = smo_fn_nrmse(vehicle, name, rate, refined=refined, seed=seed)
                 rows.append(
                     {
                         "name": name,

@@ -37,6 +37,7 @@ def test_bench_json_reports_the_figures_with_their_baselines():
     keys = (
         "observer_step_us",
         "ukf_step_us",
+        "naive_step_us",
         "ttr_update_us",
         "pipeline_us",
         "decode_frames_per_s",

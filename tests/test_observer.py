@@ -95,7 +95,7 @@ def test_wheel_loads_meet_the_2_percent_goal_in_the_papers_setting(vehicle, name
     """The paper's setting: the observer's model is the plant's and y = q is measured
     exactly and fast (1 kHz). There the SMO reaches the 2 % goal; through CAN.md's
     10 ms frames it cannot (the README's sensor-rate study says why)."""
-    nrmse = smo_fn_nrmse(vehicle, name, 1000.0, refined=False, seed=1, duration_s=20.0)
+    nrmse = smo_fn_nrmse(vehicle, name, 1000.0, refined=False, seed=1)
     assert nrmse.max() <= 0.02
 
 
@@ -110,6 +110,7 @@ def test_gains_for_rate_speed_up_the_wheel_rows_at_the_same_damping():
     fast = gains_for_rate(base, 1000.0)
     assert omega(fast, 0) == pytest.approx(8 * omega(base, 0))
     assert zeta(fast, 0) == pytest.approx(zeta(base, 0))
+    assert fast.tau1[0] == pytest.approx(base.tau1[0] / 8)
     assert fast.tau2[0] == pytest.approx(base.tau2[0] / 8)
     assert (fast.h1[1:], fast.h2[1:], fast.tau2[1:]) == (base.h1[1:], base.h2[1:], base.tau2[1:])
     assert gains_for_rate(base, 100.0) == base
@@ -118,7 +119,7 @@ def test_gains_for_rate_speed_up_the_wheel_rows_at_the_same_damping():
 def test_wheel_load_error_falls_as_the_sensor_rate_rises(vehicle):
     """Sampling is what limits the SMO at 100 Hz: every faster rate does better."""
     errs = [
-        smo_fn_nrmse(vehicle, "pothole", rate, refined=False, seed=2, duration_s=10.0).max()
+        smo_fn_nrmse(vehicle, "pothole", rate, refined=False, seed=2).max()
         for rate in (100.0, 250.0, 500.0, 1000.0)
     ]
     assert all(a > b for a, b in itertools.pairwise(errs)), errs

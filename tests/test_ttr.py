@@ -187,27 +187,32 @@ def ramp_trace(slopes, l0, n, rng, noise=0.02):
     return t, clean + rng.normal(0.0, noise, clean.shape)
 
 
-def test_trend_filter_is_filterpys_kalman_filter():
+@pytest.mark.parametrize("first_missing", [False, True])
+def test_trend_filter_is_filterpys_kalman_filter(first_missing):
     """The compiled 2-state step against filterpy's KalmanFilter on the same model:
-    three signals with gaps (NaN entries, whole cycles missing) and a change of dt."""
+    three signals with gaps (NaN entries, whole cycles missing), a change of dt, and
+    a start on a complete or on a partly missing first measurement (a missing signal
+    starts at 0)."""
     from filterpy.common import Q_continuous_white_noise
     from filterpy.kalman import KalmanFilter
 
     noise, psd = 0.02, 0.005
     ours = TrendFilter(3, noise, psd, value_sigma0=noise, rate_sigma0=1.0)
-    refs = []
     rng = np.random.default_rng(7)
     z = rng.normal(0.0, 0.3, (400, 3)) + np.linspace(0, 1, 400)[:, None]
     z[rng.random((400, 3)) < 0.1] = np.nan
     z[200:205] = np.nan
+    z[0] = [0.1, np.nan, 0.3] if first_missing else [0.1, 0.2, 0.3]
+    refs = []
     for k in range(3):
         kf = KalmanFilter(dim_x=2, dim_z=1)
-        kf.x = np.array([[z[0, k]], [0.0]])
+        kf.x = np.array([[0.0 if np.isnan(z[0, k]) else z[0, k]], [0.0]])
         kf.P = np.diag([noise**2, 1.0])
         kf.H = np.array([[1.0, 0.0]])
         kf.R = np.array([[noise**2]])
         refs.append(kf)
     ours.update(z[0], 0.01)
+    assert ours.started
     for i in range(1, len(z)):
         dt = 0.01 if i < 300 else 0.02
         ours.update(z[i], dt)
