@@ -3,7 +3,7 @@
 State x1 = q, x2 = q̇; the measured output is y = q (the eight coordinates from
 the level, heave and roll signals); the IMU's lateral specific force is a known
 input (it is exactly the bracket of the roll moment Mx). With f(x1, x2) the
-nominal accelerations *without* the tyre/road terms (ΔFt = 0):
+nominal accelerations:
 
     x̂1' = x̂2 + H1·sat((y − x̂1)/ε1)
     x̃2  = x̂2 + H1·s1,         τ1·ṡ1 + s1 = sat((y − x̂1)/ε1)   (sign_eq)
@@ -11,14 +11,27 @@ nominal accelerations *without* the tyre/road terms (ΔFt = 0):
 
 the velocity estimate is x̃2 (step 1's equivalent injection added to x̂2: x̂2
 itself lags by the unknown acceleration over the step-2 gain), and the
-equivalent injection of step 2, v = LPF_τ2(H2·sat(…)), is the
-acceleration that f does not know: on the wheel rows −ΔFt_i/mu_i, i.e. the
-tyre force deviations, which give the wheel loads without any road knowledge:
+equivalent injection of step 2, v = LPF_τ2(H2·sat(…)), is the acceleration that f
+does not know. In MODEL.md's form f has no tyre/road terms (ΔFt = 0), so on the
+wheel rows v is −ΔFt_i/mu_i, the tyre force deviations, which give the wheel loads
+without any road knowledge:
 
     F̂n_i = max(0, Fc_i + s_i·ΔFgeo_j(a_y) + mu_i·ẑ̈_w,i − F̂s_i)
-         = max(0, Fc_i + s_i·ΔFgeo_j + mu_i·(v_z + y_i·cos θ·v_θ − v_i))
+         = max(0, Fc_i + s_i·ΔFgeo_j + ΔF̂t_i + mu_i·(v_z + y_i·cos θ·v_θ − v_i))
 
 and the road under the wheel û_i = ẑ_w,i + (F̂n_i − Fc_i − s_i·ΔFgeo_j)/kt_i.
+
+**Road model (a refinement of MODEL.md §5, on by default).** With ``road_bw`` > 0,
+f also carries the tyre springs ΔF̂t_i = kt_i·(û_r,i − z_w,i) (clipped at lift-off)
+on six road states, with z_w from the measured y; the road states follow the
+wheels' unexplained acceleration, û_r,i' = road_bw·(mu_i/kt_i)·v_zw,i, where
+v_zw,i = v_z + y_i·cos θ·v_θ − v_i, so that v only carries what the road model
+misses. Why: between two 10 ms samples the tyre force follows the wheel's own
+motion at once (wheel hop, 9–10 Hz), which a held injection cannot; a spring on a
+slowly tracked road predicts it, as the UKF's road random walk does. On the eval
+scenarios it lowers the worst-wheel Fn error by 0.3–1.2 points (README); the
+integrator is slow (2 rad/s) against the wheel rows' observer (300 rad/s), so the
+cascade stays stable. ``road_bw = 0`` gives MODEL.md's form.
 
 Chattering: the discrete sign injection chatters with amplitude ~H·Ts, so the
 observer (a) runs ``substeps`` sub-steps per 10 ms sensor cycle with the
@@ -76,17 +89,19 @@ class ObserverGains:
 
     h1 [m/s | rad/s], eps1 [m | rad], tau1 [s]; h2 [m/s² | rad/s²],
     eps2 [m/s | rad/s], tau2 [s]; substeps per sensor cycle [-]; converge_s: time
-    after a reset before the estimate is reported valid [s].
+    after a reset before the estimate is reported valid [s]; road_bw: bandwidth of
+    the road states [rad/s] (0: no road model, f without tyre terms as in MODEL.md).
     """
 
-    h1: tuple[float, float, float] = (1.0, 0.16, 0.08)
+    h1: tuple[float, float, float] = (1.2, 0.16, 0.08)
     eps1: tuple[float, float, float] = (0.002, 0.002, 0.001)
-    tau1: tuple[float, float, float] = (0.002, 0.002, 0.002)
-    h2: tuple[float, float, float] = (150.0, 1.6, 0.8)
+    tau1: tuple[float, float, float] = (0.004, 0.002, 0.002)
+    h2: tuple[float, float, float] = (180.0, 1.6, 0.8)
     eps2: tuple[float, float, float] = (1.2, 0.08, 0.04)
-    tau2: tuple[float, float, float] = (0.002, 0.002, 0.002)
+    tau2: tuple[float, float, float] = (0.004, 0.002, 0.002)
     substeps: int = 10
     converge_s: float = 0.5
+    road_bw: float = 2.0
 
     @classmethod
     def from_table(cls, table: dict[str, Any], src: str = "[observer]") -> ObserverGains:
@@ -129,12 +144,29 @@ def _sat(x: float) -> float:
     return -1.0 if x < -1.0 else (1.0 if x > 1.0 else x)
 
 
+@njit(cache=True, inline="always")
+def _tyre_springs(
+    y: np.ndarray, ur: np.ndarray, ay: float, on: bool, w: np.ndarray, dft: np.ndarray
+) -> None:
+    """The road model's tyre force deviations ΔFt_i = kt_i·(û_r,i − z_w,i) [N] (6,),
+    clipped where the wheel would lift (Fn ≥ 0), from the measured y; zero when off."""
+    sth = np.sin(y[7])
+    for i in range(N_WHEELS):
+        if not on:
+            dft[i] = 0.0
+            continue
+        d = w[i, KT] * (ur[i] - (y[IZ] + w[i, Y] * sth - y[i]))
+        lift = -(w[i, FC] + w[i, S] * w[i, GEO] * ay)
+        dft[i] = d if d > lift else lift
+
+
 @njit(cache=True)
 def smo_cycle(
     x1: np.ndarray,
     x2: np.ndarray,
     s1: np.ndarray,
     v2: np.ndarray,
+    ur: np.ndarray,
     y0: np.ndarray,
     y1: np.ndarray,
     am0: float,
@@ -142,21 +174,25 @@ def smo_cycle(
     dt: float,
     n_sub: int,
     g: np.ndarray,
+    road_bw: float,
     w: np.ndarray,
     sc: np.ndarray,
     f: np.ndarray,
     fs: np.ndarray,
+    dft: np.ndarray,
 ) -> None:
     """One sensor cycle of length dt [s] in n_sub sub-steps, state updated in place.
 
     x1, x2 (8,): estimates of q, q̇; s1 (8,): filtered sat of step 1; v2 (8,):
     filtered injection of step 2 (the equivalent output injection) [m/s², rad/s²];
-    y0, y1 (8,): measurements at the start and end of the cycle; am0, am1: lateral
-    specific force there [m/s²]; g (6, 8): rows h1, eps1, tau1, h2, eps2, tau2;
-    f (8,): out, the known accelerations at the end; fs (6,): out, F̂s [N].
+    ur (≥ 6,): the road states û_r [m]; y0, y1 (8,): measurements at the start and end
+    of the cycle; am0, am1: lateral specific force there [m/s²]; g (6, 8): rows h1,
+    eps1, tau1, h2, eps2, tau2; road_bw [rad/s] (0: no road model); f (8,): out, the
+    known accelerations at the end; fs (6,): out, F̂s [N]; dft (6,): out, the road
+    model's tyre forces at the end [N].
     """
     ts = dt / n_sub
-    zero = np.zeros(N_WHEELS)
+    on = road_bw > 0.0
     y = np.empty(N_DOF)
     x2t = np.empty(N_DOF)
     sat1 = np.empty(N_DOF)
@@ -168,12 +204,19 @@ def smo_cycle(
             s1[j] += ts / g[2, j] * (sat1[j] - s1[j])
             x2t[j] = x2[j] + g[0, j] * s1[j]
         am = am0 + a * (am1 - am0)
-        assemble_accelerations(y, x2t, zero, sc[MSHR] * am, w, sc, f, fs)
+        ay = (am - sc[G] * np.sin(y[7])) / np.cos(y[7])
+        _tyre_springs(y, ur, ay, on, w, dft)
+        assemble_accelerations(y, x2t, dft, sc[MSHR] * am, w, sc, f, fs)
         for j in range(N_DOF):
             inj = g[3, j] * _sat((x2t[j] - x2[j]) / g[4, j])
             v2[j] += ts / g[5, j] * (inj - v2[j])
             x1[j] += ts * (x2[j] + g[0, j] * sat1[j])
             x2[j] += ts * (f[j] + inj)
+        if on:  # the road follows the wheel's unexplained acceleration, mu·v/kt
+            cth = np.cos(y[7])
+            for i in range(N_WHEELS):
+                v_zw = v2[IZ] + w[i, Y] * cth * v2[7] - v2[i]
+                ur[i] += ts * road_bw * w[i, MU] / w[i, KT] * v_zw
 
 
 def smo_cycle_reference(
@@ -181,6 +224,7 @@ def smo_cycle_reference(
     x2: np.ndarray,
     s1: np.ndarray,
     v2: np.ndarray,
+    ur: np.ndarray,
     y0: np.ndarray,
     y1: np.ndarray,
     am0: float,
@@ -188,18 +232,25 @@ def smo_cycle_reference(
     dt: float,
     n_sub: int,
     g: np.ndarray,
+    road_bw: float,
     m: ModelArrays,
 ) -> np.ndarray:
     """:func:`smo_cycle` written with numpy vectors and the M(θ) reference solve.
 
-    f comes from :func:`service.model.accelerations_reference` with the tyre terms
-    neutralised: a road that follows the wheel (u = z_w, u̇ = ż_w, so ΔFt = 0), no
-    geometric transfer, and the a_y whose specific force is the measured one.
-    Returns f at the last sub-step; updates the state in place.
+    f comes from :func:`service.model.accelerations_reference` with the road under
+    the wheels at the road states û_r and the a_y whose specific force is the
+    measured one; without the road model (road_bw = 0) the tyre terms are
+    neutralised instead: a road that follows the wheel (u = z_w, u̇ = ż_w, so
+    ΔFt = 0) and no geometric transfer. Returns f at the last sub-step; updates the
+    state in place.
     """
     h1, eps1, tau1, h2, eps2, tau2 = g
-    neutral = ModelArrays(m.wheel.copy(), m.scalar.copy())
-    neutral.wheel[:, GEO] = 0.0
+    on = road_bw > 0.0
+    arrays = m
+    if not on:
+        arrays = ModelArrays(m.wheel.copy(), m.scalar.copy())
+        arrays.wheel[:, GEO] = 0.0
+    w = m.wheel
     ts = dt / n_sub
     f = np.zeros(N_DOF)
     for k in range(n_sub):
@@ -210,14 +261,17 @@ def smo_cycle_reference(
         x2t = x2 + h1 * s1
         am = am0 + a * (am1 - am0)
         th = y[7]
-        zw = y[IZ] + m.wheel[:, Y] * np.sin(th) - y[:N_WHEELS]
-        zwd = x2t[IZ] + m.wheel[:, Y] * np.cos(th) * x2t[7] - x2t[:N_WHEELS]
+        zw = y[IZ] + w[:, Y] * np.sin(th) - y[:N_WHEELS]
+        zwd = x2t[IZ] + w[:, Y] * np.cos(th) * x2t[7] - x2t[:N_WHEELS]
         ay = (am - m.scalar[G] * np.sin(th)) / np.cos(th)
-        f, _ = accelerations_reference(y, x2t, zw, zwd, ay, neutral)
+        f, _ = accelerations_reference(y, x2t, ur[:N_WHEELS] if on else zw, zwd, ay, arrays)
         inj = h2 * np.clip((x2t - x2) / eps2, -1, 1)
         v2 += ts / tau2 * (inj - v2)
         x1 += ts * (x2 + h1 * sat1)
         x2 += ts * (f + inj)
+        if on:
+            v_zw = v2[IZ] + w[:, Y] * np.cos(th) * v2[7] - v2[:N_WHEELS]
+            ur[:N_WHEELS] += ts * road_bw * w[:, MU] / w[:, KT] * v_zw
     return f
 
 
@@ -225,19 +279,21 @@ def smo_cycle_reference(
 def smo_outputs(
     q: np.ndarray,
     v2: np.ndarray,
+    dft: np.ndarray,
     ay: float,
     w: np.ndarray,
     fn: np.ndarray,
     u: np.ndarray,
     axles: np.ndarray,
 ) -> float:
-    """F̂n (6,) [N], û (6,) [m] and LTR per group (3,) from the measured q and the
-    equivalent injection v2; returns the vehicle LTR [-] (MODEL.md §5)."""
+    """F̂n (6,) [N], û (6,) [m] and LTR per group (3,) from the measured q, the road
+    model's tyre forces dft (6,) [N] and the equivalent injection v2; returns the
+    vehicle LTR [-] (MODEL.md §5)."""
     th = q[7]
     sth, cth = np.sin(th), np.cos(th)
     for i in range(N_WHEELS):
         geo = w[i, S] * w[i, GEO] * ay
-        f = w[i, FC] + geo + w[i, MU] * (v2[IZ] + w[i, Y] * cth * v2[7] - v2[i])
+        f = w[i, FC] + geo + dft[i] + w[i, MU] * (v2[IZ] + w[i, Y] * cth * v2[7] - v2[i])
         fn[i] = f if f > 0.0 else 0.0
         zw = q[IZ] + w[i, Y] * sth - q[i]
         u[i] = zw + (fn[i] - w[i, FC] - geo) / w[i, KT]
@@ -245,7 +301,7 @@ def smo_outputs(
 
 
 # Rows of the packed observer state and slices of the packed outputs.
-X1, X2, S1, V2, YP = range(5)
+X1, X2, S1, V2, YP, UR = range(6)
 _QD, _QDD, _FN, _U, _LTR, _Q = (
     slice(0, 8),
     slice(8, 16),
@@ -266,13 +322,15 @@ def smo_step(
     dt: float,
     n_sub: int,
     g: np.ndarray,
+    road_bw: float,
     w: np.ndarray,
     sc: np.ndarray,
     out: np.ndarray,
 ) -> tuple[float, bool]:
     """The whole cycle in one compiled call.
 
-    st (5, 8): rows x̂1, x̂2, s1, v2 and the previous measurement; y (8,): this
+    st (6, 8): rows x̂1, x̂2, s1, v2, the previous measurement and the road states
+    û_r (first six entries); road_bw [rad/s]; y (8,): this
     cycle's measurement, a missing (non-finite) entry held at its last value;
     am_prev, am: lateral specific force [m/s²] at the start and end of the cycle (a
     missing am is held too). Runs :func:`smo_cycle` (n_sub sub-steps; 0 skips it:
@@ -289,6 +347,7 @@ def smo_step(
             y_use[j] = st[YP, j]
             complete = False
     am_use = am if np.isfinite(am) else am_prev
+    dft = np.empty(N_WHEELS)
     if n_sub > 0:
         fs = np.empty(N_WHEELS)
         smo_cycle(
@@ -296,6 +355,7 @@ def smo_step(
             st[X2],
             st[S1],
             st[V2],
+            st[UR],
             st[YP],
             y_use,
             am_prev,
@@ -303,10 +363,12 @@ def smo_step(
             dt,
             n_sub,
             g,
+            road_bw,
             w,
             sc,
             f,
             fs,
+            dft,
         )
         st[YP] = y_use
     for j in range(N_DOF):
@@ -316,7 +378,9 @@ def smo_step(
     th = st[YP, 7]
     # the centripetal a_y from the specific force (Measurement.lateral_acceleration)
     ay = (am_use - sc[G] * np.sin(th)) / np.cos(th)
-    return smo_outputs(st[YP], st[V2], ay, w, out[16:22], out[22:28], out[28:31]), complete
+    _tyre_springs(st[YP], st[UR], ay, road_bw > 0.0, w, dft)
+    veh = smo_outputs(st[YP], st[V2], dft, ay, w, out[16:22], out[22:28], out[28:31])
+    return veh, complete
 
 
 class SlidingModeObserver:
@@ -333,6 +397,7 @@ class SlidingModeObserver:
         self._g = np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
         self._wheel, self._scalar = self.m.wheel, self.m.scalar
         self._substeps, self._converge_s = gains.substeps, gains.converge_s
+        self._road_bw = gains.road_bw
         self.reset()
 
     @property
@@ -345,9 +410,13 @@ class SlidingModeObserver:
         """The equivalent output injection of step 2 (8,) [m/s², rad/s²]."""
         return self._st[V2]
 
+    def _wheel_heights(self, q: np.ndarray) -> np.ndarray:
+        """z_w,i = z + y_i·sin θ − q_i (6,) [m] (MODEL.md §1)."""
+        return q[IZ] + self._wheel[:, Y] * math.sin(q[7]) - q[:N_WHEELS]
+
     def reset(self, x0: np.ndarray | None = None) -> None:
         """Start over; x0 = [q̂, q̂̇] (16,) or None: initialised from the first measurement."""
-        self._st = np.zeros((5, N_DOF))
+        self._st = np.zeros((6, N_DOF))
         self._started = x0 is not None
         self._am = 0.0
         self._t_start: float | None = None
@@ -358,6 +427,7 @@ class SlidingModeObserver:
             if x0.shape != (2 * N_DOF,) or not np.isfinite(x0).all():
                 raise EstimationError(f"smo: x0 must be 16 finite numbers, got {x0!r}")
             self._st[X1] = self._st[YP] = x0[:N_DOF]
+            self._st[UR, :N_WHEELS] = self._wheel_heights(x0[:N_DOF])
             self._st[X2] = x0[N_DOF:]
 
     def step(self, m: Measurement, dt: float) -> Estimate:
@@ -366,6 +436,7 @@ class SlidingModeObserver:
         finite_am = math.isfinite(am)
         if not self._started and finite_am and np.isfinite(m.q).all():
             st[X1] = st[YP] = m.q
+            st[UR, :N_WHEELS] = self._wheel_heights(m.q)  # the road under a static tyre
             self._am = am
             self._started = True
         if self._started and self._t_start is None:
@@ -379,6 +450,7 @@ class SlidingModeObserver:
             dt,
             self._substeps if self._started else 0,
             self._g,
+            self._road_bw,
             self._wheel,
             self._scalar,
             out,

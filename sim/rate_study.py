@@ -55,11 +55,11 @@ def gains_for_rate(gains: ObserverGains, rate_hz: float) -> ObserverGains:
     The wheel rows' linear observer inside the boundary layer has natural frequency
     ω = √(H1·H2/(ε1·ε2)) and damping ½·√(H1·ε2/(H2·ε1)); scaling H1 and H2 by
     k = clip(rate/125 Hz, 1, 8) scales ω by k at the same damping (the vehicle
-    file's 250 rad/s up to 250 Hz, then in proportion to the rate up to 2 000 rad/s
-    at 1 kHz); the equivalent-value filters shrink to τ/k. The sub-steps per sample
-    are the file's (10): with its τ = 2 ms a sub-step stays ≤ τ/2 at every rate from
-    100 Hz. A sweep of k = 1, 2, 4, 8 at 100, 250, 500 and 1 000 Hz on straight-iso-c
-    and pothole had its minimum there.
+    file's ω up to 125 Hz, then in proportion to the rate, 8× from 1 kHz); the
+    equivalent-value filters shrink to τ/k. The sub-steps per sample are the
+    file's (10): with its τ = 4 ms a sub-step is τ/5 from 125 Hz (τ/4 at 100 Hz).
+    The road model's bandwidth stays the file's. A sweep of k = 1, 2, 4, 8 at 100,
+    250, 500 and 1 000 Hz on straight-iso-c and pothole had its minimum there.
     """
     k = float(np.clip(rate_hz * SPEED_UP_PER_HZ, 1.0, MAX_SPEED_UP))
 

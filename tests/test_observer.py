@@ -17,21 +17,28 @@ from sim.sensors import SensorSpec
 NOISELESS = SensorSpec.noiseless()
 
 
-def test_compiled_cycle_matches_the_reference(vehicle):
+@pytest.mark.parametrize("road_bw", [0.0, 2.0])
+def test_compiled_cycle_matches_the_reference(vehicle, road_bw):
+    """With the road model and without it (the paper's f without tyre terms)."""
     obs = SlidingModeObserver(vehicle)
     rng = np.random.default_rng(4)
     for _ in range(20):
-        state = [rng.normal(0, s, 8) for s in (0.01, 0.1, 0.5, 2.0)]
+        state = [rng.normal(0, s, 8) for s in (0.01, 0.1, 0.5, 2.0, 0.01)]
         y0, y1 = rng.normal(0, 0.01, 8), rng.normal(0, 0.01, 8)
         am0, am1 = rng.normal(0, 2, 2)
         fast = [x.copy() for x in state]
         ref = [x.copy() for x in state]
-        f, fs = np.zeros(8), np.zeros(6)
-        smo_cycle(*fast, y0, y1, am0, am1, 0.01, 10, obs._g, obs.m.wheel, obs.m.scalar, f, fs)
-        f_ref = smo_cycle_reference(*ref, y0, y1, am0, am1, 0.01, 10, obs._g, obs.m)
+        f, fs, dft = np.zeros(8), np.zeros(6), np.zeros(6)
+        w, sc = obs.m.wheel, obs.m.scalar
+        smo_cycle(*fast, y0, y1, am0, am1, 0.01, 10, obs._g, road_bw, w, sc, f, fs, dft)
+        f_ref = smo_cycle_reference(*ref, y0, y1, am0, am1, 0.01, 10, obs._g, road_bw, obs.m)
         for a, b in zip(fast, ref, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(f, f_ref, rtol=1e-9, atol=1e-9)
+        if road_bw == 0.0:
+            assert not dft.any()
+        else:
+            assert np.abs(dft).max() > 1e3, "the road states load the tyres"
 
 
 def test_velocities_converge_in_finite_time_without_noise(vehicle):
