@@ -83,9 +83,9 @@ def test_equivalent_injection_reconstructs_the_road(vehicle):
 @pytest.mark.parametrize(
     ("name", "nrmse_max", "ltr_max"),
     [
-        ("steady-turn", 0.05, 0.02),
-        ("crossfall", 0.05, 0.02),
-        ("lane-change", 0.08, 0.03),
+        ("steady-turn", 0.045, 0.02),
+        ("crossfall", 0.045, 0.02),
+        ("lane-change", 0.065, 0.025),
     ],
 )
 def test_wheel_loads_against_the_plant(vehicle, name, nrmse_max, ltr_max):
@@ -97,7 +97,7 @@ def test_wheel_loads_against_the_plant(vehicle, name, nrmse_max, ltr_max):
     assert ltr_rmse(smo, data) < ltr_max
 
 
-@pytest.mark.parametrize("name", ["pothole", "lane-change", "measured-road"])
+@pytest.mark.parametrize("name", ["straight-iso-c", "pothole", "lane-change", "measured-road"])
 def test_wheel_loads_meet_the_2_percent_goal_in_the_papers_setting(vehicle, name):
     """The paper's setting: the observer's model is the plant's and y = q is measured
     exactly and fast (1 kHz). There the SMO reaches the 2 % goal; through CAN.md's
