@@ -76,7 +76,7 @@ from service.model import (
     ltr_into,
     model_arrays,
 )
-from service.params import N_WHEELS, Vehicle
+from service.params import N_WHEELS, NONNEG, Vehicle, config_number
 
 # Rows of the gain table: wheel coordinates q1..q6, heave z, roll θ.
 _KINDS = ("wheel", "heave", "roll")
@@ -112,26 +112,20 @@ class ObserverGains:
             if key not in cls.__dataclass_fields__:
                 raise ConfigError(f"{src}: unknown key 'observer.{key}'")
             default = getattr(base, key)
+            where = f"{src}: key 'observer.{key}'"
             if isinstance(default, tuple):
-                ok = (
-                    isinstance(value, list)
-                    and len(value) == 3
-                    and all(isinstance(x, int | float) and x > 0 for x in value)
+                if not isinstance(value, list) or len(value) != 3:
+                    raise ConfigError(f"{where} must be 3 positive numbers ({', '.join(_KINDS)})")
+                values[key] = tuple(
+                    config_number(f"{src}: key 'observer.{key}[{k}]' ({kind})", x)
+                    for k, (x, kind) in enumerate(zip(value, _KINDS, strict=True))
                 )
-                if not ok:
-                    raise ConfigError(
-                        f"{src}: key 'observer.{key}' must be 3 positive numbers"
-                        f" ({', '.join(_KINDS)})"
-                    )
-                values[key] = tuple(float(x) for x in value)
             elif key == "substeps":
                 if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= 100:
-                    raise ConfigError(f"{src}: key 'observer.substeps' must be an integer 1..100")
+                    raise ConfigError(f"{where} must be an integer 1..100")
                 values[key] = value
             else:
-                if not isinstance(value, int | float) or value < 0:
-                    raise ConfigError(f"{src}: key 'observer.{key}' must be a number >= 0")
-                values[key] = float(value)
+                values[key] = config_number(where, value, NONNEG)
         return cls(**{**base.__dict__, **values})
 
     def rows(self, name: str) -> np.ndarray:

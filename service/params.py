@@ -106,47 +106,60 @@ class Vehicle:
         return sum(a.load_kg for a in self.axles)
 
 
-_POSITIVE = "positive"
-_NONNEG = "non-negative"
+POSITIVE = "positive"
+"""Rule of :func:`config_number`: > 0."""
+NONNEG = "non-negative"
+"""Rule of :func:`config_number`: >= 0."""
 _AXLE_KEYS: dict[str, str] = {
-    "load_kg": _POSITIVE,
-    "mu_kg": _POSITIVE,
-    "track_m": _POSITIVE,
-    "kt": _POSITIVE,
-    "ks": _POSITIVE,
-    "cs": _NONNEG,
-    "karb": _NONNEG,
-    "x_m": _NONNEG,
+    "load_kg": POSITIVE,
+    "mu_kg": POSITIVE,
+    "track_m": POSITIVE,
+    "kt": POSITIVE,
+    "ks": POSITIVE,
+    "cs": NONNEG,
+    "karb": NONNEG,
+    "x_m": NONNEG,
 }
 _TOP_KEYS: dict[str, str] = {
-    "g": _POSITIVE,
-    "Ix": _POSITIVE,
-    "h_cg": _POSITIVE,
-    "h_rc": _NONNEG,
-    "r_w": _POSITIVE,
+    "g": POSITIVE,
+    "Ix": POSITIVE,
+    "h_cg": POSITIVE,
+    "h_rc": NONNEG,
+    "r_w": POSITIVE,
 }
 _PLANT_KEYS: dict[str, str] = {
-    "ct": _NONNEG,
-    "progressive_q_m": _POSITIVE,
-    "bump_gap_m": _POSITIVE,
-    "rebound_gap_m": _POSITIVE,
-    "stop_k": _NONNEG,
+    "ct": NONNEG,
+    "progressive_q_m": POSITIVE,
+    "bump_gap_m": POSITIVE,
+    "rebound_gap_m": POSITIVE,
+    "stop_k": NONNEG,
 }
 _FREE_SECTIONS = ("observer", "warning", "ukf")
 """Tables owned by other modules; kept raw here and validated where used."""
 
 
-def _number(src: str, key: str, value: Any, rule: str) -> float:
+def config_number(where: str, value: Any, rule: str | None = POSITIVE) -> float:
+    """``value`` of a configuration file as a finite float, or a ConfigError that
+    reads "<where> must be …, got <value>".
+
+    where: what the value is, as the message names it (``"my.toml: key 'ukf.alpha'"``);
+    rule: :data:`POSITIVE` (> 0), :data:`NONNEG` (≥ 0) or None (any finite number).
+    Every table of the vehicle file is checked with it, here and where it is used.
+    """
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{src}: key '{key}' must be a number, got {value!r}")
+        raise ConfigError(f"{where} must be a number, got {value!r}")
     x = float(value)
     if not math.isfinite(x):
-        raise ConfigError(f"{src}: key '{key}' must be finite, got {value!r}")
-    if rule == _POSITIVE and x <= 0.0:
-        raise ConfigError(f"{src}: key '{key}' must be > 0, got {value!r}")
-    if rule == _NONNEG and x < 0.0:
-        raise ConfigError(f"{src}: key '{key}' must be >= 0, got {value!r}")
+        raise ConfigError(f"{where} must be finite, got {value!r}")
+    if rule == POSITIVE and x <= 0.0:
+        raise ConfigError(f"{where} must be > 0, got {value!r}")
+    if rule == NONNEG and x < 0.0:
+        raise ConfigError(f"{where} must be >= 0, got {value!r}")
     return x
+
+
+def _number(src: str, key: str, value: Any, rule: str) -> float:
+    return config_number(f"{src}: key '{key}'", value, rule)
 
 
 def _check_keys(src: str, where: str, table: dict[str, Any], allowed: set[str]) -> None:
@@ -205,7 +218,7 @@ def vehicle_from_dict(data: dict[str, Any], src: str = "<dict>") -> Vehicle:
     _check_keys(src, "plant.", plant_raw, {"rebound_ratio", *_PLANT_KEYS})
     plant = PlantExtras(
         **{k: _triple(src, f"plant.{k}", plant_raw[k], rule) for k, rule in _PLANT_KEYS.items()},
-        rebound_ratio=_number(src, "plant.rebound_ratio", plant_raw["rebound_ratio"], _POSITIVE),
+        rebound_ratio=_number(src, "plant.rebound_ratio", plant_raw["rebound_ratio"], POSITIVE),
     )
     sections = {}
     for name in _FREE_SECTIONS:

@@ -106,7 +106,7 @@ from service.model import (
     model_arrays,
     rk4_advance,
 )
-from service.params import N_GROUPS, N_WHEELS, Vehicle
+from service.params import N_GROUPS, N_WHEELS, NONNEG, POSITIVE, Vehicle, config_number
 
 log = logging.getLogger(__name__)
 
@@ -233,6 +233,9 @@ def predict_ttr(
 
 # --------------------------------------------------------------------------- config
 
+_TTR_NONNEG = ("ay_extrapolate_s", "trend_min_rate", "fine_s", "trend_min_ltr", "screen_overshoot")
+"""Keys of ``[warning.ttr]`` that may be 0; every other number must be > 0."""
+
 
 @dataclass(frozen=True)
 class TtrConfig:
@@ -286,19 +289,7 @@ class TtrConfig:
                 if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                     raise ConfigError(f"{key} must be an integer >= 1, got {v!r}")
                 continue
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ConfigError(f"{key} must be a finite number, got {v!r}")
-            if f.name in (
-                "ay_extrapolate_s",
-                "trend_min_rate",
-                "fine_s",
-                "trend_min_ltr",
-                "screen_overshoot",
-            ):
-                if v < 0:
-                    raise ConfigError(f"{key} must be >= 0, got {v!r}")
-            elif v <= 0:
-                raise ConfigError(f"{key} must be > 0, got {v!r}")
+            config_number(key, v, NONNEG if f.name in _TTR_NONNEG else POSITIVE)
         if self.step_s > self.horizon_s:
             raise ConfigError(
                 f"warning.ttr.step_s must not exceed warning.ttr.horizon_s, got {self.step_s!r}"

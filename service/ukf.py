@@ -130,7 +130,7 @@ from service.model import (
     model_arrays,
     rk4_advance,
 )
-from service.params import N_WHEELS, Vehicle
+from service.params import N_WHEELS, NONNEG, POSITIVE, Vehicle, config_number
 
 log = logging.getLogger(__name__)
 
@@ -192,18 +192,10 @@ def ukf_config(vehicle: Vehicle) -> dict[str, float]:
         if key not in UKF_DEFAULTS:
             known = ", ".join(UKF_DEFAULTS)
             raise ConfigError(f"{src}: unknown key 'ukf.{key}' (known: {known})")
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{src}: key 'ukf.{key}' must be a number, got {value!r}")
-        x = float(value)
-        if not math.isfinite(x):
-            raise ConfigError(f"{src}: key 'ukf.{key}' must be finite, got {value!r}")
-        if key in _INT_KEYS and (x != int(x) or x < 1):
-            raise ConfigError(f"{src}: key 'ukf.{key}' must be an integer >= 1, got {value!r}")
-        if key in _NONNEG_KEYS:
-            if x < 0:
-                raise ConfigError(f"{src}: key 'ukf.{key}' must be >= 0, got {value!r}")
-        elif x <= 0:
-            raise ConfigError(f"{src}: key 'ukf.{key}' must be > 0, got {value!r}")
+        where = f"{src}: key 'ukf.{key}'"
+        x = config_number(where, value, NONNEG if key in _NONNEG_KEYS else POSITIVE)
+        if key in _INT_KEYS and x != int(x):
+            raise ConfigError(f"{where} must be an integer >= 1, got {value!r}")
         cfg[key] = x
     if cfg["alpha"] > 1.0:
         raise ConfigError(f"{src}: key 'ukf.alpha' must be in (0, 1], got {cfg['alpha']!r}")

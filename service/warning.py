@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from service.errors import ConfigError
-from service.params import N_GROUPS, Vehicle
+from service.params import N_GROUPS, NONNEG, POSITIVE, Vehicle, config_number
 
 AXLE_NONE = 3
 """Critical-axle code when there is none (CAN.md ``CriticalAxle``: 0 steer, 1 drive,
@@ -71,6 +71,16 @@ _OWNED_ELSEWHERE = ("ttr",)
 :class:`service.ttr.TtrConfig`)."""
 
 
+_RULES = {
+    "warning_ttr_s": POSITIVE,
+    "critical_ttr_s": POSITIVE,
+    "ttr_hysteresis": NONNEG,
+    "min_hold_s": NONNEG,
+}
+"""Sign rules of the ``[warning]`` numbers; the LTR levels and the LTR hysteresis have
+ranges of their own, checked after."""
+
+
 @dataclass(frozen=True)
 class WarningConfig:
     """Thresholds of the state machine (TOML table ``[warning]``, every key optional).
@@ -94,9 +104,7 @@ class WarningConfig:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ConfigError(f"warning.{f.name} must be a finite number, got {v!r}")
+            config_number(f"warning.{f.name}", getattr(self, f.name), _RULES.get(f.name))
         for key in ("caution_ltr", "warning_ltr", "critical_ltr"):
             v = getattr(self, key)
             if not 0.0 < v < 1.0:
@@ -107,9 +115,6 @@ class WarningConfig:
                 f"warning.critical_ltr, got {self.caution_ltr!r} < {self.warning_ltr!r} "
                 f"< {self.critical_ltr!r} not holding"
             )
-        for key in ("warning_ttr_s", "critical_ttr_s"):
-            if getattr(self, key) <= 0.0:
-                raise ConfigError(f"warning.{key} must be > 0, got {getattr(self, key)!r}")
         if not self.critical_ttr_s < self.warning_ttr_s:
             raise ConfigError(
                 f"warning.critical_ttr_s must be below warning.warning_ttr_s, got "
@@ -120,9 +125,6 @@ class WarningConfig:
                 f"warning.ltr_hysteresis must be in [0, caution_ltr = {self.caution_ltr!r}), "
                 f"got {self.ltr_hysteresis!r}"
             )
-        for key in ("ttr_hysteresis", "min_hold_s"):
-            if getattr(self, key) < 0.0:
-                raise ConfigError(f"warning.{key} must be >= 0, got {getattr(self, key)!r}")
 
     @classmethod
     def from_table(cls, table: dict[str, Any]) -> WarningConfig:

@@ -178,3 +178,8 @@ def test_gain_table_validation():
         ObserverGains.from_table({"h1": [1.0, -1.0, 1.0]})
     with pytest.raises(ConfigError, match=r"unknown key 'observer\.gain'"):
         ObserverGains.from_table({"gain": 1})
+    with pytest.raises(ConfigError, match=r"observer\.h2\[1\]. \(heave\) must be a number"):
+        ObserverGains.from_table({"h2": [1.0, "x", 1.0]})
+    with pytest.raises(ConfigError, match=r"observer\.road_bw' must be >= 0"):
+        ObserverGains.from_table({"road_bw": -1.0})
+    assert ObserverGains.from_table({"road_bw": 0}).road_bw == 0.0

@@ -178,8 +178,8 @@ def test_events_on_each_change_only():
         ({"ltr_hysteresis": 0.6}, r"warning\.ltr_hysteresis must be in \[0, caution_ltr"),
         ({"min_hold_s": -0.1}, r"warning\.min_hold_s must be >= 0"),
         ({"ttr_hysteresis": -0.1}, r"warning\.ttr_hysteresis must be >= 0"),
-        ({"min_hold_s": True}, r"warning\.min_hold_s must be a finite number"),
-        ({"caution_ltr": "0.5"}, r"warning\.caution_ltr must be a finite number"),
+        ({"min_hold_s": True}, r"warning\.min_hold_s must be a number"),
+        ({"caution_ltr": "0.5"}, r"warning\.caution_ltr must be a number"),
         ({"caution": 0.5}, r"unknown key 'warning\.caution'"),
     ],
 )
