@@ -21,6 +21,7 @@ from typing import Protocol
 import numpy as np
 
 from service.errors import ConfigError
+from service.model import centripetal_ay
 from service.params import Vehicle
 
 
@@ -45,7 +46,7 @@ class Measurement:
         th = self.q[7]
         if not math.isfinite(th):
             return self.ay_meas
-        return (self.ay_meas - g * math.sin(th)) / math.cos(th)
+        return float(centripetal_ay(self.ay_meas, th, g))
 
 
 @dataclass(slots=True)

@@ -282,6 +282,19 @@ def accelerations_reference(
     return np.linalg.solve(mass_matrix(th, m), rhs), fn
 
 
+@njit(cache=True, inline="always")
+def centripetal_ay(am: float, th: float, g: float) -> float:
+    """The centripetal acceleration a_y [m/s²] from the body IMU's lateral specific
+    force am = a_y·cos θ + g·sin θ [m/s²] at roll θ [rad] (MODEL.md §2)."""
+    return (am - g * np.sin(th)) / np.cos(th)
+
+
+def specific_force(ay: np.ndarray, th: np.ndarray, g: float) -> np.ndarray:
+    """What the body IMU's lateral accelerometer reads, a_y·cos θ + g·sin θ [m/s²],
+    for a_y [m/s²] and roll θ [rad] (arrays or scalars; MODEL.md §2)."""
+    return ay * np.cos(th) + g * np.sin(th)
+
+
 def ltr(fn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Load transfer ratios from wheel loads (MODEL.md §4).
 

@@ -73,6 +73,7 @@ from service.model import (
     Y,
     accelerations_reference,
     assemble_accelerations,
+    centripetal_ay,
     ltr_into,
     model_arrays,
 )
@@ -140,11 +141,11 @@ def _sat(x: float) -> float:
 
 @njit(cache=True, inline="always")
 def _tyre_springs(
-    y: np.ndarray, ur: np.ndarray, ay: float, on: bool, w: np.ndarray, dft: np.ndarray
+    y: np.ndarray, sth: float, ur: np.ndarray, ay: float, on: bool, w: np.ndarray, dft: np.ndarray
 ) -> None:
     """The road model's tyre force deviations ΔFt_i = kt_i·(û_r,i − z_w,i) [N] (6,),
-    clipped where the wheel would lift (Fn ≥ 0), from the measured y; zero when off."""
-    sth = np.sin(y[7])
+    clipped where the wheel would lift (Fn ≥ 0), from the measured y (sth = sin θ);
+    zero when off."""
     for i in range(N_WHEELS):
         if not on:
             dft[i] = 0.0
@@ -173,7 +174,6 @@ def smo_cycle(
     sc: np.ndarray,
     f: np.ndarray,
     fs: np.ndarray,
-    dft: np.ndarray,
 ) -> None:
     """One sensor cycle of length dt [s] in n_sub sub-steps, state updated in place.
 
@@ -182,14 +182,14 @@ def smo_cycle(
     ur (≥ 6,): the road states û_r [m]; y0, y1 (8,): measurements at the start and end
     of the cycle; am0, am1: lateral specific force there [m/s²]; g (6, 8): rows h1,
     eps1, tau1, h2, eps2, tau2; road_bw [rad/s] (0: no road model); f (8,): out, the
-    known accelerations at the end; fs (6,): out, F̂s [N]; dft (6,): out, the road
-    model's tyre forces at the end [N].
+    known accelerations at the end; fs (6,): out, F̂s [N].
     """
     ts = dt / n_sub
     on = road_bw > 0.0
     y = np.empty(N_DOF)
     x2t = np.empty(N_DOF)
     sat1 = np.empty(N_DOF)
+    dft = np.empty(N_WHEELS)
     for k in range(n_sub):
         a = (k + 1.0) / n_sub
         for j in range(N_DOF):
@@ -198,8 +198,8 @@ def smo_cycle(
             s1[j] += ts / g[2, j] * (sat1[j] - s1[j])
             x2t[j] = x2[j] + g[0, j] * s1[j]
         am = am0 + a * (am1 - am0)
-        ay = (am - sc[G] * np.sin(y[7])) / np.cos(y[7])
-        _tyre_springs(y, ur, ay, on, w, dft)
+        sth, cth = np.sin(y[7]), np.cos(y[7])
+        _tyre_springs(y, sth, ur, (am - sc[G] * sth) / cth, on, w, dft)
         assemble_accelerations(y, x2t, dft, sc[MSHR] * am, w, sc, f, fs)
         for j in range(N_DOF):
             inj = g[3, j] * _sat((x2t[j] - x2[j]) / g[4, j])
@@ -207,7 +207,6 @@ def smo_cycle(
             x1[j] += ts * (x2[j] + g[0, j] * sat1[j])
             x2[j] += ts * (f[j] + inj)
         if on:  # the road follows the wheel's unexplained acceleration, mu·v/kt
-            cth = np.cos(y[7])
             for i in range(N_WHEELS):
                 v_zw = v2[IZ] + w[i, Y] * cth * v2[7] - v2[i]
                 ur[i] += ts * road_bw * w[i, MU] / w[i, KT] * v_zw
@@ -257,7 +256,7 @@ def smo_cycle_reference(
         th = y[7]
         zw = y[IZ] + w[:, Y] * np.sin(th) - y[:N_WHEELS]
         zwd = x2t[IZ] + w[:, Y] * np.cos(th) * x2t[7] - x2t[:N_WHEELS]
-        ay = (am - m.scalar[G] * np.sin(th)) / np.cos(th)
+        ay = centripetal_ay(am, th, m.scalar[G])
         f, _ = accelerations_reference(y, x2t, ur[:N_WHEELS] if on else zw, zwd, ay, arrays)
         inj = h2 * np.clip((x2t - x2) / eps2, -1, 1)
         v2 += ts / tau2 * (inj - v2)
@@ -341,7 +340,6 @@ def smo_step(
             y_use[j] = st[YP, j]
             complete = False
     am_use = am if np.isfinite(am) else am_prev
-    dft = np.empty(N_WHEELS)
     if n_sub > 0:
         fs = np.empty(N_WHEELS)
         smo_cycle(
@@ -362,7 +360,6 @@ def smo_step(
             sc,
             f,
             fs,
-            dft,
         )
         st[YP] = y_use
     for j in range(N_DOF):
@@ -371,8 +368,9 @@ def smo_step(
     out[31:39] = st[YP]
     th = st[YP, 7]
     # the centripetal a_y from the specific force (Measurement.lateral_acceleration)
-    ay = (am_use - sc[G] * np.sin(th)) / np.cos(th)
-    _tyre_springs(st[YP], st[UR], ay, road_bw > 0.0, w, dft)
+    ay = centripetal_ay(am_use, th, sc[G])
+    dft = np.empty(N_WHEELS)  # the road model's tyre forces at the end of the cycle
+    _tyre_springs(st[YP], np.sin(th), st[UR], ay, road_bw > 0.0, w, dft)
     veh = smo_outputs(st[YP], st[V2], dft, ay, w, out[16:22], out[22:28], out[28:31])
     return veh, complete
 

@@ -386,7 +386,8 @@ class TrendFilter:
     ) -> None:
         self.n = n
         self.psd = psd
-        self.noise = noise
+        self.r = noise**2
+        """Measurement variance [unit²]."""
         self._p0 = np.diag([value_sigma0**2, rate_sigma0**2])
         self.started = False
         self.reset()
@@ -407,7 +408,7 @@ class TrendFilter:
             self.x[:, 0] = np.where(ok, z, 0.0)
             self.started = True
             return
-        cv_kalman_step(self.x, self.p, z, dt, self.psd, self.noise**2)
+        cv_kalman_step(self.x, self.p, z, dt, self.psd, self.r)
 
     def value(self, k: int) -> float:
         """Filtered value of signal k."""

@@ -27,6 +27,7 @@ import numpy as np
 
 from service.errors import ConfigError, SimulationError
 from service.estimator import Measurement
+from service.model import specific_force
 from service.observer import ObserverGains, SlidingModeObserver
 from service.params import Vehicle, load_vehicle
 from sim.evaluation import AFTER_S
@@ -82,8 +83,7 @@ def ideal_measurements(
     with the level sensors' static offset (6,) [m] added (a payload off the nominal,
     :func:`sim.sensors.level_offsets_m`), the specific force a_y·cos θ + g·sin θ
     [m/s²] and the speed [m/s]."""
-    th = chunk.q[:, 7]
-    am = chunk.ay * np.cos(th) + g * np.sin(th)
+    am = specific_force(chunk.ay, chunk.q[:, 7], g)
     q = chunk.q.copy()
     q[:, :6] += level_offset_m
     return [

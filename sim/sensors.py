@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from service.inputs import LEVEL_SIGNALS
+from service.model import specific_force
 from service.params import Vehicle
 from sim.manoeuvre import Manoeuvre
 from sim.plant import PlantChunk
@@ -163,7 +164,7 @@ class SensorModel:
         level += self.rng.normal(0.0, 1.0, (n, 6)) * sp.level_noise_mm
         steer, yaw = self.manoeuvre.steer_and_yaw(chunk.t)
         th = q[:, 7]
-        ay_meas = chunk.ay * np.cos(th) + self.g * np.sin(th)  # specific force (MODEL.md §2)
+        ay_meas = specific_force(chunk.ay, th, self.g)
         dv = np.gradient(chunk.speed, chunk.t) if n > 1 else np.zeros(n)
         raw: dict[str, dict[str, np.ndarray]] = {
             "SuspensionLevelTractor": dict(

@@ -21,6 +21,7 @@ NOISELESS = SensorSpec.noiseless()
 def test_compiled_cycle_matches_the_reference(vehicle, road_bw):
     """With the road model and without it (the paper's f without tyre terms)."""
     obs = SlidingModeObserver(vehicle)
+    w, sc = obs.m.wheel, obs.m.scalar
     rng = np.random.default_rng(4)
     for _ in range(20):
         state = [rng.normal(0, s, 8) for s in (0.01, 0.1, 0.5, 2.0, 0.01)]
@@ -28,17 +29,19 @@ def test_compiled_cycle_matches_the_reference(vehicle, road_bw):
         am0, am1 = rng.normal(0, 2, 2)
         fast = [x.copy() for x in state]
         ref = [x.copy() for x in state]
-        f, fs, dft = np.zeros(8), np.zeros(6), np.zeros(6)
-        w, sc = obs.m.wheel, obs.m.scalar
-        smo_cycle(*fast, y0, y1, am0, am1, 0.01, 10, obs._g, road_bw, w, sc, f, fs, dft)
+        f, fs = np.zeros(8), np.zeros(6)
+        smo_cycle(*fast, y0, y1, am0, am1, 0.01, 10, obs._g, road_bw, w, sc, f, fs)
         f_ref = smo_cycle_reference(*ref, y0, y1, am0, am1, 0.01, 10, obs._g, road_bw, obs.m)
         for a, b in zip(fast, ref, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(f, f_ref, rtol=1e-9, atol=1e-9)
-        if road_bw == 0.0:
-            assert not dft.any()
-        else:
-            assert np.abs(dft).max() > 1e3, "the road states load the tyres"
+        # the road model acts: its tyre springs change the wheel rows' accelerations
+        # (by kt·(u_r − z_w)/mu, some 10 m/s²), and only it moves the road states
+        other = [x.copy() for x in state]
+        f_other = np.zeros(8)
+        smo_cycle(*other, y0, y1, am0, am1, 0.01, 10, obs._g, 2.0 - road_bw, w, sc, f_other, fs)
+        assert np.abs(f - f_other)[:6].max() > 1.0
+        assert (fast[4] != state[4]).any() == (road_bw > 0)
 
 
 def test_velocities_converge_in_finite_time_without_noise(vehicle):
