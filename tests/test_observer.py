@@ -109,6 +109,13 @@ def test_wheel_loads_meet_the_2_percent_goal_in_the_papers_setting(vehicle, name
     assert nrmse.max() <= 0.02
 
 
+def test_ideal_measurements_carry_the_payload_level_offset(vehicle):
+    """payload-offset on a flat road: with exact sensors whose zero is the nominal ride
+    height, the SMO finds the heavier loads (through the level offset) almost exactly."""
+    nrmse = smo_fn_nrmse(vehicle, "payload-offset", 100.0, refined=False, seed=1)
+    assert nrmse.max() < 0.005
+
+
 def test_gains_for_rate_speed_up_the_wheel_rows_at_the_same_damping():
     def omega(g, i):
         return np.sqrt(g.h1[i] * g.h2[i] / (g.eps1[i] * g.eps2[i]))
