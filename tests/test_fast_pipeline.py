@@ -1,0 +1,245 @@
+"""The compiled cycles → results stage of ``analyze`` (service/analysis/fast_pipeline.py)
+against the live Python chain, RolloverPipeline("smo").step, on simulated drives and on
+their measurements edited: missing signals, stale inputs, a gap, divergences, and any
+cut into blocks. Every column must be equal bit for bit (NaN positions included): both
+run the same compiled kernels on the same numbers in the same order."""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.analysis.fast_pipeline import FastPipeline, PipelineArrays
+from service.analysis.readers import FrameSource
+from service.errors import EstimationError
+from service.estimator import Measurement
+from service.observer import ObserverGains
+from service.pipeline import MISSING_CYCLES, CycleResult, RolloverPipeline
+from service.replay import Replay
+from service.runtime import ServiceConfig
+from sim.offline import write_drive
+from sim.scenarios import get_scenario
+
+DRIVES = {
+    "ramp-turn": 30.0,  # Caution, Warning, Critical, then a lift-off at 29.2 s
+    "double-lane-change": 20.0,  # every level, and step-downs through hold and release
+    "lane-change": 20.0,
+    "pothole": 20.0,
+}
+"""Simulated drives [s]."""
+
+
+@dataclass
+class Cycles:
+    """The measurement and dt of n cycles as arrays (FastPipeline.run's arguments)."""
+
+    t: np.ndarray
+    q: np.ndarray
+    ay_meas: np.ndarray
+    speed: np.ndarray
+    fresh: np.ndarray
+    dt: np.ndarray
+
+    def args(self, a: int = 0, b: int | None = None) -> tuple[np.ndarray, ...]:
+        """Rows a:b of every column, in run's order."""
+        return tuple(getattr(self, f.name)[a:b] for f in fields(self))
+
+    def copy(self) -> Cycles:
+        return Cycles(*(np.array(x) for x in self.args()))
+
+    def measurements(self) -> list[tuple[Measurement, float]]:
+        """(measurement, dt) per cycle, with Python floats as the cycle assembler gives."""
+        t, am, sp, fr, dt = (
+            x.tolist() for x in (self.t, self.ay_meas, self.speed, self.fresh, self.dt)
+        )
+        return [(Measurement(t[i], self.q[i], am[i], sp[i], fr[i]), dt[i]) for i in range(len(t))]
+
+
+@pytest.fixture(scope="module")
+def drives(vehicle, tmp_path_factory) -> dict[str, tuple[Cycles, list[CycleResult]]]:
+    """Each drive's cycles and the live chain's results (Replay over its frames)."""
+    out = {}
+    folder = tmp_path_factory.mktemp("drives")
+    for name, duration in DRIVES.items():
+        path = folder / f"{name}.mcap"
+        write_drive(get_scenario(name).build(0, duration), vehicle, path)
+        replay = Replay(vehicle, "smo", deadline_s=ServiceConfig().deadline_s)
+        pairs = list(replay.cycles(FrameSource(Path(path)).frames()))
+        ms = [c.measurement for c, _ in pairs]
+        cycles = Cycles(
+            np.array([m.t for m in ms]),
+            np.array([m.q for m in ms]),
+            np.array([m.ay_meas for m in ms]),
+            np.array([m.speed for m in ms]),
+            np.array([m.fresh for m in ms]),
+            np.array([c.dt for c, _ in pairs]),
+        )
+        out[name] = cycles, [r for _, r in pairs]
+    return out
+
+
+def reference(vehicle, cycles: Cycles) -> tuple[RolloverPipeline, list[CycleResult]]:
+    """The live chain over the cycles."""
+    pipe = RolloverPipeline(vehicle, "smo")
+    return pipe, [pipe.step(m, dt) for m, dt in cycles.measurements()]
+
+
+def expected(results: list[CycleResult]) -> PipelineArrays:
+    """The CycleResults as PipelineArrays columns."""
+    est = [r.estimate for r in results]
+    return PipelineArrays(
+        q=np.array([e.q for e in est]),
+        qd=np.array([e.qd for e in est]),
+        qdd=np.array([e.qdd for e in est]),
+        fn=np.array([e.fn for e in est]),
+        ltr_axles=np.array([e.ltr_axles for e in est]),
+        ltr_vehicle=np.array([e.ltr_vehicle for e in est]),
+        u=np.array([e.u for e in est]),
+        valid=np.array([e.valid for e in est]),
+        ttr=np.array([math.nan if r.ttr is None else r.ttr for r in results]),
+        level=np.array([int(r.warning.level) for r in results], np.int8),
+        axle=np.array([r.warning.axle for r in results], np.int8),
+        diverged=np.array([r.diverged for r in results]),
+    )
+
+
+def assert_same(got: PipelineArrays, want: PipelineArrays) -> None:
+    """Every column equal, NaN where NaN, dtypes as documented."""
+    for f in fields(PipelineArrays):
+        a, b = getattr(got, f.name), getattr(want, f.name)
+        assert a.shape == b.shape, f.name
+        np.testing.assert_array_equal(a, b, err_msg=f.name, strict=f.name in ("level", "axle"))
+
+
+def run_fast(vehicle, cycles: Cycles, cuts: list[int] | None = None):
+    """FastPipeline over the cycles, in blocks ending at cuts (one block by default)."""
+    fast = FastPipeline(vehicle)
+    bounds = [0, *(cuts or []), cycles.t.size]
+    parts = [fast.run(*cycles.args(a, b)) for a, b in itertools.pairwise(bounds)]
+    joined = PipelineArrays(
+        *(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(PipelineArrays))
+    )
+    return fast, joined
+
+
+@pytest.mark.parametrize("name", list(DRIVES))
+def test_equal_to_the_live_chain_on_simulated_drives(vehicle, drives, name):
+    cycles, results = drives[name]
+    fast, got = run_fast(vehicle, cycles)
+    want = expected(results)
+    assert_same(got, want)
+    assert fast.cycles == cycles.t.size and fast.divergences == 0 and fast.restarts == 0
+    assert fast.cost_us() > 0.0
+    if name in ("ramp-turn", "double-lane-change"):  # the warning rules were exercised
+        assert set(want.level.tolist()) == {0, 1, 2, 3}
+        assert np.isfinite(want.ttr).any()
+    if name == "double-lane-change":
+        assert (np.diff(want.level) < 0).any()  # step-downs (hold and release)
+    if name == "ramp-turn":
+        assert (want.fn == 0.0).any()  # a lifted wheel
+
+
+def edited(drives, edit) -> Cycles:
+    cycles = drives["double-lane-change"][0].copy()
+    edit(cycles)
+    return cycles
+
+
+def test_missing_signals_and_the_missing_cycles_rule(vehicle, drives):
+    def edit(c: Cycles) -> None:
+        c.q[300:302, 3] = np.nan  # two dropped entries: predicted through, still valid
+        c.q[500 : 500 + MISSING_CYCLES + 3, :] = np.nan  # a run: invalid from its third cycle
+        c.ay_meas[800:805] = np.nan
+        c.q[900:910, 7] = np.nan  # the roll: a_y falls back on the specific force
+
+    cycles = edited(drives, edit)
+    pipe, results = reference(vehicle, cycles)
+    want = expected(results)
+    assert want.valid[301] and not want.valid[502] and not want.valid[803]
+    fast, got = run_fast(vehicle, cycles)
+    assert_same(got, want)
+    assert fast.missing == pipe.estimator.missing > 0
+
+
+def test_stale_inputs_make_the_estimate_invalid(vehicle, drives):
+    def edit(c: Cycles) -> None:
+        c.fresh[330:400] = False  # in the first Critical phase
+
+    cycles = edited(drives, edit)
+    _, results = reference(vehicle, cycles)
+    want = expected(results)
+    assert not want.valid[330:400].any() and (want.axle[330:400] == 3).all()
+    assert_same(run_fast(vehicle, cycles)[1], want)
+
+
+def test_a_gap_restarts_the_observer(vehicle, drives):
+    gap = ObserverGains().max_gap_s + 0.15
+
+    def edit(c: Cycles) -> None:
+        c.t[600:] += gap - c.dt[600]
+        c.dt[600] = gap
+
+    cycles = edited(drives, edit)
+    pipe, results = reference(vehicle, cycles)
+    want = expected(results)
+    assert pipe.estimator.restarts == 1 and not want.valid[600:640].any()
+    fast, got = run_fast(vehicle, cycles)
+    assert_same(got, want)
+    assert fast.restarts == 1
+
+
+def test_divergences_reset_and_are_logged_like_the_live_chain(vehicle, drives, caplog):
+    def edit(c: Cycles) -> None:
+        c.q[400, 7] = 2.0  # a roll beyond Q_BOUNDS: the state is insane
+        c.q[1200:1203, 0] = 1e9
+        c.dt[1500] = 0.0  # not a cycle: EstimationError too
+
+    cycles = edited(drives, edit)
+    with caplog.at_level(logging.WARNING):
+        pipe, results = reference(vehicle, cycles)
+        want_logs = [(r.levelno, r.getMessage()) for r in caplog.records]
+        caplog.clear()
+        fast, got = run_fast(vehicle, cycles, cuts=[1000, 1300])
+        got_logs = [(r.levelno, r.getMessage()) for r in caplog.records]
+    want = expected(results)
+    assert pipe.divergences == 5 and want.diverged[[400, 1200, 1201, 1202, 1500]].all()
+    assert_same(got, want)
+    assert fast.divergences == pipe.divergences
+    assert got_logs == want_logs and len(want_logs) == 2  # 1200 is within 10 s of 400
+
+
+def test_results_do_not_depend_on_the_block_cuts(vehicle, drives):
+    rng = np.random.default_rng(9)
+
+    def edit(c: Cycles) -> None:
+        c.q[700:706, :] = np.nan
+        c.dt[1100] = 0.4
+        c.t[1100:] += 0.39
+        c.q[1400, 7] = 2.0
+
+    cycles = edited(drives, edit)
+    _, results = reference(vehicle, cycles)
+    want = expected(results)
+    n = cycles.t.size
+    for _ in range(3):
+        cuts = sorted([*rng.integers(0, n, size=12).tolist(), 5, 5, 6])  # and empty blocks
+        fast, got = run_fast(vehicle, cycles, cuts)
+        assert_same(got, want)
+        assert (fast.cycles, fast.divergences, fast.restarts) == (n, 1, 1)
+
+
+def test_arrays_of_the_wrong_shape_are_refused(vehicle, drives):
+    cycles = drives["pothole"][0]
+    fast = FastPipeline(vehicle)
+    bad = replace(cycles, q=cycles.q[:, :7])
+    with pytest.raises(EstimationError, match="q must have shape"):
+        fast.run(*bad.args())
+    with pytest.raises(EstimationError, match="dt must have shape"):
+        fast.run(*replace(cycles, dt=cycles.dt[1:]).args())
+    assert fast.cycles == 0
