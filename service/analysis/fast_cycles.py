@@ -30,6 +30,7 @@ import numpy as np
 from service.can.e2e import CRC8_TABLE_NP, data_id_register, sequence_table
 from service.can.parser import FrameParser, ParserStats
 from service.cycle import CycleAssembler
+from service.errors import ConfigError
 from service.estimator import MOTION_INPUTS
 from service.inputs import INPUT_MESSAGES, Q_SIGNALS
 from service.replay import MANAGEMENT_PGNS, service_parser
@@ -84,6 +85,8 @@ class _Tables:
 
     def __init__(self, parser: FrameParser, assembler: CycleAssembler) -> None:
         rxs = parser._rx  # the compiled receive state: layout, expected SA, timeout
+        if any(rx.expected_sa is not None for rx in rxs):
+            raise ConfigError("FastCycles takes any source address, as the service parser does")
         names = [rx.layout.name for rx in rxs]
         row = {name: r for r, name in enumerate(names)}
         m = len(rxs)
@@ -97,7 +100,6 @@ class _Tables:
             e2e = layout.e2e
             self.msg_i[r] = (
                 layout.pgn,
-                -1 if rx.expected_sa is None else rx.expected_sa,
                 rx.length,
                 e2e is not None,
                 0 if e2e is None else data_id_register(e2e.data_id),

@@ -29,9 +29,9 @@ from numba import njit
 
 from service.can.j1939 import ID_MASK, PDU2_MIN_PF, PGN_MASK
 
-MI_PGN, MI_SA, MI_LENGTH, MI_E2E, MI_CRC_START, MI_MEMBER, MI_NEED = range(7)
-MI_N = 7
-"""msg_i columns. MI_SA: expected source address, -1 any; MI_CRC_START: the E2E CRC
+MI_PGN, MI_LENGTH, MI_E2E, MI_CRC_START, MI_MEMBER, MI_NEED = range(6)
+MI_N = 6
+"""msg_i columns (any source address: the service parser's). MI_CRC_START: the E2E CRC
 register after the data ID; MI_MEMBER: the message's bit in a cycle, -1 not a cycle
 message; MI_NEED: 1 when the estimator needs it (``Measurement.fresh``)."""
 SI_MSG, SI_START, SI_MASK, SI_LO, SI_HI, SI_SIGN = range(6)
@@ -174,15 +174,13 @@ def _check_timeouts(
 
 @njit(cache=True)
 def _resolve(can_id: int, msg_i: np.ndarray) -> int:
-    """The tracked message of an identifier (-1: none), as ``FrameParser._resolve``."""
+    """The tracked message of an identifier (-1: none), as ``FrameParser._resolve`` with
+    any source address accepted."""
     if not 0 <= can_id <= ID_MASK:
         return -1
     pgn = pgn_of(can_id)
     for i in range(msg_i.shape[0]):
         if msg_i[i, MI_PGN] == pgn:
-            sa = msg_i[i, MI_SA]
-            if sa >= 0 and (can_id & 0xFF) != sa:
-                return -1
             return i
     return -1
 

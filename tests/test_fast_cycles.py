@@ -1,0 +1,393 @@
+"""The compiled frames → cycles stage (service/analysis/fast_cycles.py) equals the
+service's Python chain (Replay over FrameSource.frames) on real simulated drives,
+exactly, with every kind of bad traffic edited into the frames, and whatever the
+block boundaries."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import logging
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.analysis.fast_cycles import CLOSED_BY, CycleArrays, FastCycles
+from service.analysis.readers import FrameSource
+from service.can import load_database
+from service.can.address_claim import ADDRESS_CLAIM_PGN, REQUEST_PGN
+from service.can.database import MessageLayout
+from service.can.e2e import p01_crc, p01_protect
+from service.can.j1939 import make_can_id, pgn_of
+from service.errors import ConfigError
+from service.params import Vehicle
+from service.replay import Replay
+from service.runtime import ServiceConfig
+from service.topics import FrameBlock
+from sim.offline import write_drive
+from sim.scenarios import get_scenario
+
+DEADLINE_S = ServiceConfig().deadline_s
+DB = load_database()
+LAYOUTS = {m.pgn: m for m in DB.messages}
+
+
+@dataclasses.dataclass
+class Frames:
+    """A drive's frames as editable columns (t [s], id, extended, error, payload)."""
+
+    t: list[float]
+    ids: list[int]
+    ext: list[bool]
+    err: list[bool]
+    data: list[bytes]
+
+    def rows(self) -> list[tuple[float, int, bool, bool, bytes]]:
+        return list(zip(self.t, self.ids, self.ext, self.err, self.data, strict=True))
+
+    @classmethod
+    def of(cls, rows: list[tuple[float, int, bool, bool, bytes]]) -> Frames:
+        t, ids, ext, err, data = (list(c) for c in zip(*rows, strict=True))
+        return cls(t, ids, ext, err, data)
+
+    def blocks(self, rng: np.random.Generator | None = None, most: int = 4096) -> list[FrameBlock]:
+        """The frames as blocks, of random sizes 1..most when ``rng`` is given."""
+        n = len(self.t)
+        cuts = [0]
+        while cuts[-1] < n:
+            cuts.append(min(n, cuts[-1] + (int(rng.integers(1, most + 1)) if rng else most)))
+        return [
+            FrameBlock.from_columns(
+                self.t[a:b], self.ids[a:b], self.ext[a:b], self.err[a:b], self.data[a:b]
+            )
+            for a, b in itertools.pairwise(cuts)
+        ]
+
+
+class BlockSource(FrameSource):
+    """FrameSource's own ``frames()`` over blocks made in the test (no file)."""
+
+    def __init__(self, blocks: list[FrameBlock]) -> None:
+        self.skipped = 0
+        self._blocks = blocks
+
+    def blocks(self) -> Iterator[FrameBlock]:
+        yield from self._blocks
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory: pytest.TempPathFactory, vehicle: Vehicle) -> dict[str, Path]:
+    """A 20 s lane change, simulated, as MCAP and candump."""
+    tmp = tmp_path_factory.mktemp("fast_cycles")
+    run = get_scenario("lane-change").build(5, 20.0)
+    write_drive(run, vehicle, tmp / "d.mcap", candump=tmp / "d.log")
+    return {"mcap": tmp / "d.mcap", "log": tmp / "d.log"}
+
+
+@pytest.fixture()
+def frames(drive: dict[str, Path]) -> Frames:
+    """The drive's frames (a fresh copy for each test to edit)."""
+    blocks = list(FrameSource(drive["mcap"]).blocks())
+    t, ids, ext, err = (
+        np.concatenate([getattr(b, c) for b in blocks]).tolist()
+        for c in ("t", "ids", "extended", "error")
+    )
+    return Frames(t, ids, ext, err, [p for b in blocks for p in b.payloads()])
+
+
+def _python(source: FrameSource, vehicle: Vehicle) -> tuple[Replay, list, int]:
+    chain = Replay(vehicle, "smo", deadline_s=DEADLINE_S)
+    cycles = [c for c, _ in chain.cycles(source.frames())]
+    return chain, cycles, source.skipped
+
+
+def _fast(blocks: Iterator[FrameBlock] | list[FrameBlock]) -> tuple[FastCycles, CycleArrays]:
+    fast = FastCycles(deadline_s=DEADLINE_S)
+    parts = [fast.feed(b) for b in blocks]
+    parts.append(fast.finish())
+    joined = CycleArrays(
+        *(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(parts[0]))
+    )
+    return fast, joined
+
+
+def assert_same(source: FrameSource, blocks: list[FrameBlock] | Iterator[FrameBlock],
+                vehicle: Vehicle) -> tuple[Replay, list, CycleArrays]:  # fmt: skip
+    """FastCycles over ``blocks`` equals the Python chain over ``source.frames()``."""
+    chain, cycles, skipped = _python(source, vehicle)
+    fast, got = _fast(blocks)
+    m = [c.measurement for c in cycles]
+    assert len(got) == len(cycles)
+    np.testing.assert_array_equal(got.t, np.array([x.t for x in m], np.float64))
+    np.testing.assert_array_equal(got.q, np.array([x.q for x in m], np.float64).reshape(-1, 8))
+    np.testing.assert_array_equal(got.ay_meas, np.array([x.ay_meas for x in m], np.float64))
+    np.testing.assert_array_equal(got.speed, np.array([x.speed for x in m], np.float64))
+    np.testing.assert_array_equal(got.fresh, np.array([x.fresh for x in m], bool))
+    np.testing.assert_array_equal(
+        got.inputs_fresh, np.array([x.inputs_fresh for x in m], bool).reshape(-1, 5)
+    )
+    np.testing.assert_array_equal(got.dt, np.array([c.dt for c in cycles], np.float64))
+    np.testing.assert_array_equal(got.opened, np.array([c.opened_s for c in cycles], np.float64))
+    np.testing.assert_array_equal(
+        [CLOSED_BY[b] for b in got.closed_by], [c.closed_by for c in cycles]
+    )
+    assert fast.stats == chain.parser.stats
+    assert fast.closed == chain.assembler.closed
+    assert fast.management == chain.management
+    assert fast.skipped == skipped
+    return chain, cycles, got
+
+
+def check(frames: Frames, vehicle: Vehicle, seed: int = 0) -> tuple[Replay, CycleArrays]:
+    """Edited frames: the Python chain over them in one piece vs FastCycles over the same
+    frames in blocks of random sizes."""
+    whole = frames.blocks()
+    chain, _, got = assert_same(BlockSource(whole), frames.blocks(np.random.default_rng(seed), 700),
+                                vehicle)  # fmt: skip
+    return chain, got
+
+
+def _layout(can_id: int) -> MessageLayout:
+    return LAYOUTS[pgn_of(can_id)]
+
+
+def _e2e_rows(frames: Frames) -> list[int]:
+    return [k for k, i in enumerate(frames.ids) if _layout(i).e2e is not None]
+
+
+def _set_raw(frames: Frames, k: int, signal: str, raw: int) -> None:
+    """Write the raw value of ``signal`` into frame k, E2E counter kept and CRC redone."""
+    layout = _layout(frames.ids[k])
+    s = layout.signal(signal)
+    value = int.from_bytes(frames.data[k], "little")
+    value = (value & ~(s.mask << s.start)) | ((raw & s.mask) << s.start)
+    data = bytearray(value.to_bytes(layout.length, "little"))
+    if layout.e2e is not None:
+        p01_protect(data, layout.e2e.data_id, data[1] & 0x0F)
+    frames.data[k] = bytes(data)
+
+
+def _set_counter(frames: Frames, k: int, counter: int) -> None:
+    """Frame k with E2E counter ``counter`` (15 allowed) and a good CRC."""
+    data_id = _layout(frames.ids[k]).e2e.data_id  # type: ignore[union-attr]
+    data = bytearray(frames.data[k])
+    data[1] = (data[1] & 0xF0) | counter
+    data[0] = p01_crc(data, data_id)
+    frames.data[k] = bytes(data)
+
+
+# --------------------------------------------------------------------------- tests
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "log"])
+def test_real_drive_equals_python_chain(drive: dict[str, Path], vehicle: Vehicle,
+                                        fmt: str) -> None:  # fmt: skip
+    _, cycles, got = assert_same(FrameSource(drive[fmt]), FrameSource(drive[fmt]).blocks(),
+                                 vehicle)  # fmt: skip
+    assert len(cycles) > 1900 and np.all(np.isfinite(got.q[-1]))
+
+
+def test_block_boundaries_do_not_matter(frames: Frames, vehicle: Vehicle) -> None:
+    rng = np.random.default_rng(1)
+    for k in rng.choice(len(frames.t), 200, replace=False).tolist():  # some faults to carry over
+        frames.data[k] = bytes([frames.data[k][0] ^ 0x01]) + frames.data[k][1:]
+    del frames.t[3000:3300], frames.ids[3000:3300], frames.ext[3000:3300]
+    del frames.err[3000:3300], frames.data[3000:3300]
+    _, whole = _fast(frames.blocks())
+    for seed, most in ((2, 1), (3, 7), (4, 300), (5, 5000)):
+        _, got = _fast(frames.blocks(np.random.default_rng(seed), most))
+        for f in dataclasses.fields(whole):
+            np.testing.assert_array_equal(getattr(got, f.name), getattr(whole, f.name))
+    check(frames, vehicle, seed=6)
+
+
+def test_bad_crc(frames: Frames, vehicle: Vehicle) -> None:
+    rows = _e2e_rows(frames)
+    rng = np.random.default_rng(7)
+    bad = set(rng.choice(rows, 60, replace=False).tolist())
+    burst = [k for k in rows if _layout(frames.ids[k]).name == "BodyMotion"][500:520]
+    for k in sorted(bad | set(burst)):
+        frames.data[k] = frames.data[k][:5] + bytes([frames.data[k][5] ^ 0x40]) + frames.data[k][6:]
+    chain, got = check(frames, vehicle)
+    assert chain.parser.stats.crc_errors == len(bad | set(burst))
+    assert not got.fresh.all() and got.fresh[-1]  # the burst made BodyMotion invalid, for a while
+
+
+def test_counter_jumps_repeats_and_15(frames: Frames, vehicle: Vehicle) -> None:
+    rows = [k for k in _e2e_rows(frames) if _layout(frames.ids[k]).name == "SuspensionLevelTrailer"]
+    for k in rows[100:103]:  # repeated: the same counter as the frame before
+        _set_counter(frames, k, frames.data[rows[99]][1] & 0x0F)
+    for k in rows[300:330:3]:  # jumps of 5
+        _set_counter(frames, k, ((frames.data[k][1] & 0x0F) + 5) % 15)
+    for k in rows[600:640:4]:  # the invalid counter value
+        _set_counter(frames, k, 15)
+    for k in rows[900:905]:  # a lost frame (step 2) is fine
+        _set_counter(frames, k, ((frames.data[k][1] & 0x0F) + 1) % 15)
+    chain, got = check(frames, vehicle)
+    assert chain.parser.stats.counter_errors >= 20
+    assert not got.inputs_fresh[:, 1].all()
+
+
+def test_wrong_dlc(frames: Frames, vehicle: Vehicle) -> None:
+    rows = _e2e_rows(frames)
+    for k in rows[200:260:2]:
+        frames.data[k] = frames.data[k][:7]
+    for k in rows[1000:1040:3]:
+        frames.data[k] = frames.data[k] + b"\x00\x01\x02\x03"  # 12 bytes: a CAN FD frame
+    vdc2 = [k for k, i in enumerate(frames.ids) if _layout(i).name == "VDC2"]
+    for k in vdc2[50:60]:
+        frames.data[k] = frames.data[k][:6]
+    chain, _ = check(frames, vehicle)
+    assert chain.parser.stats.wrong_dlc == 30 + 14 + 10
+
+
+def test_sna_and_error_values(frames: Frames, vehicle: Vehicle) -> None:
+    rng = np.random.default_rng(8)
+    targets = [
+        ("SuspensionLevelTractor", "LevelRearLeft"),
+        ("SuspensionLevelTrailer", "LevelTrailerRight"),
+        ("BodyMotion", "RollAngle"),
+        ("BodyMotion", "Heave"),
+        ("VDC2", "LateralAcceleration"),
+        ("CCVS1", "WheelBasedVehicleSpeed"),
+    ]
+    for name, signal in targets:
+        s = DB.message(name).signal(signal)
+        rows = [k for k, i in enumerate(frames.ids) if _layout(i).name == name]
+        for k in rng.choice(rows, 25, replace=False).tolist():
+            raw = s.raw_sna if rng.random() < 0.5 else s.raw_err
+            _set_raw(frames, k, signal, int(raw if raw is not None else s.raw_max + 1))
+        for k in rng.choice(rows, 3, replace=False).tolist():  # the valid range's ends
+            _set_raw(frames, k, signal, s.raw_max if rng.random() < 0.5 else s.raw_min)
+    _, got = check(frames, vehicle)
+    assert np.isnan(got.q).any() and np.isnan(got.ay_meas).any() and np.isnan(got.speed).any()
+    assert got.fresh[3:].all()  # valid after 3 good frames; a missing value is no failure
+
+
+def test_dropped_frames_and_missing_cycles(frames: Frames, vehicle: Vehicle) -> None:
+    rng = np.random.default_rng(9)
+    keep = rng.random(len(frames.t)) > 0.1
+    for a, b in ((4.0, 4.03), (7.0, 7.011), (9.0, 9.05), (12.0, 12.021)):  # whole cycles
+        keep &= ~((np.array(frames.t) >= a) & (np.array(frames.t) < b))
+    rows = [r for r, k in zip(frames.rows(), keep.tolist(), strict=True) if k]
+    _, got = check(Frames.of(rows), vehicle)
+    assert {0, 2} <= set(got.closed_by.tolist()) and got.dt.max() >= 0.05
+
+
+def test_gap_timeouts_stale_and_valid_again(frames: Frames, vehicle: Vehicle) -> None:
+    rows = [r for r in frames.rows() if not 5.0 <= r[0] < 6.5]  # 1.5 s of silence
+    rows = [r for r in rows if not (_layout(r[1]).name == "VDC2" and 10.0 <= r[0] < 10.06)]
+    chain, got = check(Frames.of(rows), vehicle)
+    assert chain.parser.stats.timeouts == 6  # five in the gap, VDC2 alone after it
+    stale = np.flatnonzero(~got.fresh)
+    assert stale.size and got.fresh[stale[-1] + 1 :].all() and got.fresh[-1]
+    assert not got.inputs_fresh[:, 4].all()
+
+
+def test_bad_and_backwards_timestamps(frames: Frames, vehicle: Vehicle) -> None:
+    rng = np.random.default_rng(10)
+    rows = rng.choice(len(frames.t), 40, replace=False).tolist()
+    for n, k in enumerate(rows):
+        frames.t[k] = (float("nan"), float("inf"), float("-inf"))[n % 3]
+    for k in range(4000, 4100, 7):
+        frames.t[k] -= 0.003  # earlier than the frame before, within a cycle
+    for k in range(6000, 6012):
+        frames.t[k] -= 0.5  # a step back by half a second
+    chain, _ = check(frames, vehicle)
+    stats = chain.parser.stats
+    assert stats.bad_timestamp == 40 and stats.time_backwards > 12
+
+
+def test_foreign_ids_sources_and_standard_frames(frames: Frames, vehicle: Vehicle) -> None:
+    rows = frames.rows()
+    out = []
+    for n, (t, can_id, ext, err, data) in enumerate(rows):
+        if n % 97 == 0:
+            out.append((t, make_can_id(6, 0xFECA, 0x33), True, False, data))  # DM1
+        if n % 89 == 0:
+            out.append((t, can_id | (1 << 29), True, False, data))  # wider than 29 bits
+        if n % 83 == 0:
+            out.append((t, can_id & 0x7FF, False, False, data))  # an 11-bit frame
+        if n % 71 == 0:
+            out.append((t, -can_id, True, False, data))  # a negative identifier
+        if n % 5 == 0:
+            can_id = (can_id & ~0xFF) | 0x42  # another source address: still accepted
+        if n % 131 == 0:
+            ext = False  # a tracked identifier as a standard frame: foreign
+        out.append((t, can_id, ext, err, data))
+    chain, _ = check(Frames.of(out), vehicle)
+    assert chain.parser.stats.unknown_id > 300
+
+
+def test_error_and_management_frames(frames: Frames, vehicle: Vehicle) -> None:
+    claim = make_can_id(6, ADDRESS_CLAIM_PGN, 0x80, 0xFF)
+    request = make_can_id(6, REQUEST_PGN, 0x00, 0x80)
+    out = []
+    for n, (t, can_id, ext, err, data) in enumerate(frames.rows()):
+        if n % 53 == 0:
+            out.append((t, claim, True, False, bytes(8)))
+        if n % 61 == 0:
+            out.append((t, request, True, False, b"\x00\xee\x00"))
+        if n % 67 == 0:
+            out.append((t, claim, False, False, bytes(8)))  # not J1939: a foreign frame
+        if n % 43 == 0:
+            out.append((t, 0x20000080, True, True, bytes(8)))  # a bus error frame
+        out.append((t, can_id, ext, err or n % 101 == 0, data))  # a tracked one flagged error
+    chain, _ = check(Frames.of(out), vehicle)
+    assert chain.management > 200
+
+
+def test_everything_at_once_in_random_blocks(frames: Frames, vehicle: Vehicle) -> None:
+    rng = np.random.default_rng(11)
+    rows = frames.rows()
+    out = []
+    for t, can_id, ext, err, data in rows:
+        u = rng.random()
+        if u < 0.03:
+            continue  # lost
+        if u < 0.05:
+            data = data[:1] + bytes([data[1] ^ 0x20]) + data[2:]  # CRC (or a foreign byte)
+        elif u < 0.06:
+            data = data[:7]
+        elif u < 0.065:
+            t = float("nan")
+        elif u < 0.07:
+            out.append((t + 0.001, can_id, ext, err, data))  # repeated frame
+        elif u < 0.075:
+            t -= 0.02
+        out.append((t, can_id, ext, err, data))
+    edited = Frames.of(out)
+    for seed in (12, 13, 14):
+        check(edited, vehicle, seed=seed)
+
+
+def _gap_frames(frames: Frames) -> Frames:
+    return Frames.of([r for r in frames.rows() if not 5.0 <= r[0] < 6.5])
+
+
+@pytest.mark.parametrize(
+    ("edit", "level", "needle"),
+    [
+        (lambda f: f, logging.INFO, "fast cycles: "),
+        (_gap_frames, logging.WARNING, "BodyMotion: 0 frames rejected"),
+    ],
+)
+def test_health_summary_is_logged(frames: Frames, caplog: pytest.LogCaptureFixture,
+                                  edit: Callable[[Frames], Frames], level: int,
+                                  needle: str) -> None:  # fmt: skip
+    with caplog.at_level(logging.INFO, logger="service.analysis.fast_cycles"):
+        _fast(edit(frames).blocks())
+    hits = [r for r in caplog.records if needle in r.getMessage()]
+    assert hits and hits[0].levelno == level
+    if level == logging.INFO:
+        assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    else:
+        assert "1 timeouts" in hits[0].getMessage()
+
+
+@pytest.mark.parametrize("deadline_s", [0.0, -0.001, 0.02, float("nan")])
+def test_bad_deadline_is_refused(deadline_s: float) -> None:
+    with pytest.raises(ConfigError, match="deadline_s"):
+        FastCycles(deadline_s=deadline_s)
