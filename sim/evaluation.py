@@ -14,7 +14,20 @@ Every scenario × every estimator, with sensor noise on, against the plant's tru
   (positive = early; None when the run never reaches 0.99 or never warns);
 * ``false_alarms``: Warnings entered in a run whose |LTR_true| never exceeds 0.6;
 * ``step_us``: wall time of the estimator's 10 ms cycle [µs]; ``chain_us`` of the
-  whole chain (estimator, TTR, warning).
+  whole chain (estimator, TTR, warning);
+* ``fn_rel_sigma`` / ``_max``: RMS wheel-load error over σ of the true load
+  (:func:`sim.metrics.fn_rel_sigma`);
+* ``fn_nrmse_output`` / ``_max``: the NRMSE against the truth at output time, the
+  sample instant + the output latency (5 ms: :func:`sim.sensed.output_latency_s`);
+* ``ltr_band_rmse``, ``ltr_band_axle_rmse`` (3,), ``ltr_band_axle_rmse_high`` (3,):
+  LTR errors in the rollover band, truth and estimate through the same causal 2 Hz
+  low-pass, the last while the filtered true |LTR| ≥ 0.5 (None when never;
+  :func:`sim.metrics.ltr_band`);
+* ``fn_floor`` / ``fn_floor_max``: on the rough-road scenarios
+  (:data:`sim.floor.FLOOR_SCENARIOS`), the floor: the best linear causal estimate
+  from each axle group's own bus samples, fitted on two other seeds, scored as
+  ``fn_nrmse`` (:mod:`sim.floor`); ``floor_ratio``: ``fn_nrmse_max`` over
+  ``fn_floor_max`` (None elsewhere).
 
 The robustness table reruns the SMO (and the other estimators) with its parameters
 off — sprung mass ±20 %, CoG height ±15 %, suspension stiffness and damping ±20 %
@@ -41,6 +54,8 @@ from service.model import ltr
 from service.params import Vehicle, load_vehicle
 from service.pipeline import RolloverPipeline
 from service.warning import WarningLevel
+from sim.floor import FLOOR_SCENARIOS, floor_nrmse, floor_study, training_runs
+from sim.metrics import fn_nrmse_output, fn_rel_sigma, ltr_band
 from sim.scenarios import SCENARIOS
 from sim.sensed import EstimationData, fn_nrmse, ltr_axle_rmse, ltr_rmse, simulate
 
@@ -78,6 +93,16 @@ class Score:
     step_us: float
     chain_us: float
     rolled_over: bool
+    fn_rel_sigma: list[float]
+    fn_rel_sigma_max: float
+    fn_nrmse_output: list[float]
+    fn_nrmse_output_max: float
+    ltr_band_rmse: float
+    ltr_band_axle_rmse: list[float]
+    ltr_band_axle_rmse_high: list[float | None]
+    fn_floor: list[float] | None = None
+    fn_floor_max: float | None = None
+    floor_ratio: float | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
@@ -131,13 +156,22 @@ def _convergence(right: np.ndarray, wrong: np.ndarray, t: np.ndarray, fc: np.nda
 
 
 def score(
-    vehicle: Vehicle, estimator: str, data: EstimationData, *, convergence: bool = True
+    vehicle: Vehicle,
+    estimator: str,
+    data: EstimationData,
+    *,
+    convergence: bool = True,
+    floor: np.ndarray | None = None,
 ) -> Score:
-    """Score one estimator (configured with ``vehicle``) on one sensed run."""
+    """Score one estimator (configured with ``vehicle``) on one sensed run; floor:
+    the run's floor NRMSE per wheel (6,) [-], if it has one."""
     run = _run_chain(vehicle, estimator, data)
     truth = data.truth
     fc = data.fc
     nrmse = fn_nrmse(run, data, AFTER_S)
+    rel = fn_rel_sigma(run, data, AFTER_S)
+    at_output = fn_nrmse_output(run, data, AFTER_S)
+    band = ltr_band(run, data, AFTER_S)
     la_true, _ = ltr(truth.fn)
     mag_true = np.nanmax(np.abs(la_true), axis=1)
     max_true = float(np.nanmax(mag_true)) if len(mag_true) else 0.0
@@ -171,6 +205,16 @@ def score(
         step_us=run.cost_us["estimator"],
         chain_us=sum(run.cost_us.values()),
         rolled_over=data.rolled_over,
+        fn_rel_sigma=[float(x) for x in rel],
+        fn_rel_sigma_max=float(rel.max()),
+        fn_nrmse_output=[float(x) for x in at_output],
+        fn_nrmse_output_max=float(at_output.max()),
+        ltr_band_rmse=band.vehicle_rmse,
+        ltr_band_axle_rmse=band.axle_rmse,
+        ltr_band_axle_rmse_high=band.axle_rmse_high,
+        fn_floor=None if floor is None else [float(x) for x in floor],
+        fn_floor_max=None if floor is None else float(floor.max()),
+        floor_ratio=None if floor is None else float(nrmse.max() / floor.max()),
     )
 
 
@@ -181,15 +225,41 @@ def evaluate(
     seed: int = 1,
     quick: bool = False,
 ) -> list[Score]:
-    """Every scenario × every estimator (default: all of both)."""
+    """Every scenario × every estimator (default: all of both), with the floor on
+    the rough-road scenarios."""
     vehicle = load_vehicle()
     rows = []
     for name in scenarios or SCENARIOS:
-        duration = min(SCENARIOS[name].duration_s, QUICK_S) if quick else None
+        duration = _duration(name, quick)
         data = simulate(name, seed, duration, vehicle=vehicle)
+        floor = None
+        if name in FLOOR_SCENARIOS:
+            log.info("eval: %s / floor", name)
+            floor = floor_nrmse(training_runs(name, seed, duration, vehicle), data, after_s=AFTER_S)
         for est in estimators or ESTIMATORS:
             log.info("eval: %s / %s", name, est)
-            rows.append(score(vehicle, est, data))
+            rows.append(score(vehicle, est, data, floor=floor))
+    return rows
+
+
+def _duration(name: str, quick: bool) -> float | None:
+    """A run's length [s]: the scenario's own (None), capped at QUICK_S by --quick."""
+    return min(SCENARIOS[name].duration_s, QUICK_S) if quick else None
+
+
+def floor_studies(
+    scenarios: Iterable[str] | None = None, *, seed: int = 1, quick: bool = False
+) -> list[dict[str, Any]]:
+    """:func:`sim.floor.floor_study` (FIR lengths, regressor sets) on each of the
+    rough-road scenarios among ``scenarios`` (default: all of them)."""
+    vehicle = load_vehicle()
+    rows = []
+    for name in scenarios or FLOOR_SCENARIOS:
+        if name not in FLOOR_SCENARIOS:
+            continue
+        duration = _duration(name, quick)
+        data = simulate(name, seed, duration, vehicle=vehicle)
+        rows += floor_study(data, training_runs(name, seed, duration, vehicle), AFTER_S)
     return rows
 
 
@@ -237,7 +307,7 @@ def robustness(
     for case, scales in MISMATCHES.items():
         wrong = mismatched(true, **scales)
         for name in scenarios:
-            duration = min(SCENARIOS[name].duration_s, QUICK_S) if quick else None
+            duration = _duration(name, quick)
             data = simulate(name, seed, duration, vehicle=true, estimator_vehicle=wrong)
             for est in estimators:
                 s = score(wrong, est, data, convergence=False)
@@ -254,14 +324,24 @@ def robustness(
 
 
 def summary(rows: list[Score]) -> dict[str, Any]:
-    """Per estimator: worst NRMSE, worst LTR RMSE, false alarms, median step cost."""
+    """Per estimator: worst NRMSE (at the sample instant, over σ, at output time),
+    worst LTR RMSE (and in the rollover band: vehicle, axle group, axle group at
+    |LTR| ≥ 0.5), worst ratio to the floor, false alarms, median step cost."""
     out: dict[str, Any] = {}
     for est in sorted({r.estimator for r in rows}):
         mine = [r for r in rows if r.estimator == est]
         conv = [r.convergence_s for r in mine if r.convergence_s is not None]
+        ratios = [r.floor_ratio for r in mine if r.floor_ratio is not None]
+        high = [x for r in mine for x in r.ltr_band_axle_rmse_high if x is not None]
         out[est] = {
             "fn_nrmse_max": max(r.fn_nrmse_max for r in mine),
+            "fn_rel_sigma_max": max(r.fn_rel_sigma_max for r in mine),
+            "fn_nrmse_output_max": max(r.fn_nrmse_output_max for r in mine),
+            "floor_ratio_max": max(ratios) if ratios else None,
             "ltr_rmse_max": max(r.ltr_rmse for r in mine),
+            "ltr_band_rmse_max": max(r.ltr_band_rmse for r in mine),
+            "ltr_band_axle_rmse_max": max(max(r.ltr_band_axle_rmse) for r in mine),
+            "ltr_band_axle_rmse_high_max": max(high) if high else None,
             "false_alarms": sum(r.false_alarms for r in mine),
             "convergence_s_max": max(conv) if conv else None,
             "step_us_median": float(np.median([r.step_us for r in mine])),

@@ -13,7 +13,9 @@ plant's truth at the instant the frames measured.
 Alignment: the sensors of one cycle all sample the plant at t_k and send ``latency_s``
 later; the cycle opens with those frames at t_k + latency [s] and its measurement is
 read when the last of them arrives (or by the cycle deadline when one was dropped);
-the truth is at t_k. A dropped frame leaves its message's last values in place (the
+the truth is at t_k. The truth at *output time* (:attr:`EstimationData.fn_output`)
+is the plant at t_k + :func:`output_latency_s`: when that cycle's estimate leaves.
+A dropped frame leaves its message's last values in place (the
 parser never invents values); ``fresh`` is False while a needed message is stale
 (three cycles missed) or invalid (E2E window), as in the service.
 
@@ -30,7 +32,7 @@ for the accuracy figures of CLI.md (``eval``).
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from itertools import repeat
 from typing import Protocol
 
@@ -44,7 +46,7 @@ from service.inputs import INPUT_MESSAGES
 from service.model import ltr, model_arrays
 from service.params import Vehicle, load_vehicle
 from sim.frames import FrameBatch, SensorFrameEncoder
-from sim.plant import Plant, PlantChunk
+from sim.plant import InputSource, Plant, PlantChunk, RunLog, concat_chunks
 from sim.scenarios import get_scenario
 from sim.sensors import (
     MessageSamples,
@@ -55,6 +57,37 @@ from sim.sensors import (
 
 CYCLE = CYCLE_S
 """Sensor cycle of the level, body-motion and VDC2 frames [s]."""
+PLANT_STEPS_PER_CYCLE = 20
+"""Integration steps of the plant per sensor cycle (2 kHz, :class:`sim.plant.Plant`)."""
+
+
+def output_latency_s(spec: SensorSpec) -> float:
+    """When a cycle's estimate leaves, after the instant its sensors sampled [s].
+
+    The sensors send ``spec.latency_s`` after sampling (CAN.md's inputs, 5 ms by
+    default), and the cycle loop closes a complete cycle with its last frame, which
+    is stamped at the same instant (:mod:`service.cycle`), so no further wait: the
+    output latency is ``spec.latency_s``. Not included: a cycle with a dropped frame,
+    closed by the 8 ms deadline (0.1 % of frames, scored at the same latency), the
+    chain's compute time (below 1 ms) and the output frames' 20 ms schedule (a
+    receiver's sampling of the published value, 0-10 ms more depending on phase).
+    """
+    return spec.latency_s
+
+
+def _output_grid(latency_s: float) -> tuple[int, int]:
+    """(plant samples per cycle, samples from t_k to t_k + latency) so that the
+    output time lies on the plant's sample grid; SimulationError when no divisor
+    of the integration rate does."""
+    for sub in (1, 2, 4, 5, 10, 20):
+        if PLANT_STEPS_PER_CYCLE % sub == 0:
+            offset = latency_s * sub / CYCLE
+            if abs(offset - round(offset)) < 1e-9:
+                return sub, round(offset)
+    raise SimulationError(
+        f"output latency {latency_s!r} s is not a multiple of the plant step "
+        f"{CYCLE / PLANT_STEPS_PER_CYCLE} s"
+    )
 
 
 @dataclass(frozen=True)
@@ -86,7 +119,10 @@ class EstimationData:
     estimators get); actual: the plant's true vehicle; truth: the plant samples
     (100 Hz); measurements: one per cycle, same length as ``truth.t``;
     rolled_over: the plant run ended early by a rollover; dts: the estimator's dt
-    of each cycle [s] from the cycle loop (None: every cycle :data:`CYCLE`).
+    of each cycle [s] from the cycle loop (None: every cycle :data:`CYCLE`);
+    fn_output: the true wheel loads at output time, t_k + ``output_latency_s``
+    (n, 6) [N], NaN where the run ended before (None: not simulated);
+    output_latency_s: that latency [s].
     """
 
     name: str
@@ -97,6 +133,8 @@ class EstimationData:
     measurements: list[Measurement]
     rolled_over: bool
     dts: list[float] | None = None
+    fn_output: np.ndarray | None = None
+    output_latency_s: float = 0.0
 
     @property
     def fc(self) -> np.ndarray:
@@ -197,7 +235,13 @@ def simulate(
     spec = spec if spec is not None else SensorSpec()
     run = get_scenario(name).build(seed, duration_s)
     actual = run.actual_vehicle(nominal)
-    chunk, run_log = Plant(actual).simulate(run.inputs(nominal), run.duration_s)
+    latency = output_latency_s(spec)
+    chunk, fn_output, run_log = _simulate_plant(
+        Plant(actual, sample_hz=_output_grid(latency)[0] / CYCLE),
+        run.inputs(nominal),
+        run.duration_s,
+        latency,
+    )
     db = load_database()
     sensors = SensorModel(
         estimator_vehicle if estimator_vehicle is not None else nominal,
@@ -209,7 +253,31 @@ def simulate(
     )
     msgs = sensors.sample(chunk)
     meas, dts = measurements_via_can(chunk, msgs, spec.latency_s, db, tamper=tamper)
-    return EstimationData(name, seed, nominal, actual, chunk, meas, run_log.rolled_over, dts)
+    return EstimationData(
+        name, seed, nominal, actual, chunk, meas, run_log.rolled_over, dts, fn_output, latency
+    )
+
+
+def _simulate_plant(
+    plant: Plant, inputs: InputSource, duration_s: float, latency_s: float
+) -> tuple[PlantChunk, np.ndarray, RunLog]:
+    """The plant at the sensor cycle (every ``sub``-th sample of ``plant``, which
+    runs at ``sub`` samples per cycle) and its wheel loads ``latency_s`` [s] later
+    (n, 6) [N], NaN past the end; chunk by chunk, so that only the wheel loads are
+    kept at the finer rate."""
+    sub, offset = _output_grid(latency_s)
+    run_log = RunLog()
+    chunks, fine_fn = [], []
+    for fine in plant.run(inputs, duration_s, log_out=run_log):
+        fine_fn.append(fine.fn)
+        chunks.append(PlantChunk(*(getattr(fine, f.name)[::sub] for f in fields(fine))))
+    chunk = concat_chunks(chunks)
+    fn_fine = np.concatenate(fine_fn) if fine_fn else np.zeros((0, 6))
+    idx = np.arange(len(chunk.t)) * sub + offset
+    fn_output = np.full((len(chunk.t), 6), np.nan)
+    inside = idx < len(fn_fine)
+    fn_output[inside] = fn_fine[idx[inside]]
+    return chunk, fn_output, run_log
 
 
 @dataclass

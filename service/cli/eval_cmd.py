@@ -44,12 +44,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also run the sensor-rate study (SMO, ideal sensors) at these rates,"
         " e.g. 100,250,500,1000 (divisors of 2000)",
     )
+    p.add_argument(
+        "--floor-study",
+        action="store_true",
+        help="also fit the floor with other FIR lengths and regressor sets"
+        " (the rough-road scenarios among --scenarios)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run the suite and print the table."""
-    from sim.evaluation import evaluate, robustness, summary  # the simulator: lazily
+    from sim.evaluation import (  # the simulator: lazily
+        evaluate,
+        floor_studies,
+        robustness,
+        summary,
+    )
     from sim.rate_study import STUDY_SCENARIOS, check_rates, sensor_rate_study
     from sim.scenarios import SCENARIOS
 
@@ -68,25 +79,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if args.sensor_rates is None
         else sensor_rate_study(scenarios or STUDY_SCENARIOS, args.sensor_rates, seed=args.seed)
     )
+    floors = floor_studies(scenarios, seed=args.seed, quick=args.quick) if args.floor_study else []
     out = {
         "scenarios": [r.to_json() for r in rows],
         "summary": summary(rows),
         "robustness": robust,
         "sensor_rates": study,
+        "floor_study": floors,
     }
     if not args.json:
-        print(
-            f"{'scenario':20s} {'est':6s} {'Fn NRMSE max':>12s} {'LTR RMSE':>9s} "
-            f"{'conv s':>7s} {'lead s':>7s} {'false':>5s} {'max|LTR|':>8s} {'us/step':>8s}"
-        )
-        for r in rows:
-            conv = "-" if r.convergence_s is None else f"{r.convergence_s:.2f}"
-            lead = "-" if r.lead_time_s is None else f"{r.lead_time_s:.2f}"
-            print(
-                f"{r.name:20s} {r.estimator:6s} {100 * r.fn_nrmse_max:11.2f}% "
-                f"{r.ltr_rmse:9.4f} {conv:>7s} {lead:>7s} {r.false_alarms:5d} "
-                f"{r.max_abs_ltr_true:8.3f} {r.step_us:8.1f}"
-            )
+        _print_rows(rows)
+        _print_read_against_floor(rows)
         if robust:
             print(
                 f"\n{'mismatch':12s} {'scenario':20s} {'est':6s} {'Fn NRMSE max':>12s} "
@@ -97,6 +100,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     f"{r['case']:12s} {r['name']:20s} {r['estimator']:6s} "
                     f"{100 * r['fn_nrmse_max']:11.2f}% {r['ltr_rmse']:9.4f}"
                 )
+        if floors:
+            print(f"\n{'floor study':20s} {'taps':>4s} {'regressors':26s} {'Fn NRMSE max':>12s}")
+            for r in floors:
+                print(
+                    f"{r['name']:20s} {r['taps']:4d} {r['features']:26s} "
+                    f"{100 * r['fn_floor_max']:11.2f}%"
+                )
         if study:
             print(f"\n{'sensor rate':12s} {'scenario':20s} {'plant':8s} {'SMO Fn NRMSE max':>16s}")
             for r in study:
@@ -105,3 +115,40 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     f"{100 * r['fn_nrmse_max']:15.2f}%"
                 )
     return out
+
+
+def _print_rows(rows: list[Any]) -> None:
+    print(
+        f"{'scenario':20s} {'est':6s} {'Fn NRMSE max':>12s} {'LTR RMSE':>9s} "
+        f"{'conv s':>7s} {'lead s':>7s} {'false':>5s} {'max|LTR|':>8s} {'us/step':>8s}"
+    )
+    for r in rows:
+        conv = "-" if r.convergence_s is None else f"{r.convergence_s:.2f}"
+        lead = "-" if r.lead_time_s is None else f"{r.lead_time_s:.2f}"
+        print(
+            f"{r.name:20s} {r.estimator:6s} {100 * r.fn_nrmse_max:11.2f}% "
+            f"{r.ltr_rmse:9.4f} {conv:>7s} {lead:>7s} {r.false_alarms:5d} "
+            f"{r.max_abs_ltr_true:8.3f} {r.step_us:8.1f}"
+        )
+
+
+def _percent(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.2f}%"
+
+
+def _print_read_against_floor(rows: list[Any]) -> None:
+    """The figures of issue 11: against σ(Fn), at output time, the floor, the
+    rollover band (2 Hz) of the vehicle LTR and the worst axle group's."""
+    print(
+        f"\n{'scenario':20s} {'est':6s} {'err/sigma':>9s} {'Fn@output':>9s} {'floor':>7s} "
+        f"{'x floor':>7s} {'LTR 2Hz':>8s} {'axle 2Hz':>8s} {'axle |LTR|>=.5':>14s}"
+    )
+    for r in rows:
+        ratio = "-" if r.floor_ratio is None else f"{r.floor_ratio:.2f}"
+        high = [x for x in r.ltr_band_axle_rmse_high if x is not None]
+        print(
+            f"{r.name:20s} {r.estimator:6s} {r.fn_rel_sigma_max:9.3f} "
+            f"{_percent(r.fn_nrmse_output_max):>9s} {_percent(r.fn_floor_max):>7s} {ratio:>7s} "
+            f"{r.ltr_band_rmse:8.4f} {max(r.ltr_band_axle_rmse):8.4f} "
+            f"{f'{max(high):.4f}' if high else '-':>14s}"
+        )

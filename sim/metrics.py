@@ -1,0 +1,127 @@
+"""Accuracy figures of ``eval`` beyond the NRMSE at the sample instant (issue 11).
+
+Each reads an estimator's run (:class:`sim.sensed.LoadSeries`) against the plant's
+truth (:class:`sim.sensed.EstimationData`), over the cycles after ``after_s``:
+
+* :func:`fn_rel_sigma`: RMS wheel-load error over the standard deviation of the
+  true load, σ(Fn_i), per wheel [-]: the share of the dynamic load *not*
+  explained (0: all of it, 1: no better than the load's mean; a static Fc error
+  of b gives b / σ);
+* :func:`fn_nrmse_output`: the NRMSE (over Fc_i) of the estimate published for the
+  cycle sampled at t_k against the true load at t_k + the output latency
+  (:func:`sim.sensed.output_latency_s`), i.e. when it reaches the bus;
+* :func:`ltr_band`: LTR in the rollover band: truth and estimate through the same
+  causal low-pass (:func:`band_filter`, Butterworth, 2 Hz, 2nd order), then the
+  RMS error of the vehicle LTR, of each axle group's, and of each axle group's
+  while the filtered true |LTR| ≥ :data:`BAND_HIGH_LTR` (None when never).
+
+Cycles where the truth has no value (a group airborne has no LTR; the output
+time past the run's end) are left out of the figure they would enter.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+from service.errors import SimulationError
+from service.model import ltr
+from sim.sensed import CYCLE, EstimationData, LoadSeries
+
+BAND_HZ = 2.0
+"""Corner frequency of the rollover-band low-pass [Hz] (the roll mode is 1.7 Hz)."""
+BAND_ORDER = 2
+"""Order of the rollover-band Butterworth low-pass [-]."""
+BAND_HIGH_LTR = 0.5
+"""|LTR| of the filtered truth from which ``ltr_band_axle_rmse_high`` counts [-]
+(the Caution threshold)."""
+
+
+def rms_over(err: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """RMS of ``err`` (n, k) over the rows where it is finite, divided by ``scale``
+    (k,) [-]; NaN for a column with no finite row."""
+    ok = np.isfinite(err)
+    count = ok.sum(axis=0)
+    sq = np.where(ok, err, 0.0) ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(sq.sum(axis=0) / count) / scale
+
+
+def _kept(data: EstimationData, after_s: float) -> np.ndarray:
+    return data.truth.t >= data.truth.t[0] + after_s
+
+
+def fn_rel_sigma(est: LoadSeries, data: EstimationData, after_s: float = 1.0) -> np.ndarray:
+    """RMS wheel-load error / σ of the true load over the cycles after ``after_s``
+    [s], per wheel (6,) [-]."""
+    keep = _kept(data, after_s)
+    true = data.truth.fn[keep]
+    return rms_over(est.fn[keep] - true, true.std(axis=0))
+
+
+def fn_nrmse_output(est: LoadSeries, data: EstimationData, after_s: float = 1.0) -> np.ndarray:
+    """RMS error of each wheel load against the truth at output time
+    (:attr:`EstimationData.fn_output`) after ``after_s`` [s], over Fc_i (6,) [-]."""
+    if data.fn_output is None:
+        raise SimulationError(f"run {data.name!r} has no truth at output time")
+    keep = _kept(data, after_s)
+    return rms_over(est.fn[keep] - data.fn_output[keep], data.fc)
+
+
+def band_filter(x: np.ndarray, fs: float = 1.0 / CYCLE) -> np.ndarray:
+    """``x`` (n, ...) sampled at ``fs`` [Hz] through the causal rollover-band
+    low-pass (Butterworth, :data:`BAND_HZ`, :data:`BAND_ORDER`; bilinear, corner
+    pre-warped) along axis 0, started at rest at its first finite value; a NaN
+    sample is replaced by the last finite one before it (the filter holds, as a
+    receiver holds the last value)."""
+    x = np.asarray(x, float)
+    ok = np.isfinite(x)
+    rows = np.arange(len(x)).reshape((-1,) + (1,) * (x.ndim - 1))
+    last = np.maximum.accumulate(np.where(ok, rows, 0), axis=0)
+    held = np.take_along_axis(x, last, axis=0)
+    first = _first_finite(x)
+    held = np.where(np.isfinite(held), held, first)
+    b, a = signal.butter(BAND_ORDER, BAND_HZ, fs=fs)
+    zi = signal.lfilter_zi(b, a).reshape((-1,) + (1,) * (held.ndim - 1))
+    y, _ = signal.lfilter(b, a, held, axis=0, zi=zi * first)
+    return y
+
+
+def _first_finite(x: np.ndarray) -> np.ndarray:
+    """Per column, the first finite value of ``x`` along axis 0 (0 if none)."""
+    ok = np.isfinite(x)
+    idx = np.argmax(ok, axis=0)
+    first = np.take_along_axis(x, np.expand_dims(idx, 0), axis=0)[0]
+    return np.where(ok.any(axis=0), first, 0.0)
+
+
+@dataclass(frozen=True)
+class LtrBand:
+    """LTR errors in the rollover band [-]: the vehicle's RMS, each axle group's
+    (3,), and each group's while the filtered true |LTR| ≥ :data:`BAND_HIGH_LTR`
+    (3,; None where it never is)."""
+
+    vehicle_rmse: float
+    axle_rmse: list[float]
+    axle_rmse_high: list[float | None]
+
+
+def ltr_band(est: LoadSeries, data: EstimationData, after_s: float = 1.0) -> LtrBand:
+    """The rollover-band LTR errors of ``est`` after ``after_s`` [s]; both truth and
+    estimate go through :func:`band_filter` from the run's start."""
+    true_axles, true_veh = ltr(data.truth.fn)
+    keep = _kept(data, after_s)
+    ta, tv = band_filter(true_axles)[keep], band_filter(true_veh)[keep]
+    ea, ev = band_filter(est.ltr_axles)[keep], band_filter(est.ltr_vehicle)[keep]
+    one = np.ones(1)
+    veh = float(rms_over((ev - tv)[:, None], one)[0])
+    axles = rms_over(ea - ta, np.ones(3))
+    high = rms_over(np.where(np.abs(ta) >= BAND_HIGH_LTR, ea - ta, np.nan), np.ones(3))
+    return LtrBand(
+        veh,
+        [float(x) for x in axles],
+        [None if math.isnan(x) else float(x) for x in high],
+    )
