@@ -7,6 +7,7 @@ import gzip
 import json
 import logging
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -186,6 +187,9 @@ def test_a_log_without_contract_frames_is_bad_input(tmp_path: Path, vehicle: Veh
     (tmp_path / "x.txt").touch()
     with pytest.raises(ConfigError, match="unknown log format"):
         find_logs([tmp_path / "x.txt"])
+    os.mkfifo(tmp_path / "fifo.mcap")
+    with pytest.raises(ConfigError, match=r"fifo\.mcap: not a regular file"):
+        find_logs([tmp_path / "fifo.mcap"])
     out = subprocess.run(
         [sys.executable, "-m", "service.cli", "analyze", str(foreign), "--json"],
         capture_output=True,

@@ -27,8 +27,8 @@ from hypothesis import strategies as st
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Chunk, Message, MessageIndex
-from mcap.stream_reader import CRCValidationError, breakup_chunk
+from mcap.records import Chunk, DataEnd, Message, MessageIndex
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from service import __version__
@@ -342,7 +342,7 @@ def mcap_writer_copy(path: Path, messages, compression: str) -> bytes:
     ends = set(itertools.accumulate(len(times) for _, _, times in chunk_layout(path)))
     out = io.BytesIO()
     kinds = {"lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-    writer = Writer(out, chunk_size=2**62, compression=kinds[compression])
+    writer = Writer(out, chunk_size=2**62, compression=kinds[compression], enable_data_crcs=True)
     writer.start("rollover", f"rollover-warning/{__version__} {LIBRARY_IDENTIFIER}")
     writer.add_metadata("scenario", SCENARIO)
     schemas: dict[str, int] = {}
@@ -832,3 +832,73 @@ def test_killed_idle_writer_has_synced_everything(tmp_path: Path) -> None:
     lines, _ = _run_and_kill(path, 0.2, 1024 * 1024, 50, run_s=0.8)
     assert lines[-1][:2] == ["idle", "50"]
     assert _salvaged_counters(path) == list(range(50))
+
+
+# --- damage outside the chunks, odd files, failed runs ----------------------------
+
+
+def test_data_section_crc_is_what_mcaps_stream_reader_checks(tmp_path: Path) -> None:
+    path = tmp_path / "drive.mcap"
+    write_log(path, sample_messages(50), chunk_size=4 * 1024)
+    with open(path, "rb") as f:  # validates the data-section CRC of the data end record
+        records = list(StreamReader(f, validate_crcs=True).records)
+    [data_end] = [r for r in records if isinstance(r, DataEnd)]
+    assert data_end.data_section_crc != 0
+    data = bytearray(path.read_bytes())
+    [metadata_index] = make_reader(io.BytesIO(bytes(data))).get_summary().metadata_indexes
+    data[metadata_index.offset + metadata_index.length - 2] ^= 0x01  # inside a value
+    with pytest.raises(CRCValidationError):
+        list(StreamReader(io.BytesIO(bytes(data)), validate_crcs=True).records)
+
+
+def test_damaged_metadata_of_a_finished_file_never_raises_nor_passes_silently(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Every byte of the metadata record flipped in turn (no CRC of its own): the reader
+    returns the metadata it can parse, and warns whenever they may be damaged."""
+    path = tmp_path / "drive.mcap"
+    write_log(path, sample_messages(20))
+    data = path.read_bytes()
+    [index] = make_reader(io.BytesIO(data)).get_summary().metadata_indexes
+    damaged = tmp_path / "damaged.mcap"
+    for at in range(index.offset, index.offset + index.length):
+        for flip in (0x01, 0x80, 0xFF):
+            copy = bytearray(data)
+            copy[at] ^= flip
+            damaged.write_bytes(bytes(copy))
+            caplog.clear()
+            with caplog.at_level(logging.WARNING), DriveLogReader(damaged) as log:
+                metadata = log.metadata()
+            assert "damaged" in caplog.text or "unreadable" in caplog.text, (at, flip)
+            assert all(
+                isinstance(k, str) and isinstance(v, str)
+                for record in metadata.values()
+                for k, v in record.items()
+            )
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), DriveLogReader(path) as log:
+        assert log.metadata() == {"scenario": SCENARIO}
+    assert caplog.records == []
+
+
+def test_a_fifo_is_refused_not_read_forever(tmp_path: Path) -> None:
+    fifo = tmp_path / "drive.mcap"
+    os.mkfifo(fifo)
+    with pytest.raises(LogError, match="not a regular file"):
+        DriveLogReader(fifo)
+
+
+def test_a_failed_run_leaves_an_unfinished_log_with_its_messages(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "drive.mcap"
+    messages = sample_messages(30)
+    with pytest.raises(RuntimeError, match="simulated failure"), DriveLogWriter(path) as log:
+        log.write_metadata("scenario", SCENARIO)
+        for topic, log_time, message in messages:
+            log.write(topic, log_time, message)
+        raise RuntimeError("simulated failure")
+    with caplog.at_level(logging.WARNING), DriveLogReader(path) as reader:
+        assert not reader.finished
+        assert list(reader.messages()) == messages
+    assert "salvaged" in caplog.text

@@ -103,6 +103,8 @@ def find_logs(inputs: Iterable[Path]) -> list[Path]:
         elif path.is_file():
             log_format(path)
             found.append(path)
+        elif path.exists():  # a FIFO, a device: reading it could block or never end
+            raise ConfigError(f"{path}: not a regular file or directory")
         else:
             raise ConfigError(f"{path}: no such file or directory")
     return found

@@ -70,8 +70,16 @@ class ChunkedMcapFile:
         self._start_ns = 0
         self._end_ns = 0
         self._metadata_count = 0
-        stream.write(MAGIC)
+        self._data_crc = 0
+        """CRC-32 of the data section written so far (magic to the last record before
+        the data end), as mcap's ``Writer(enable_data_crcs=True)`` computes it."""
+        self._write(MAGIC)
         self._write_records(Header(profile, library))
+
+    def _write(self, data: bytes) -> None:
+        """Write bytes to the file (until the data end, the data-section CRC covers them)."""
+        self._data_crc = zlib.crc32(data, self._data_crc)
+        self._stream.write(data)
 
     def _write_records(self, *records: Any) -> int:
         """Write records outside any chunk; their total length [bytes]."""
@@ -79,7 +87,7 @@ class ChunkedMcapFile:
         for record in records:
             record.write(builder)
         data = builder.end()
-        self._stream.write(data)
+        self._write(data)
         return len(data)
 
     def _add_to_chunk(self, record: Any) -> None:
@@ -214,7 +222,7 @@ class ChunkedMcapFile:
             self._channel_counts[channel_id] = (
                 self._channel_counts.get(channel_id, 0) + len(body) // 16
             )
-        self._stream.write(b"".join(index_parts))
+        self._write(b"".join(index_parts))
         self._chunk_indexes.append(
             ChunkIndex(
                 message_start_time=start_ns,
@@ -244,7 +252,7 @@ class ChunkedMcapFile:
     def finish(self) -> None:
         """End the chunk; write the data end, the summary, the footer and the closing magic."""
         self.end_chunk()
-        self._write_records(DataEnd(data_section_crc=0))
+        self._write_records(DataEnd(data_section_crc=self._data_crc))
         summary_start = self._stream.tell()
         statistics = Statistics(
             message_count=self._message_count,

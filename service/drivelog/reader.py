@@ -6,6 +6,7 @@ import binascii
 import io
 import logging
 import os
+import stat
 import struct
 import zlib
 from collections.abc import Iterable, Iterator, Sequence
@@ -25,7 +26,7 @@ from mcap.records import (
 from mcap.summary import Summary
 
 from service.drivelog.chunks import CorruptChunk, chunk_messages, decompress, indexed_messages
-from service.drivelog.records import FOOTER, KNOWN_OPCODES, MAGIC, RECORD
+from service.drivelog.records import DATA_END, FOOTER, KNOWN_OPCODES, MAGIC, RECORD
 from service.errors import LogError
 from service.topics import (
     RAW_TOPICS,
@@ -63,6 +64,8 @@ class DriveLogReader:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
         try:
+            if not stat.S_ISREG(os.stat(self.path).st_mode):  # a FIFO would block the open
+                raise LogError(f"{self.path}: not a regular file")
             self._file = open(self.path, "rb")  # noqa: SIM115 -- closed by close()
         except OSError as exc:
             raise LogError(f"{self.path}: cannot open drive log: {exc.strerror}") from exc
@@ -148,10 +151,31 @@ class DriveLogReader:
         return {ch.topic: per_channel.get(ch.id, 0) for ch in self._summary.channels.values()}
 
     def metadata(self) -> dict[str, dict[str, str]]:
-        """Metadata record name → its key/value pairs (a later record of a name wins)."""
+        """Metadata record name → its key/value pairs (a later record of a name wins).
+
+        Metadata records have no CRC of their own: in a finished file they are
+        read through the index when the data section passes its CRC (files
+        written before it was recorded: always), else record by record with a
+        warning that their values may be damaged; a record that cannot be
+        parsed is skipped with a warning, never raised.
+        """
         if self._summary is not None:
-            self._file.seek(0)
-            return {m.name: m.metadata for m in make_reader(self._file).iter_metadata()}
+            if self._data_section_intact():
+                self._file.seek(0)
+                try:
+                    return {m.name: m.metadata for m in make_reader(self._file).iter_metadata()}
+                except (McapError, UnicodeDecodeError, struct.error, ValueError) as exc:
+                    logger.warning(
+                        "%s: metadata index unreadable (%s); reading record by record",
+                        self.path,
+                        exc,
+                    )
+            else:
+                logger.warning(
+                    "%s: the data section fails its CRC (damage: chunks are checked on their "
+                    "own, metadata records are not); metadata values may be damaged",
+                    self.path,
+                )
         found: dict[str, dict[str, str]] = {}
         for _, offset, body in self._scan(frozenset({Opcode.METADATA})):
             try:
@@ -214,6 +238,30 @@ class DriveLogReader:
                 raise LogError(f"{self.path}: topic {topic} has no field {field!r}")
             layout[field] = column_layout(topic, field, properties[field])
         return layout
+
+    def _data_section_intact(self) -> bool:
+        """The data section of a finished file matches the CRC of its data end record
+        (True when the writer recorded none: a CRC of 0)."""
+        assert self._summary is not None
+        self._file.seek(self._size - len(MAGIC) - FOOTER.size)
+        _, _, summary_start, _, _ = FOOTER.unpack(self._file.read(FOOTER.size))
+        data_end = summary_start - DATA_END.size
+        if data_end < len(MAGIC):
+            return False
+        self._file.seek(data_end)
+        opcode, length, expected = DATA_END.unpack(self._file.read(DATA_END.size))
+        if opcode != Opcode.DATA_END or length != DATA_END.size - RECORD.size:
+            return False
+        if expected == 0:
+            return True
+        self._file.seek(0)
+        crc, left = 0, data_end
+        while left > 0:
+            block = self._file.read(min(left, 1 << 20))
+            if not block:
+                return False
+            crc, left = zlib.crc32(block, crc), left - len(block)
+        return crc == expected
 
     def _read_summary(self) -> Summary | None:
         """The summary of a finished file whose footer and summary CRC check out, else None."""

@@ -19,6 +19,7 @@ MESSAGE_HEAD = 22  # message body bytes before the data: channel 2, sequence 4, 
 MESSAGE_RECORD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish time
 CHUNK_HEAD = struct.Struct("<16xQII")  # chunk body: (start, end), uncompressed size, CRC, len
 FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary start, summary offset start, CRC
+DATA_END = struct.Struct("<BQI")  # opcode, length, data-section CRC
 KNOWN_OPCODES = frozenset(Opcode)
 
 _JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY

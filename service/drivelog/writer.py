@@ -28,7 +28,9 @@ logger = logging.getLogger(__name__)
 
 
 class DriveLogWriter:
-    """Writes a drive log; use as a context manager so that the file is finished.
+    """Writes a drive log; use as a context manager: the file is finished when the block
+    ends normally and :meth:`abandon`-ed (left unfinished, its messages kept) when it
+    raises, so that a failed run never leaves a complete-looking log.
 
     :param path: the ``.mcap`` file to create (truncated if it exists).
     :param compression: chunk compression, ``"zstd"``, ``"lz4"`` or ``"none"``.
@@ -90,7 +92,10 @@ class DriveLogWriter:
         exc: BaseException | None,
         traceback: TracebackType | None,
     ) -> None:
-        self.finish()
+        if exc_type is None:
+            self.finish()
+        else:
+            self.abandon()
 
     def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any]) -> None:
         """Append one message (a JSON-serialisable mapping; NumPy values allowed).
@@ -222,6 +227,26 @@ class DriveLogWriter:
             os.fsync(self._file.fileno())
         except OSError as exc:
             raise LogError(f"{self.path}: cannot finish drive log: {exc.strerror}") from exc
+        finally:
+            self._file.close()
+
+    def abandon(self) -> None:
+        """Close after a failure: the messages so far are written and fsynced, but no
+        summary or footer, so that the file reads as unfinished (salvaged with a warning)
+        rather than as a complete drive; idempotent, and quiet about a failing disk (the
+        failure being handled is the one to report)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._sync_now.set()
+        self._syncer.join()
+        try:
+            self._mcap.end_chunk()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except OSError as exc:
+            logger.warning("%s: abandoned drive log not synced: %s", self.path, exc.strerror)
         finally:
             self._file.close()
 
