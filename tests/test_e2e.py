@@ -19,6 +19,13 @@ frames8 = st.binary(min_size=8, max_size=8)
 data_ids = st.integers(0, 0xFFFF)
 
 
+def protect(data: bytearray, data_id: int, counter: int) -> None:
+    """Counter into the low nibble of byte 1, then our CRC into byte 0 (in place): what the
+    encoder does to an E2E frame (its bytes are checked against autosar-e2e below)."""
+    data[1] = (data[1] & 0xF0) | counter
+    data[0] = p01.p01_crc(data, data_id)
+
+
 def reference_crc(data: bytes, data_id: int) -> int:
     """autosar-e2e's CRC of ``data`` (counter left as it is)."""
     buf = bytearray(data)
@@ -64,7 +71,7 @@ def test_crc_other_lengths_agrees_with_autosar_e2e(data, data_id):
 @given(frames8, data_ids, st.integers(0, 14))
 def test_protect_agrees_with_autosar_e2e(data, data_id, counter):
     ours = bytearray(data)
-    p01.p01_protect(ours, data_id, counter)
+    protect(ours, data_id, counter)
     ref = bytearray(data)
     ref[1] = (ref[1] & 0xF0) | ((counter - 1) % 15)  # autosar-e2e increments first
     e2e.p01.e2e_p01_protect(ref, data_id, increment_counter=True)
@@ -72,6 +79,34 @@ def test_protect_agrees_with_autosar_e2e(data, data_id, counter):
     assert ours[1] & 0x0F == counter
     assert ours[1] >> 4 == data[1] >> 4
     assert e2e.p01.e2e_p01_check(ours, data_id)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 14), st.integers(0, 2**32 - 1))
+def test_encoder_frames_are_what_autosar_e2e_protects(counter: int, seed: int) -> None:
+    """Every E2E message of the DBC, encoded with random values and a given counter: the
+    frame is autosar-e2e's protection of the same bytes (counter incremented to it)."""
+    from service.can import FrameEncoder, load_database
+
+    database = load_database()
+    encoder = FrameEncoder(database)
+    rng = random.Random(seed)
+    checked = 0
+    for message in database.messages:
+        if not message.e2e:
+            continue
+        values = {
+            s.name: rng.uniform(s.minimum, s.maximum)
+            for s in message.signals
+            if s.minimum is not None and s.maximum is not None
+        }
+        frame = encoder.encode(message.name, values, counter=counter, fill_missing=True)
+        ref = bytearray(frame)
+        ref[1] = (ref[1] & 0xF0) | ((counter - 1) % 15)
+        e2e.p01.e2e_p01_protect(ref, message.e2e.data_id, increment_counter=True)
+        assert bytes(frame) == bytes(ref), message.name
+        checked += 1
+    assert checked >= 4
 
 
 @settings(max_examples=500, deadline=None)
@@ -87,7 +122,7 @@ def test_stateless_check_agrees_with_autosar_e2e_on_random_frames(data, data_id)
 @given(frames8, data_ids, st.integers(1, 63))
 def test_any_bit_flip_is_detected(data, data_id, bit):
     buf = bytearray(data)
-    p01.p01_protect(buf, data_id, 3)
+    protect(buf, data_id, 3)
     buf[bit // 8] ^= 1 << (bit % 8)
     assert not p01.p01_crc_ok(bytes(buf), data_id)
     assert not e2e.p01.e2e_p01_check(buf, data_id)
@@ -95,7 +130,7 @@ def test_any_bit_flip_is_detected(data, data_id, bit):
 
 def test_wrong_data_id_is_detected():
     buf = bytearray(8)
-    p01.p01_protect(buf, 0xFF10, 0)
+    protect(buf, 0xFF10, 0)
     assert p01.p01_crc_ok(bytes(buf), 0xFF10)
     assert not p01.p01_crc_ok(bytes(buf), 0xFF11)
     assert not p01.p01_crc_ok(bytes(buf), 0x10FF)  # byte order of the data ID matters
@@ -167,19 +202,23 @@ def test_receiver_counter_15_and_silence_reset():
     data_id = 0xFF20
     rx = P01Receiver(data_id, reset_gap_s=0.035)
     buf = bytearray(8)
-    p01.p01_protect(buf, data_id, 4)
+    protect(buf, data_id, 4)
     assert rx.check(bytes(buf), 0.0) == P01Status.INITIAL
     bad = bytearray(buf)
     bad[1] |= 0x0F
     bad[0] = p01.p01_crc(bad, data_id)  # a good CRC over counter 15
     assert rx.check(bytes(bad), 0.01) == P01Status.BAD_COUNTER
     assert rx.last_counter == 4
-    p01.p01_protect(buf, data_id, 10)
+    protect(buf, data_id, 10)
     assert rx.check(bytes(buf), 0.02) == P01Status.WRONG_SEQUENCE
-    p01.p01_protect(buf, data_id, 2)
+    protect(buf, data_id, 2)
     assert rx.check(bytes(buf), 0.06) == P01Status.INITIAL  # 40 ms of silence
-    with pytest.raises(EncodeError, match="counter"):
-        p01.p01_protect(buf, data_id, 15)
+    from service.can import FrameEncoder, load_database
+
+    database = load_database()
+    name = next(m.name for m in database.messages if m.e2e)
+    with pytest.raises(EncodeError, match="counter 15"):  # the encoder never sends one
+        FrameEncoder(database).encode(name, {}, counter=15, fill_missing=True)
 
 
 def test_next_counter_wraps():
@@ -213,7 +252,7 @@ def test_batch_check_equals_receiver(evs, data_id, start):
         step = {"next": 1, "repeat": 0, "skip1": 2, "skip2": 3, "skip5": 6}.get(kind, 1)
         counter = (counter + step) % 15
         buf = bytearray(b"\0\0" + payload)
-        p01.p01_protect(buf, data_id, counter)
+        protect(buf, data_id, counter)
         if kind == "crc":
             buf[5] ^= 0x01
         elif kind == "c15":
@@ -236,13 +275,13 @@ def test_bad_arguments_raise_the_projects_errors():
     good = np.zeros((3, 8), np.uint8)
     for k, row in enumerate(good):
         buf = bytearray(8)
-        p01.p01_protect(buf, 0x1234, k)
+        protect(buf, 0x1234, k)
         row[:] = np.frombuffer(bytes(buf), np.uint8)
     cases = [
         (DatabaseError, lambda: p01.data_id_register(0x1_0000)),
         (ConfigError, lambda: p01.sequence_table(0)),
         (ConfigError, lambda: p01.sequence_table(15)),
-        (EncodeError, lambda: p01.p01_protect(bytearray(1), 0x1234, 0)),
+        (EncodeError, lambda: protect(bytearray(1), 0x1234, 0)),
         (DecodeError, lambda: p01.crc_batch(0x1234, np.zeros((3, 1), np.uint8))),
         (DecodeError, lambda: p01.check_batch(0x1234, good, reset_gap_s=1.0)),
     ]
