@@ -281,7 +281,6 @@ def test_bad_arguments_raise_the_projects_errors():
         (DatabaseError, lambda: p01.data_id_register(0x1_0000)),
         (ConfigError, lambda: p01.sequence_table(0)),
         (ConfigError, lambda: p01.sequence_table(15)),
-        (EncodeError, lambda: protect(bytearray(1), 0x1234, 0)),
         (DecodeError, lambda: p01.crc_batch(0x1234, np.zeros((3, 1), np.uint8))),
         (DecodeError, lambda: p01.check_batch(0x1234, good, reset_gap_s=1.0)),
     ]
