@@ -10,7 +10,7 @@ import pytest
 from service.estimator import ESTIMATORS, make_estimator
 from service.pipeline import RolloverPipeline
 from service.warning import WarningLevel
-from sim.evaluation import _convergence, mismatched, score
+from sim.evaluation import AFTER_S, _convergence, mismatched, score
 from sim.sensed import run_estimator, simulate
 
 
@@ -51,6 +51,16 @@ def test_j_turn_warns_before_lift_off(vehicle, j_turn):
     assert s.lead_time_s is not None and s.lead_time_s > 0.2
     assert not s.false_alarm_run and s.false_alarms == 0
     assert s.convergence_s is not None and s.convergence_s < 0.5
+    # the same RMS error over σ(Fn) and over Fc
+    keep = j_turn.truth.t >= j_turn.truth.t[0] + AFTER_S
+    sigma = j_turn.truth.fn[keep].std(axis=0)
+    np.testing.assert_allclose(
+        np.array(s.fn_rel_sigma) * sigma, np.array(s.fn_nrmse) * j_turn.fc, rtol=1e-9
+    )
+    assert s.fn_rel_sigma_max == max(s.fn_rel_sigma)
+    # a lift-off: the axle groups pass |LTR| 0.5 in the band; no floor off rough roads
+    assert all(x is not None and x > 0 for x in s.ltr_band_axle_rmse_high)
+    assert s.fn_floor is None and s.fn_floor_max is None and s.floor_ratio is None
 
 
 def test_ordinary_driving_gives_no_false_alarm(vehicle):
@@ -58,6 +68,7 @@ def test_ordinary_driving_gives_no_false_alarm(vehicle):
     s = score(vehicle, "smo", data, convergence=False)
     assert s.false_alarm_run and s.false_alarms == 0 and s.max_level < WarningLevel.WARNING
     assert s.lead_time_s is None
+    assert s.ltr_band_axle_rmse_high == [None] * 3  # never |LTR| >= 0.5
     # regression bounds (measured ~0.056 / ~0.02 plus margin); the contractual one is
     # the warning itself: no false alarm above
     assert s.fn_nrmse_max < 0.1 and s.ltr_rmse < 0.05
@@ -102,6 +113,7 @@ def test_eval_cli_json_contract():
             "--no-robustness",
             "--sensor-rates",
             "1000",
+            "--floor-study",
             "--json",
         ],
         capture_output=True,
@@ -114,7 +126,18 @@ def test_eval_cli_json_contract():
     assert [(x["name"], x["estimator"]) for x in rows] == [("pothole", "smo"), ("pothole", "naive")]
     for key in ("fn_nrmse_max", "ltr_rmse", "lead_time_s", "false_alarms", "step_us"):
         assert key in rows[0]
+    for r in rows:  # issue 11's figures; pothole is a rough-road scenario: it has the floor
+        assert len(r["fn_rel_sigma"]) == 6 and r["fn_rel_sigma_max"] == max(r["fn_rel_sigma"])
+        assert r["fn_nrmse_output_max"] > 0 and len(r["ltr_band_axle_rmse"]) == 3
+        assert r["ltr_band_rmse"] > 0 and r["ltr_band_axle_rmse_high"] == [None] * 3
+        assert r["fn_floor_max"] == max(r["fn_floor"]) and r["fn_floor"] == rows[0]["fn_floor"]
+        assert r["floor_ratio"] == pytest.approx(r["fn_nrmse_max"] / r["fn_floor_max"])
+    assert 0 < rows[1]["fn_floor_max"] < rows[1]["fn_nrmse_max"]  # below the naive estimate
     assert set(out["summary"]) == {"smo", "naive"}
+    assert out["summary"]["naive"]["floor_ratio_max"] == rows[1]["floor_ratio"]
+    study = out["floor_study"]
+    assert {(r["name"], r["features"]) for r in study if r["taps"] == 64} >= {("pothole", "all")}
+    assert len({r["taps"] for r in study}) > 5
     study = {r["plant"]: r for r in out["sensor_rates"]}
     assert set(study) == {"refined", "nominal"}
     assert all(r["name"] == "pothole" and r["rate_hz"] == 1000 for r in study.values())
