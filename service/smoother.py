@@ -436,17 +436,17 @@ def backward_pass(
 
 
 # ---------------------------------------------------------------------- the pass
-def usable_measurements(measurements: Sequence[Measurement]) -> np.ndarray:
+def usable_q(q: np.ndarray, fresh: np.ndarray) -> np.ndarray:
     """q of every cycle (n, 8) with NaN where it must not be used: missing entries,
-    a message whose values repeat exactly (a dropped frame held), a cycle not fresh."""
-    y = np.array([np.asarray(m.q, float) for m in measurements]).reshape(-1, N_DOF)
+    a message whose values repeat exactly (a dropped frame held), a cycle not fresh
+    (fresh (n,) bool)."""
+    y = np.asarray(q, float).reshape(-1, N_DOF)
     use = np.isfinite(y)
     if len(y) > 1:
         for lo, hi in MESSAGE_GROUPS:
             rep = np.all(y[1:, lo:hi] == y[:-1, lo:hi], axis=1)
             use[1:, lo:hi] &= ~rep[:, None]
-    fresh = np.array([bool(m.fresh) for m in measurements], bool)
-    use &= fresh[:, None]
+    use &= np.asarray(fresh, bool)[:, None]
     return np.where(use, y, np.nan)
 
 
@@ -507,18 +507,36 @@ class Smoother:
 
     def smooth(self, measurements: Sequence[Measurement], dts: Sequence[float]) -> SmoothedSeries:
         """See :func:`smooth`."""
-        n = len(measurements)
+        return self.smooth_arrays(
+            np.array([np.asarray(m.q, float) for m in measurements]).reshape(-1, N_DOF),
+            np.array([m.ay_meas for m in measurements], float),
+            np.array([m.speed for m in measurements], float),
+            np.array([bool(m.fresh) for m in measurements], bool),
+            dts,
+        )
+
+    def smooth_arrays(
+        self,
+        q: np.ndarray,
+        ay_meas: np.ndarray,
+        speed: np.ndarray,
+        fresh: np.ndarray,
+        dts: Sequence[float] | np.ndarray,
+    ) -> SmoothedSeries:
+        """:func:`smooth` of the measurements as columns: q (n, 8) [m, m, rad],
+        ay_meas (n,) [m/s²], speed (n,) [m/s], fresh (n,) bool, dts (n,) [s]."""
+        n = len(q)
         dt = np.asarray(dts, float)
-        if dt.shape != (n,):
+        if dt.shape != (n,) or len(ay_meas) != n or len(speed) != n or len(fresh) != n:
             raise EstimationError(f"smoother: {n} measurements but {dt.size} dts")
         if n and not np.all(dt > 0):
             raise EstimationError("smoother: every dt must be > 0 s")
         des = self.design
         wtab = des.arrays.wheel
         g = self.vehicle.g
-        y = usable_measurements(measurements)
-        am = np.array([m.ay_meas for m in measurements], float)
-        speed = np.array([m.speed for m in measurements], float)
+        y = usable_q(q, fresh)
+        am = np.asarray(ay_meas, float)
+        speed = np.asarray(speed, float)
         steps = np.maximum(1, np.rint(dt / NOMINAL_CYCLE_S)).astype(np.int64)
         max_steps = max(1, math.floor(des.config["max_gap_s"] / NOMINAL_CYCLE_S + 1e-9))
         fn = np.full((n, N_WHEELS), np.nan)
@@ -599,5 +617,5 @@ __all__ = [
     "process_noise",
     "smooth",
     "smoother_config",
-    "usable_measurements",
+    "usable_q",
 ]

@@ -33,7 +33,7 @@ from service.smoother import (
     forward_pass,
     smooth,
     smoother_config,
-    usable_measurements,
+    usable_q,
 )
 from sim.sensed import EstimationData, fn_nrmse, run_estimator, simulate
 
@@ -93,7 +93,8 @@ def test_compiled_passes_equal_filterpy(
     filterpy's rts_smoother, to rounding."""
     des = smoother.design
     data = runs["lane-change"]
-    y = usable_measurements(data.measurements[:300])
+    ms = data.measurements[:300]
+    y = usable_q(np.array([m.q for m in ms]), np.array([m.fresh for m in ms]))
     y = y[np.isfinite(y).all(axis=1)][:200]
     m = len(y)
     b = 6
@@ -190,7 +191,7 @@ def test_dropped_frames_and_a_gap(runs: dict[str, EstimationData], smoother: Smo
         assert (np.sqrt(np.mean(err**2, axis=0)) / fc).max() <= BOUND["lane-change"] * 1.1
 
 
-def test_usable_measurements_drop_repeats_nan_and_stale() -> None:
+def test_usable_q_drops_repeats_nan_and_stale() -> None:
     q0 = np.arange(8, dtype=float) * 1e-3
     q1 = q0.copy()
     q1[6] += 1e-4  # body motion moved, levels repeated
@@ -198,7 +199,7 @@ def test_usable_measurements_drop_repeats_nan_and_stale() -> None:
     q2[2] = np.nan
     ms = [Measurement(0.0, q0, 0.0), Measurement(0.01, q1, 0.0), Measurement(0.02, q2, 0.0)]
     ms.append(Measurement(0.03, q2 + 1e-4, 0.0, fresh=False))
-    y = usable_measurements(ms)
+    y = usable_q(np.array([m.q for m in ms]), np.array([m.fresh for m in ms]))
     assert np.isnan(y[1, :6]).all() and np.isfinite(y[1, 6:]).all()
     assert np.isnan(y[2, 2]) and np.isfinite(np.delete(y[2], 2)).all()
     assert np.isnan(y[3]).all()
