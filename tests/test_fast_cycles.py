@@ -272,8 +272,15 @@ def test_dropped_frames_and_missing_cycles(frames: Frames, vehicle: Vehicle) -> 
     for a, b in ((4.0, 4.03), (7.0, 7.011), (9.0, 9.05), (12.0, 12.021)):  # whole cycles
         keep &= ~((np.array(frames.t) >= a) & (np.array(frames.t) < b))
     rows = [r for r, k in zip(frames.rows(), keep.tolist(), strict=True) if k]
+    late = 0
+    for n in range(1, len(rows)):  # the last frame of some cycles exactly at the deadline
+        t = rows[n][0]
+        if 15.0 < t < 16.0 and rows[n - 1][0] < t and rows[n + 3][0] == t:
+            rows[n + 3] = (t + DEADLINE_S, *rows[n + 3][1:])
+            late += 1
     _, got = check(Frames.of(rows), vehicle)
-    assert {0, 2} <= set(got.closed_by.tolist()) and got.dt.max() >= 0.05
+    assert {0, 2} <= set(got.closed_by.tolist()) and got.dt.max() >= 0.05 and late > 20
+    assert np.any((got.closed_by == 0) & (got.t == got.opened + DEADLINE_S))  # not expired
 
 
 def test_gap_timeouts_stale_and_valid_again(frames: Frames, vehicle: Vehicle) -> None:
@@ -284,6 +291,21 @@ def test_gap_timeouts_stale_and_valid_again(frames: Frames, vehicle: Vehicle) ->
     stale = np.flatnonzero(~got.fresh)
     assert stale.size and got.fresh[stale[-1] + 1 :].all() and got.fresh[-1]
     assert not got.inputs_fresh[:, 4].all()
+
+
+def test_timeouts_are_checked_every_half_cycle(frames: Frames, vehicle: Vehicle) -> None:
+    """CCVS1 silent for 0.3505 s (timeout 0.35 s), its frames 3 ms off the cycles' times:
+    the silence ends 3.5 ms after a cycle's check, before the next check (5 ms of frame
+    time later), so the message is not stale; checked at every frame, it would be."""
+    rows = frames.rows()
+    speed = [n for n, r in enumerate(rows) if _layout(r[1]).name == "CCVS1"]
+    t0 = rows[speed[50]][0] + 0.003
+    moved = [(t0, *rows[speed[50]][1:]), (t0 + 0.3505, *rows[speed[51]][1:])]
+    rows = [r for n, r in enumerate(rows) if n not in speed[50:55]] + moved
+    rows.sort(key=lambda r: r[0])
+    chain, _ = check(Frames.of(rows), vehicle)
+    assert chain.parser.health["CCVS1"].timeouts == 0
+    assert chain.parser.health["CCVS1"].good_frames == len(speed) - 3
 
 
 def test_bad_and_backwards_timestamps(frames: Frames, vehicle: Vehicle) -> None:
@@ -311,7 +333,7 @@ def test_foreign_ids_sources_and_standard_frames(frames: Frames, vehicle: Vehicl
         if n % 83 == 0:
             out.append((t, can_id & 0x7FF, False, False, data))  # an 11-bit frame
         if n % 71 == 0:
-            out.append((t, -can_id, True, False, data))  # a negative identifier
+            out.append((t, can_id - (1 << 40), True, False, data))  # negative, same low bits
         if n % 5 == 0:
             can_id = (can_id & ~0xFF) | 0x42  # another source address: still accepted
         if n % 131 == 0:
