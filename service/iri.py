@@ -39,6 +39,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 import scipy.linalg
+from numba import njit
 
 from service.errors import RoadError
 
@@ -288,28 +289,69 @@ class IriStream:
 
         Returns shape (tracks,), NaN where a track is not yet initialised.
         """
-        y = np.asarray(elevation_m, dtype=np.float64).reshape(self.tracks)
-        lag, size = self.lag_samples, self._ring.shape[0]
-        pos = self._pos = (self._pos + 1) % size
-        ring = self._ring
-        ring[pos] = y
-        first = ring[(pos + 1) % size]  # the sample lag steps back: start of this step
-        u = (ring[(pos + 1 + self._k) % size] - first) / (self._k * self.dx_m)
-        run = self._run
-        if np.isfinite(y).all():
-            run += 1
-            if run.min() > lag + 1:  # steady state: every track running
-                z = self._z = self._z @ self._st_t + u[:, None] * self._pr
-                return np.abs(z[:, 0] - z[:, 2])
+        y = np.asarray(elevation_m, dtype=np.float64).reshape(1, self.tracks)
+        return self.push_many(y)[0]
+
+    def push_many(self, elevation_m: npt.ArrayLike) -> FloatArray:
+        """:meth:`push` of m samples at once, (m, tracks) [m] → (m, tracks) [m/m] (one
+        compiled loop: the analysis pushes a drive's whole profile, 4 samples a metre)."""
+        y = np.ascontiguousarray(elevation_m, dtype=np.float64).reshape(-1, self.tracks)
+        out = np.empty_like(y)
+        self._pos = _sayers_stream(
+            y, self._ring, self._pos, self._run, self._z, self._st_t, self._pr,
+            self._k, self.dx_m, self.lag_samples, out,
+        )  # fmt: skip
+        return out
+
+
+@njit(cache=True)
+def _sayers_stream(
+    y: np.ndarray,
+    ring: np.ndarray,
+    pos: int,
+    run: np.ndarray,
+    z: np.ndarray,
+    st_t: np.ndarray,
+    pr: np.ndarray,
+    k: int,
+    dx: float,
+    lag: int,
+    out: np.ndarray,
+) -> int:
+    """:class:`IriStream`'s recursion over the samples y (m, tracks) [m], state (ring of
+    the last lag + 1 samples, its position, the finite run per track, the golden-car
+    states z (tracks, 4)) updated in place; each sample's rectified slope into out
+    (m, tracks) [m/m]; returns the ring's new position."""
+    size = ring.shape[0]
+    tracks = y.shape[1]
+    znew = np.empty(4)
+    for j in range(y.shape[0]):
+        pos = (pos + 1) % size
+        ring[pos] = y[j]
+        first, ahead = (pos + 1) % size, (pos + 1 + k) % size
+        finite = True
+        for c in range(tracks):
+            if not math.isfinite(y[j, c]):
+                finite = False
+        if finite:
+            for c in range(tracks):
+                run[c] += 1
         else:
-            run[:] = np.where(np.isfinite(y), run + 1, 0)
-        live = run > lag
-        start = run == lag + 1
-        if start.any():  # Sayers: z1 = z3 = slope over the first 11 m, z2 = z4 = 0
-            s0 = (y - first) / (lag * self.dx_m)
-            self._z[start] = 0.0
-            self._z[start, 0] = s0[start]
-            self._z[start, 2] = s0[start]
-        z = self._z @ self._st_t + u[:, None] * self._pr
-        self._z = np.where(live[:, None], z, self._z)
-        return np.where(live, np.abs(self._z[:, 0] - self._z[:, 2]), np.nan)
+            for c in range(tracks):
+                run[c] = run[c] + 1 if math.isfinite(y[j, c]) else 0
+        for c in range(tracks):
+            if run[c] <= lag:  # not initialised (Sayers: the first 11 m)
+                out[j, c] = math.nan
+                continue
+            if run[c] == lag + 1:  # z1 = z3 = slope over the first 11 m, z2 = z4 = 0
+                s0 = (y[j, c] - ring[first, c]) / (lag * dx)
+                z[c, 0], z[c, 1], z[c, 2], z[c, 3] = s0, 0.0, s0, 0.0
+            u = (ring[ahead, c] - ring[first, c]) / (k * dx)
+            for i in range(4):
+                acc = u * pr[i]
+                for m in range(4):
+                    acc += z[c, m] * st_t[m, i]
+                znew[i] = acc
+            z[c] = znew
+            out[j, c] = abs(znew[0] - znew[2])
+    return pos

@@ -69,6 +69,7 @@ service/ never imports sim/.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import logging
 import math
@@ -272,10 +273,8 @@ def process_noise(m: ModelArrays, cfg: Mapping[str, Any], speed: float) -> np.nd
     return gn @ np.diag(qn) @ gn.T
 
 
-def discretise(
-    a: np.ndarray, b: np.ndarray, qc: np.ndarray, dt: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretisation over dt [s]: Φ, B_d and Q_d (Van Loan)."""
+def discretise_noise(a: np.ndarray, qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Φ and Q_d over dt [s] (Van Loan)."""
     n = a.shape[0]
     vl = np.zeros((2 * n, 2 * n))
     vl[:n, :n] = -a
@@ -284,11 +283,16 @@ def discretise(
     e = sla.expm(vl * dt)
     phi = e[n:, n:].T
     qd = phi @ e[:n, n:]
+    return phi, 0.5 * (qd + qd.T)
+
+
+def discretise_input(a: np.ndarray, b: np.ndarray, dt: float) -> np.ndarray:
+    """B_d over dt [s] (zero-order hold)."""
+    n = a.shape[0]
     ab = np.zeros((n + b.shape[1], n + b.shape[1]))
     ab[:n, :n] = a
     ab[:n, n:] = b
-    bd = sla.expm(ab * dt)[:n, n:]
-    return phi, bd, 0.5 * (qd + qd.T)
+    return sla.expm(ab * dt)[:n, n:]
 
 
 @dataclass(frozen=True)
@@ -322,8 +326,19 @@ class SmootherDesign:
         return np.searchsorted(mids, v).astype(np.int64)
 
 
+_DESIGNS: dict[bytes, SmootherDesign] = {}
+"""Designs solved in this process, by the digest of their inputs (:func:`design`)."""
+DESIGN_CACHE_SIZE = 8
+"""Designs kept per process (one per vehicle and configuration) [-]."""
+
+
 def design(vehicle: Vehicle) -> SmootherDesign:
-    """Solve the steady-state filter and smoother gains for ``vehicle`` (its ``[smoother]``)."""
+    """Solve the steady-state filter and smoother gains for ``vehicle`` (its ``[smoother]``).
+
+    About 0.6 s (12 Riccati equations): a design is kept for the process, keyed by
+    the digest of everything it is solved from (model matrices, noise, speeds), so
+    the drives of a fleet, and the blocks of one drive, share it.
+    """
     cfg = smoother_config(vehicle)
     m = model_arrays(vehicle)
     a, b, dft = continuous_model(m)
@@ -339,10 +354,20 @@ def design(vehicle: Vehicle) -> SmootherDesign:
         np.array([cfg["level_noise_m"]] * N_WHEELS + [cfg["heave_noise_m"], cfg["roll_noise_rad"]])
         ** 2
     )
+    qcs = [process_noise(m, cfg, float(v)) for v in speeds]
+    digest = hashlib.sha256()
+    for x in (a, b, dft, r, speeds, *qcs, m.wheel, m.scalar):
+        digest.update(np.ascontiguousarray(x, float).tobytes())
+    digest.update(repr(sorted(cfg.items())).encode())
+    key = digest.digest()
+    cached = _DESIGNS.get(key)
+    if cached is not None:
+        return cached
     ks, gs, ps, qds = [], [], [], []
-    phi = bd = None
-    for v in speeds:
-        phi, bd, qd = discretise(a, b, process_noise(m, cfg, float(v)), NOMINAL_CYCLE_S)
+    phi = None
+    bd = discretise_input(a, b, NOMINAL_CYCLE_S)  # the same at every speed
+    for v, qc in zip(speeds, qcs, strict=True):
+        phi, qd = discretise_noise(a, qc, NOMINAL_CYCLE_S)
         try:
             p = sla.solve_discrete_are(phi.T, c.T, qd, r)
         except (np.linalg.LinAlgError, ValueError) as exc:
@@ -354,13 +379,16 @@ def design(vehicle: Vehicle) -> SmootherDesign:
         gs.append(g)
         ps.append(p)
         qds.append(qd)
-    assert phi is not None and bd is not None
-    return SmootherDesign(
+    assert phi is not None
+    result = SmootherDesign(
         phi, bd, speeds, np.array(ks), np.array(gs), np.array(ps), r, np.array(qds), dft, m, cfg
     )
+    if len(_DESIGNS) >= DESIGN_CACHE_SIZE:
+        _DESIGNS.pop(next(iter(_DESIGNS)))
+    _DESIGNS[key] = result
+    return result
 
 
-# ---------------------------------------------------------------------- compiled passes
 @njit(cache=True)
 def forward_pass(
     y: np.ndarray,
@@ -612,7 +640,8 @@ __all__ = [
     "continuous_model",
     "damper_forces",
     "design",
-    "discretise",
+    "discretise_input",
+    "discretise_noise",
     "forward_pass",
     "process_noise",
     "smooth",

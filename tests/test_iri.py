@@ -180,3 +180,17 @@ def test_stream_equals_offline_recursion_and_restarts_on_gaps() -> None:
         np.testing.assert_allclose(out[1001 + lag :, 1], ref1[: 1999 - lag], rtol=1e-9, atol=1e-12)
     with pytest.raises(RoadError, match="spacing"):
         IriStream(0.0)
+
+
+def test_push_many_is_push_sample_by_sample_whatever_the_blocks() -> None:
+    rng = np.random.default_rng(4)
+    y = np.cumsum(rng.normal(0.0, 1e-3, (3000, 3)), axis=0)
+    y[700:705, 2] = np.nan
+    y[1500] = np.nan
+    one = IriStream(0.25, tracks=3)
+    expected = np.array([one.push(row) for row in y])
+    many = IriStream(0.25, tracks=3)
+    cuts = np.sort(rng.choice(np.arange(1, 3000), 25, replace=False))
+    got = np.concatenate([many.push_many(part) for part in np.split(y, cuts)])
+    np.testing.assert_array_equal(got, expected)
+    assert np.isfinite(got[-1]).all() and np.isnan(got[1500]).all()

@@ -30,6 +30,7 @@ from service.smoother import (
     Smoother,
     backward_pass,
     continuous_model,
+    design,
     forward_pass,
     smooth,
     smoother_config,
@@ -232,3 +233,15 @@ def test_config_defaults_and_validation(vehicle: Vehicle) -> None:
     for table, message in bad:
         with pytest.raises(ConfigError, match=message):
             smoother_config(_with_section(vehicle, table))
+
+
+def test_design_is_solved_once_per_inputs(vehicle: Vehicle) -> None:
+    """The same vehicle gets the same design back; other noise figures get their own."""
+    first = design(vehicle)
+    assert design(vehicle) is first
+    noisier = dataclasses.replace(
+        vehicle, sections={**vehicle.sections, "smoother": {"level_noise_m": 1e-3}}
+    )
+    other = design(noisier)
+    assert other is not first
+    assert not np.allclose(other.k, first.k)

@@ -137,11 +137,10 @@ class DriveTotals:
             with np.errstate(invalid="ignore", divide="ignore"):
                 w = np.where(span > 0, (grid - points[lo]) / span, 1.0)
             y = values[lo] + w[:, None] * (values[hi] - values[lo])
-            for row in y:
-                rs = self._iri.push(row)
-                ok = np.isfinite(rs)
-                self._rs_sum += np.where(ok, rs, 0.0)
-                self._rs_n += ok
+            rs = self._iri.push_many(y)
+            ok = np.isfinite(rs)
+            self._rs_sum += np.where(ok, rs, 0.0).sum(axis=0)
+            self._rs_n += ok.sum(axis=0)
             self._next_grid_m = float(grid[-1] + DX_M)
         self._s_m = float(points[-1])
         self._u_prev = values[-1].copy()

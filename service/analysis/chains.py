@@ -1,0 +1,289 @@
+"""The service's chain over a recorded drive, block by block: frames in, per-cycle arrays out.
+
+Two implementations of one chain (parser with its E2E, counter and timeout
+checks, cycle assembler, estimator, TTR, warning state machine):
+
+* :class:`CompiledChain`, for the onboard estimator (``smo``): the compiled
+  stages :class:`~service.analysis.fast_cycles.FastCycles` and
+  :class:`~service.analysis.fast_pipeline.FastPipeline`, each tested equal to the
+  Python code it mirrors; what ``analyze`` runs by default;
+* :class:`PythonChain`, any registered estimator: the live service's own objects
+  (:class:`service.replay.Replay`), one frame and one cycle at a time.
+
+Both hand out :class:`ChainBlock` s of :data:`BLOCK_CYCLES` cycles (the last one
+shorter) with the same columns, so that the reductions downstream do not
+know which one ran; ``tests/test_analysis.py`` checks that they give the same
+drive summary.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, fields
+from typing import Protocol
+
+import numpy as np
+
+from service.analysis.fast_cycles import CLOSED_BY, CycleArrays, FastCycles
+from service.analysis.fast_pipeline import FastPipeline, PipelineArrays
+from service.analysis.readers import FrameSource
+from service.can.parser import ParserStats
+from service.cycle import Cycle
+from service.params import Vehicle
+from service.pipeline import CycleResult
+from service.replay import Replay
+
+BLOCK_CYCLES = 4096
+"""Cycles handed out at a time (41 s of drive) [-]."""
+COMPILED_ESTIMATORS = frozenset({"smo"})
+"""The estimators :class:`CompiledChain` runs."""
+
+
+@dataclass
+class ChainBlock:
+    """n consecutive cycles: what the cycle loop read (``cycles``) and what the pipeline
+    made of it (``results``)."""
+
+    cycles: CycleArrays
+    results: PipelineArrays
+
+    def __len__(self) -> int:
+        return len(self.cycles)
+
+
+class Chain(Protocol):
+    """What :func:`service.analysis.drive.analyze_drive` needs of a chain."""
+
+    frames: int
+    """Data frames read so far (error and remote frames not counted) [-]."""
+    first_t: float | None
+    """Timestamp of the first data frame with a finite one [s] (None: none yet)."""
+
+    def blocks(self, source: FrameSource) -> Iterator[ChainBlock]:
+        """The drive's cycles, in order."""
+        ...
+
+    @property
+    def stats(self) -> ParserStats:
+        """The parser's counters."""
+        ...
+
+    @property
+    def skipped(self) -> int:
+        """Error and remote frames and J1939 management frames left out [-]."""
+        ...
+
+    @property
+    def cycles(self) -> int:
+        """Cycles run [-]."""
+        ...
+
+    @property
+    def divergences(self) -> int:
+        """Cycles whose estimator diverged (and was reset) [-]."""
+        ...
+
+    def cost_us(self) -> dict[str, float]:
+        """Wall time per cycle of each stage [µs]."""
+        ...
+
+
+def make_chain(vehicle: Vehicle, estimator: str, *, deadline_s: float, compiled: bool) -> Chain:
+    """The compiled chain for an estimator it runs (unless ``compiled`` is False), else
+    the Python one. Raises :class:`~service.errors.ConfigError` for an unknown estimator."""
+    if compiled and estimator in COMPILED_ESTIMATORS:
+        return CompiledChain(vehicle, deadline_s=deadline_s)
+    return PythonChain(vehicle, estimator, deadline_s=deadline_s)
+
+
+def _rows(block: ChainBlock, a: int, b: int) -> ChainBlock:
+    """Rows a..b of a block."""
+    return ChainBlock(
+        CycleArrays(**{f.name: getattr(block.cycles, f.name)[a:b] for f in fields(CycleArrays)}),
+        PipelineArrays(
+            **{f.name: getattr(block.results, f.name)[a:b] for f in fields(PipelineArrays)}
+        ),
+    )
+
+
+def _concat(parts: list[ChainBlock]) -> ChainBlock:
+    """One block of several (in order)."""
+    if len(parts) == 1:
+        return parts[0]
+    cycles = {
+        f.name: np.concatenate([getattr(p.cycles, f.name) for p in parts])
+        for f in fields(CycleArrays)
+    }
+    results = {
+        f.name: np.concatenate([getattr(p.results, f.name) for p in parts])
+        for f in fields(PipelineArrays)
+    }
+    return ChainBlock(CycleArrays(**cycles), PipelineArrays(**results))
+
+
+def _rebatch(parts: Iterator[ChainBlock]) -> Iterator[ChainBlock]:
+    """Blocks of exactly :data:`BLOCK_CYCLES` cycles (the last one: what is left) from
+    blocks of any size: both chains cut the drive at the same cycles, so that the
+    smoother's windows, hence its figures, are the same."""
+    pending: list[ChainBlock] = []
+    n = 0
+    for part in parts:
+        if not len(part):
+            continue
+        pending.append(part)
+        n += len(part)
+        if n >= BLOCK_CYCLES:
+            joined = _concat(pending)
+            k = 0
+            while n - k >= BLOCK_CYCLES:
+                yield _rows(joined, k, k + BLOCK_CYCLES)
+                k += BLOCK_CYCLES
+            pending = [_rows(joined, k, n)] if k < n else []
+            n -= k
+    if pending:
+        yield _concat(pending)
+
+
+class CompiledChain:
+    """The compiled stages (module docstring); vehicle: the nominal parameter set;
+    deadline_s: the cycle deadline [s]."""
+
+    def __init__(self, vehicle: Vehicle, *, deadline_s: float) -> None:
+        self._cycles = FastCycles(deadline_s=deadline_s)
+        self._pipeline = FastPipeline(vehicle)
+        self.frames = 0
+        self.first_t: float | None = None
+        self._parse_s = 0.0
+
+    def blocks(self, source: FrameSource) -> Iterator[ChainBlock]:
+        """See :class:`Chain`."""
+        return _rebatch(self._parts(source))
+
+    def _parts(self, source: FrameSource) -> Iterator[ChainBlock]:
+        for block in source.blocks():
+            self.frames += len(block) - int(np.count_nonzero(block.error))
+            if self.first_t is None:
+                ok = np.flatnonzero(~block.error & np.isfinite(block.t))
+                if ok.size:
+                    self.first_t = float(block.t[ok[0]])
+            t0 = time.perf_counter()
+            cycles = self._cycles.feed(block)
+            self._parse_s += time.perf_counter() - t0
+            yield self._run(cycles)
+        yield self._run(self._cycles.finish())
+
+    def _run(self, c: CycleArrays) -> ChainBlock:
+        return ChainBlock(c, self._pipeline.run(c.t, c.q, c.ay_meas, c.speed, c.fresh, c.dt))
+
+    @property
+    def stats(self) -> ParserStats:
+        """See :class:`Chain`."""
+        return self._cycles.stats
+
+    @property
+    def skipped(self) -> int:
+        """See :class:`Chain`."""
+        return self._cycles.skipped + self._cycles.management
+
+    @property
+    def cycles(self) -> int:
+        """See :class:`Chain`."""
+        return self._pipeline.cycles
+
+    @property
+    def divergences(self) -> int:
+        """See :class:`Chain`."""
+        return self._pipeline.divergences
+
+    def cost_us(self) -> dict[str, float]:
+        """See :class:`Chain`: ``parse`` (frames → cycles) and ``pipeline``."""
+        n = max(self.cycles, 1)
+        return {"parse": self._parse_s / n * 1e6, "pipeline": self._pipeline.cost_us()}
+
+
+class PythonChain:
+    """The live service's objects (module docstring); estimator: a registered name."""
+
+    def __init__(self, vehicle: Vehicle, estimator: str, *, deadline_s: float) -> None:
+        self._replay = Replay(vehicle, estimator, deadline_s=deadline_s)
+        self._source: FrameSource | None = None
+        self.frames = 0
+        self.first_t: float | None = None
+
+    def blocks(self, source: FrameSource) -> Iterator[ChainBlock]:
+        """See :class:`Chain`."""
+        self._source = source
+        rows: list[tuple[Cycle, CycleResult]] = []
+        for row in self._replay.cycles(self._counted(source)):
+            rows.append(row)
+            if len(rows) == BLOCK_CYCLES:
+                yield _block(rows)
+                rows = []
+        if rows:
+            yield _block(rows)
+
+    def _counted(self, source: FrameSource) -> Iterator[tuple[float, int, bytes, bool]]:
+        for frame in source.frames():
+            if self.first_t is None and math.isfinite(frame[0]):
+                self.first_t = frame[0]
+            self.frames += 1
+            yield frame
+
+    @property
+    def stats(self) -> ParserStats:
+        """See :class:`Chain`."""
+        return self._replay.parser.stats
+
+    @property
+    def skipped(self) -> int:
+        """See :class:`Chain`."""
+        return (self._source.skipped if self._source else 0) + self._replay.management
+
+    @property
+    def cycles(self) -> int:
+        """See :class:`Chain`."""
+        return self._replay.pipeline.cycles
+
+    @property
+    def divergences(self) -> int:
+        """See :class:`Chain`."""
+        return self._replay.pipeline.divergences
+
+    def cost_us(self) -> dict[str, float]:
+        """See :class:`Chain`: the pipeline's ``estimator``, ``ttr`` and ``warning``."""
+        return self._replay.pipeline.cost_us()
+
+
+def _block(rows: list[tuple[Cycle, CycleResult]]) -> ChainBlock:
+    """The columns of Python cycles and results."""
+    code = {name: i for i, name in enumerate(CLOSED_BY)}
+    ms = [c.measurement for c, _ in rows]
+    es = [r.estimate for _, r in rows]
+    cycles = CycleArrays(
+        t=np.array([m.t for m in ms], float),
+        q=np.array([m.q for m in ms], float).reshape(-1, 8),
+        ay_meas=np.array([m.ay_meas for m in ms], float),
+        speed=np.array([m.speed for m in ms], float),
+        fresh=np.array([m.fresh for m in ms], bool),
+        inputs_fresh=np.array([m.inputs_fresh for m in ms], bool).reshape(-1, 5),
+        dt=np.array([c.dt for c, _ in rows], float),
+        opened=np.array([c.opened_s for c, _ in rows], float),
+        closed_by=np.array([code[c.closed_by] for c, _ in rows], np.int8),
+    )
+    results = PipelineArrays(
+        q=np.array([e.q for e in es], float).reshape(-1, 8),
+        qd=np.array([e.qd for e in es], float).reshape(-1, 8),
+        qdd=np.array([e.qdd for e in es], float).reshape(-1, 8),
+        fn=np.array([e.fn for e in es], float).reshape(-1, 6),
+        ltr_axles=np.array([e.ltr_axles for e in es], float).reshape(-1, 3),
+        ltr_vehicle=np.array([e.ltr_vehicle for e in es], float),
+        u=np.array([e.u for e in es], float).reshape(-1, 6),
+        valid=np.array([e.valid for e in es], bool),
+        ttr=np.array([math.nan if r.ttr is None else r.ttr for _, r in rows], float),
+        level=np.array([r.warning.level for _, r in rows], np.int8),
+        axle=np.array([r.warning.axle for _, r in rows], np.int8),
+        diverged=np.array([r.diverged for _, r in rows], bool),
+    )
+    return ChainBlock(cycles, results)
