@@ -289,3 +289,62 @@ def test_analysis_of_a_service_recording_equals_what_the_service_did(
     starts = [e["t"] - t0 for e in events if e["level"] > 0]
     np.testing.assert_allclose([w["t_start"] for w in s["warnings"]], starts, atol=1e-9)
     assert s["max_level"] == 3 and s["time_in_level_s"]["3"] > 0
+
+
+def _damaged_candump(src: Path, dst: Path, seed: int = 11) -> None:
+    """A copy of a candump log with bus trouble: flipped payload bytes (bad CRC), lost
+    and repeated frames, and 1.5 s of silence (timeouts, a restart of the observer)."""
+    rng = np.random.default_rng(seed)
+    lines = src.read_text().splitlines()
+    out = []
+    t_cut = None
+    for line in lines:
+        stamp = float(line[1 : line.index(")")])
+        if t_cut is None:
+            t_cut = stamp + 5.0
+        if t_cut <= stamp < t_cut + 1.5:
+            continue  # the bus is silent
+        u = rng.random()
+        if u < 0.01:
+            continue  # lost
+        if u < 0.02:
+            head, data = line.rsplit("#", 1)
+            flipped = f"{int(data[4:6], 16) ^ 0x10:02X}"
+            line = f"{head}#{data[:4]}{flipped}{data[6:]}"
+        out.append(line)
+        if u > 0.995:
+            out.append(line)  # repeated
+    dst.write_text("\n".join(out) + "\n")
+
+
+@pytest.mark.parametrize("name", [".mcap", "damaged", "j-turn"])
+def test_the_compiled_chain_gives_what_the_service_objects_give(
+    name: str, drive: dict, vehicle: Vehicle, tmp_path: Path
+) -> None:
+    """analyze's compiled chain against the live service's Python objects: every summary
+    figure and every per-cycle column the same, on a clean drive, on one with bus
+    trouble, and through a lift-off with every warning level."""
+    if name == "damaged":
+        path = tmp_path / "damaged.log"
+        _damaged_candump(drive[".log"], path)
+    elif name == "j-turn":
+        path = tmp_path / "j.mcap"
+        write_drive(get_scenario("j-turn").build(2, 8.0), vehicle, path)
+    else:
+        path = drive[name]
+    fast = analyze_drive(path, vehicle=vehicle)
+    slow = analyze_drive(path, vehicle=vehicle, compiled=False)
+    assert set(fast.summary["chain_us_per_cycle"]) == {"parse", "pipeline"}
+    assert set(slow.summary["chain_us_per_cycle"]) == {"estimator", "ttr", "warning"}
+    _same(fast.summary, slow.summary, name)
+    for f in dataclasses.fields(fast.series):
+        a, b = getattr(fast.series, f.name), getattr(slow.series, f.name)
+        if a is None or b is None:
+            assert a is None and b is None, f.name
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=f.name)
+    s = fast.summary
+    if name == "damaged":
+        assert s["bad_frames"] > 0
+    if name == "j-turn":
+        assert s["max_level"] == 3
