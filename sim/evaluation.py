@@ -16,7 +16,7 @@ Every scenario × every estimator, with sensor noise on, against the plant's tru
 * ``step_us``: wall time of the estimator's 10 ms cycle [µs]; ``chain_us`` of the
   whole chain (estimator, TTR, warning);
 * ``fn_rel_sigma`` / ``_max``: RMS wheel-load error over σ of the true load
-  (:func:`sim.metrics.fn_rel_sigma`);
+  (:func:`sim.metrics.fn_rel_sigma`; None for a wheel whose load does not vary);
 * ``fn_nrmse_output`` / ``_max``: the NRMSE against the truth at output time, the
   sample instant + the output latency (5 ms: :func:`sim.sensed.output_latency_s`);
 * ``ltr_band_rmse``, ``ltr_band_axle_rmse`` (3,), ``ltr_band_axle_rmse_high`` (3,):
@@ -93,8 +93,8 @@ class Score:
     step_us: float
     chain_us: float
     rolled_over: bool
-    fn_rel_sigma: list[float]
-    fn_rel_sigma_max: float
+    fn_rel_sigma: list[float | None]
+    fn_rel_sigma_max: float | None
     fn_nrmse_output: list[float]
     fn_nrmse_output_max: float
     ltr_band_rmse: float
@@ -205,8 +205,8 @@ def score(
         step_us=run.cost_us["estimator"],
         chain_us=sum(run.cost_us.values()),
         rolled_over=data.rolled_over,
-        fn_rel_sigma=[float(x) for x in rel],
-        fn_rel_sigma_max=float(rel.max()),
+        fn_rel_sigma=[_number(x) for x in rel],
+        fn_rel_sigma_max=None if np.isnan(rel).all() else float(np.nanmax(rel)),
         fn_nrmse_output=[float(x) for x in at_output],
         fn_nrmse_output_max=float(at_output.max()),
         ltr_band_rmse=band.vehicle_rmse,
@@ -216,6 +216,11 @@ def score(
         fn_floor_max=None if floor is None else float(floor.max()),
         floor_ratio=None if floor is None else float(nrmse.max() / floor.max()),
     )
+
+
+def _number(x: float) -> float | None:
+    """A figure for the JSON row: None where it is not defined (NaN)."""
+    return None if math.isnan(x) else float(x)
 
 
 def evaluate(
@@ -331,19 +336,25 @@ def summary(rows: list[Score]) -> dict[str, Any]:
     for est in sorted({r.estimator for r in rows}):
         mine = [r for r in rows if r.estimator == est]
         conv = [r.convergence_s for r in mine if r.convergence_s is not None]
-        ratios = [r.floor_ratio for r in mine if r.floor_ratio is not None]
-        high = [x for r in mine for x in r.ltr_band_axle_rmse_high if x is not None]
         out[est] = {
             "fn_nrmse_max": max(r.fn_nrmse_max for r in mine),
-            "fn_rel_sigma_max": max(r.fn_rel_sigma_max for r in mine),
+            "fn_rel_sigma_max": _worst(r.fn_rel_sigma_max for r in mine),
             "fn_nrmse_output_max": max(r.fn_nrmse_output_max for r in mine),
-            "floor_ratio_max": max(ratios) if ratios else None,
+            "floor_ratio_max": _worst(r.floor_ratio for r in mine),
             "ltr_rmse_max": max(r.ltr_rmse for r in mine),
             "ltr_band_rmse_max": max(r.ltr_band_rmse for r in mine),
             "ltr_band_axle_rmse_max": max(max(r.ltr_band_axle_rmse) for r in mine),
-            "ltr_band_axle_rmse_high_max": max(high) if high else None,
+            "ltr_band_axle_rmse_high_max": _worst(
+                x for r in mine for x in r.ltr_band_axle_rmse_high
+            ),
             "false_alarms": sum(r.false_alarms for r in mine),
             "convergence_s_max": max(conv) if conv else None,
             "step_us_median": float(np.median([r.step_us for r in mine])),
         }
     return out
+
+
+def _worst(values: Iterable[float | None]) -> float | None:
+    """The largest of the defined values (None if none is)."""
+    defined = [v for v in values if v is not None]
+    return max(defined) if defined else None

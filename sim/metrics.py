@@ -56,10 +56,12 @@ def _kept(data: EstimationData, after_s: float) -> np.ndarray:
 
 def fn_rel_sigma(est: LoadSeries, data: EstimationData, after_s: float = 1.0) -> np.ndarray:
     """RMS wheel-load error / σ of the true load over the cycles after ``after_s``
-    [s], per wheel (6,) [-]."""
+    [s], per wheel (6,) [-]; NaN for a wheel whose load does not vary (a flat road
+    driven straight: there is no dynamic load to explain)."""
     keep = _kept(data, after_s)
     true = data.truth.fn[keep]
-    return rms_over(est.fn[keep] - true, true.std(axis=0))
+    sigma = true.std(axis=0)
+    return rms_over(est.fn[keep] - true, np.where(sigma > 0.0, sigma, np.nan))
 
 
 def fn_nrmse_output(est: LoadSeries, data: EstimationData, after_s: float = 1.0) -> np.ndarray:

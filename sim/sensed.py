@@ -270,7 +270,8 @@ def _simulate_plant(
     chunks, fine_fn = [], []
     for fine in plant.run(inputs, duration_s, log_out=run_log):
         fine_fn.append(fine.fn)
-        chunks.append(PlantChunk(*(getattr(fine, f.name)[::sub] for f in fields(fine))))
+        # copies: views would keep every fine chunk alive until the end
+        chunks.append(PlantChunk(*(getattr(fine, f.name)[::sub].copy() for f in fields(fine))))
     chunk = concat_chunks(chunks)
     fn_fine = np.concatenate(fine_fn) if fine_fn else np.zeros((0, 6))
     idx = np.arange(len(chunk.t)) * sub + offset

@@ -68,6 +68,13 @@ def test_a_constant_bias_gives_bias_over_sigma(vehicle):
     np.testing.assert_allclose(fn_rel_sigma(_series(fn + bias), data), expected, rtol=1e-12)
 
 
+def test_a_load_that_does_not_vary_has_no_ratio(vehicle):
+    fn = np.full((300, 6), 3e4)
+    fn[:, 0] += np.arange(300.0)  # only wheel 0 varies
+    rel = fn_rel_sigma(_series(fn + 10.0), _data(vehicle, fn))
+    assert rel[0] == pytest.approx(10.0 / fn[100:, 0].std()) and np.isnan(rel[1:]).all()
+
+
 def test_one_cycle_late_on_a_sinusoid_gives_the_known_error(vehicle):
     """An estimate one cycle late on Fc + A·sin(2πft): RMS error √2·A·|sin(πfT)|;
     against the truth at output time L later, √2·A·|sin(πf(T + L))|."""

@@ -136,6 +136,10 @@ def _percent(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.2f}%"
 
 
+def _ratio(x: float | None, digits: int = 3) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
 def _print_read_against_floor(rows: list[Any]) -> None:
     """The figures of issue 11: against σ(Fn), at output time, the floor, the
     rollover band (2 Hz) of the vehicle LTR and the worst axle group's."""
@@ -144,11 +148,11 @@ def _print_read_against_floor(rows: list[Any]) -> None:
         f"{'x floor':>7s} {'LTR 2Hz':>8s} {'axle 2Hz':>8s} {'axle |LTR|>=.5':>14s}"
     )
     for r in rows:
-        ratio = "-" if r.floor_ratio is None else f"{r.floor_ratio:.2f}"
         high = [x for x in r.ltr_band_axle_rmse_high if x is not None]
         print(
-            f"{r.name:20s} {r.estimator:6s} {r.fn_rel_sigma_max:9.3f} "
-            f"{_percent(r.fn_nrmse_output_max):>9s} {_percent(r.fn_floor_max):>7s} {ratio:>7s} "
+            f"{r.name:20s} {r.estimator:6s} {_ratio(r.fn_rel_sigma_max):>9s} "
+            f"{_percent(r.fn_nrmse_output_max):>9s} {_percent(r.fn_floor_max):>7s} "
+            f"{_ratio(r.floor_ratio, 2):>7s} "
             f"{r.ltr_band_rmse:8.4f} {max(r.ltr_band_axle_rmse):8.4f} "
             f"{f'{max(high):.4f}' if high else '-':>14s}"
         )
