@@ -17,7 +17,9 @@ Raw CAN frames go on ``/can/rx`` and ``/can/tx`` as records made by
 bytes that were on the bus. The same frames may also go, in blocks, on the
 compact binary topics of :data:`RAW_TOPICS` (:func:`encode_frame_block`), which
 ``analyze`` reads 20-50 times faster than one JSON message per frame (CLI.md
-allows such a channel beside the JSON topics).
+allows such a channel beside the JSON topics). The simulator's ``/truth`` has a
+twin of the same kind, ``/truth_raw`` (:data:`COLUMN_TOPICS`,
+:func:`encode_columns`): a block of samples as columns.
 """
 
 import base64
@@ -396,3 +398,65 @@ def decode_frame_block(message: bytes) -> FrameBlock:
         dlc,
         data,
     )
+
+
+COLUMNS_ENCODING = "rollover.columns.v1"
+"""Message encoding of the column-block topics (no schema, as the raw-frame topics)."""
+COLUMN_TOPICS: dict[str, str] = {"/truth_raw": "/truth"}
+"""Column-block topic → its JSON twin: the same samples, one message per block of them
+(the simulator's truth: ``analyze`` scores against it without one JSON decode per
+sample; the JSON topic stays for Foxglove)."""
+_COLUMNS_HEAD = struct.Struct("<4sIH2x")  # magic, rows n, columns
+_COLUMN_HEAD = struct.Struct("<B1sH")  # name length [bytes], kind (f, i, b), width
+_COLUMNS_MAGIC = b"RCB1"
+_KINDS = {"f": "<f8", "i": "<i8", "b": "u1"}
+
+
+def encode_columns(columns: dict[str, np.ndarray]) -> bytes:
+    """One column-block message: a header (``RCB1``, n rows, k columns), then per column
+    its name, kind (``f`` float64, ``i`` int64, ``b`` bool) and width (values a row), then
+    the n × width values, little-endian. Every column has the same n rows."""
+    arrays = {name: np.asarray(a) for name, a in columns.items()}
+    sizes = {a.shape[0] if a.ndim else 0 for a in arrays.values()}
+    if len(sizes) != 1 or any(a.ndim not in (1, 2) for a in arrays.values()):
+        raise LogError(f"column block: columns of one row count, 1-D or 2-D, got {sizes}")
+    (n,) = sizes
+    parts = [_COLUMNS_HEAD.pack(_COLUMNS_MAGIC, n, len(arrays))]
+    for name, a in arrays.items():
+        kind = {"f": "f", "i": "i", "u": "i", "b": "b"}.get(a.dtype.kind)
+        if kind is None:
+            raise LogError(f"column block: {name} of dtype {a.dtype} cannot be stored")
+        key = name.encode()
+        width = 1 if a.ndim == 1 else a.shape[1]
+        parts += [_COLUMN_HEAD.pack(len(key), kind.encode(), width), key]
+        parts.append(np.ascontiguousarray(a, _KINDS[kind]).tobytes())
+    return b"".join(parts)
+
+
+def decode_columns(message: bytes) -> dict[str, np.ndarray]:
+    """The columns of one column-block message (:func:`encode_columns`): float64, int64
+    or bool arrays, (n,) or (n, width).
+
+    Raises :class:`LogError` for a message that is not a column block.
+    """
+    try:
+        magic, n, k = _COLUMNS_HEAD.unpack_from(message)
+        if magic != _COLUMNS_MAGIC:
+            raise LogError(f"not a column block (magic {magic!r})")
+        at = _COLUMNS_HEAD.size
+        out: dict[str, np.ndarray] = {}
+        for _ in range(k):
+            size, kind, width = _COLUMN_HEAD.unpack_from(message, at)
+            at += _COLUMN_HEAD.size
+            name = message[at : at + size].decode()
+            at += size
+            dtype = np.dtype(_KINDS[kind.decode()])
+            values = np.frombuffer(message, dtype, n * width, at)
+            at += values.nbytes
+            values = values.astype(bool) if kind == b"b" else values.astype(dtype.newbyteorder("="))
+            out[name] = values if width == 1 else values.reshape(n, width)
+    except (struct.error, ValueError, KeyError, UnicodeDecodeError) as exc:
+        raise LogError(f"damaged column block ({len(message)} bytes): {exc}") from exc
+    if at != len(message):
+        raise LogError(f"column block of {len(message)} bytes holds {at}")
+    return out

@@ -71,7 +71,13 @@ from service.params import Vehicle, load_vehicle
 from service.topics import frame_to_record
 from service.warning import LEVEL_NAMES
 from sim.frames import SensorFrameEncoder
-from sim.offline import make_parent, simulate_scenario, truth_messages, write_run_metadata
+from sim.offline import (
+    make_parent,
+    simulate_scenario,
+    truth_columns,
+    truth_messages,
+    write_run_metadata,
+)
 from sim.plant import PlantChunk
 from sim.scenarios import ScenarioRun, get_scenario
 from sim.sensors import SensorModel, SensorSpec, dbc_resolution
@@ -350,6 +356,9 @@ class LiveSimulator:
                 self._writer.write_encoded(
                     "/truth", [ns for ns, _ in truth], [encode_json(m) for _, m in truth]
                 )
+                if truth:
+                    raw_ns, raw = truth_columns(chunk)
+                    self._writer.write_encoded("/truth_raw", [raw_ns], [raw])
 
         sim = simulate_scenario(run, nominal, [sink])
         self._summary.simulated_s = sim.simulated_s

@@ -29,7 +29,7 @@ from service.drivelog import DriveLogWriter, encode_json
 from service.errors import LogError
 from service.model import ltr
 from service.params import Vehicle
-from service.topics import encode_frame_block, frame_to_record
+from service.topics import encode_columns, encode_frame_block, frame_to_record
 from sim.frames import SensorFrameEncoder, to_can_message
 from sim.plant import Plant, PlantChunk, RunLog
 from sim.scenarios import ScenarioRun
@@ -81,6 +81,28 @@ class SimSummary:
             "frames_by_message": self.frames_by_message,
             "saturated": self.saturated,
         }
+
+
+def truth_columns(c: PlantChunk) -> tuple[int, bytes]:
+    """(log time [ns] of its first sample, ``/truth_raw`` message): the chunk's truth as
+    one column block (:func:`service.topics.encode_columns`), the same numbers as its
+    ``/truth`` messages, with their log times."""
+    axles, veh = ltr(c.fn)
+    times = _times_ns(c.t)
+    columns = {
+        "log_time_ns": times,
+        "t": c.t,
+        "q": c.q,
+        "qd": c.qd,
+        "fn": c.fn,
+        "ltr_axles": axles,
+        "ltr_vehicle": veh,
+        "u": c.u,
+        "ay": c.ay,
+        "speed": c.speed,
+        "lifted": c.lifted,
+    }
+    return int(times[0]), encode_columns(columns)
 
 
 def truth_messages(c: PlantChunk) -> Iterator[tuple[int, dict[str, Any]]]:
@@ -239,6 +261,9 @@ class DriveRecorder:
         by_time = np.argsort(pending_ns, kind="stable")  # keeps the order of equal times
         truth_ns = _times_ns(chunk.t)
         truth_data = [encode_json(msg) for _, msg in truth_messages(chunk)]
+        if truth_ns.size:
+            raw_ns, raw = truth_columns(chunk)
+            self.drive_log.write_encoded("/truth_raw", [raw_ns], [raw])
         horizon_ns = truth_ns[-1] if truth_ns.size else -1
         k = int(np.searchsorted(pending_ns[by_time], horizon_ns, side="right"))
         due, later = by_time[:k], by_time[k:]

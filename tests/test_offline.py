@@ -62,3 +62,29 @@ def test_candump_log_holds_every_frame_once(vehicle, tmp_path):
 def test_no_output_is_an_error(vehicle):
     with pytest.raises(LogError, match="needs an MCAP file"):
         write_drive(get_scenario("straight-iso-c").build(1, 1.0), vehicle)
+
+
+def test_the_truth_twin_holds_the_json_truth(tmp_path) -> None:
+    """/truth_raw (one column block a chunk) gives every /truth field and log time exactly;
+    the reader uses it for /truth arrays, and a log without it still reads the JSON."""
+    from service.drivelog import DriveLogReader, DriveLogWriter
+    from service.params import load_vehicle
+
+    path = tmp_path / "d.mcap"
+    write_drive(get_scenario("pothole").build(1, 3.0), load_vehicle(), path)
+    fields = ["t", "q", "qd", "fn", "ltr_axles", "ltr_vehicle", "u", "ay", "speed", "lifted"]
+    with DriveLogReader(path) as r:
+        assert r.topics()["/truth_raw"] >= 1
+        twin = r.arrays("/truth", fields)
+        messages = list(r.messages(["/truth"]))
+    json_only = tmp_path / "json.mcap"
+    with DriveLogWriter(json_only) as w:
+        for _, ns, m in messages:
+            w.write("/truth", ns, m)
+    with DriveLogReader(json_only) as r:
+        assert "/truth_raw" not in r.topics()
+        ref = r.arrays("/truth", fields)
+    assert len(ref["t"]) == len(messages) == 300
+    for key in ["log_time_ns", *fields]:
+        np.testing.assert_array_equal(twin[key], ref[key], err_msg=key)
+        assert twin[key].dtype == ref[key].dtype, key

@@ -13,7 +13,9 @@ from service.topics import (
     JSON_SCHEMA_DIALECT,
     TOPICS,
     FrameBlock,
+    decode_columns,
     decode_frame_block,
+    encode_columns,
     encode_frame_block,
     estimate_message,
     frame_to_record,
@@ -106,3 +108,27 @@ def test_bad_frame_records_raise_the_log_error(record):
 def test_a_message_that_is_no_frame_block_raises_the_log_error(junk):
     with pytest.raises(LogError):
         decode_frame_block(junk)
+
+
+def test_column_blocks_round_trip_and_reject_damage() -> None:
+    rng = np.random.default_rng(2)
+    columns = {
+        "log_time_ns": np.arange(5, dtype=np.int64) * 10_000_000,
+        "t": rng.normal(size=5),
+        "fn": rng.normal(size=(5, 6)),
+        "lifted": rng.random((5, 6)) > 0.5,
+    }
+    columns["t"][2] = np.nan
+    block = encode_columns(columns)
+    back = decode_columns(block)
+    assert list(back) == list(columns)
+    for key, value in columns.items():
+        np.testing.assert_array_equal(back[key], value)
+        assert back[key].dtype == value.dtype and back[key].shape == value.shape
+    for bad in (block[:-1], block + b"x", b"RFB1" + block[4:], block[:3]):
+        with pytest.raises(LogError):
+            decode_columns(bad)
+    with pytest.raises(LogError, match="row count"):
+        encode_columns({"a": np.zeros(3), "b": np.zeros(4)})
+    with pytest.raises(LogError, match="cannot be stored"):
+        encode_columns({"a": np.array(["x"])})

@@ -29,9 +29,11 @@ from service.drivelog.chunks import CorruptChunk, chunk_messages, decompress, in
 from service.drivelog.records import DATA_END, FOOTER, KNOWN_OPCODES, MAGIC, RECORD
 from service.errors import LogError
 from service.topics import (
+    COLUMN_TOPICS,
     RAW_TOPICS,
     TOPICS,
     FrameBlock,
+    decode_columns,
     decode_frame_block,
 )
 
@@ -79,6 +81,7 @@ class DriveLogReader:
             self._file.close()
             raise
         self.finished = self._summary is not None
+        self._scanned_topics: dict[str, int] | None = None
 
     def __enter__(self) -> Self:
         return self
@@ -100,10 +103,11 @@ class DriveLogReader:
     ) -> Iterator[tuple[str, int, dict[str, Any]]]:
         """Yield ``(topic, log_time_ns, message)`` for every JSON message (on ``topics``, if
         given); the binary raw-frame topics are read with :meth:`frame_blocks`."""
-        wanted = [t for t in topics if t not in RAW_TOPICS] if topics is not None else None
+        binary = RAW_TOPICS.keys() | COLUMN_TOPICS.keys()
+        wanted = [t for t in topics if t not in binary] if topics is not None else None
         for batch in self._chunks(wanted):
             for topic, log_time, data in batch:
-                if topic not in RAW_TOPICS:
+                if topic not in binary:
                     yield topic, log_time, orjson.loads(data)
 
     def frame_blocks(self, topic: str) -> Iterator[FrameBlock]:
@@ -141,11 +145,13 @@ class DriveLogReader:
     def topics(self) -> dict[str, int]:
         """Topic → number of messages (a salvaged file is scanned, without JSON decoding)."""
         if self._summary is None:
-            counts: dict[str, int] = {}
-            for batch in self._chunks(None):
-                for topic, _, _ in batch:
-                    counts[topic] = counts.get(topic, 0) + 1
-            return counts
+            if self._scanned_topics is None:  # one scan (and one salvage warning) per reader
+                counts: dict[str, int] = {}
+                for batch in self._chunks(None):
+                    for topic, _, _ in batch:
+                        counts[topic] = counts.get(topic, 0) + 1
+                self._scanned_topics = counts
+            return dict(self._scanned_topics)
         stats = self._summary.statistics
         per_channel = stats.channel_message_counts if stats else {}
         return {ch.topic: per_channel.get(ch.id, 0) for ch in self._summary.channels.values()}
@@ -209,8 +215,14 @@ class DriveLogReader:
         return out
 
     def array_blocks(self, topic: str, fields: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:
-        """:meth:`arrays`, one chunk at a time (streaming: memory bounded by a chunk)."""
+        """:meth:`arrays`, one chunk at a time (streaming: memory bounded by a chunk); from
+        the topic's column-block twin (:data:`service.topics.COLUMN_TOPICS`) when the file
+        has one, one block per twin message."""
         layout = self._layout(topic, fields)
+        twin = next((raw for raw, json_topic in COLUMN_TOPICS.items() if json_topic == topic), None)
+        if twin is not None and self.topics().get(twin, 0) > 0:
+            yield from self._column_blocks(twin, layout)
+            return
         for batch in self._chunks([topic]):
             times = np.array([log_time for _, log_time, _ in batch], dtype=np.int64)
             decoded = orjson.loads(b"[" + b",".join(data for _, _, data in batch) + b"]")
@@ -225,6 +237,24 @@ class DriveLogReader:
                 except (ValueError, TypeError) as exc:
                     raise LogError(f"{self.path}: {topic} field {field!r}: {exc}") from exc
             yield block
+
+    def _column_blocks(
+        self, twin: str, layout: dict[str, tuple[type, tuple[int, ...]]]
+    ) -> Iterator[dict[str, np.ndarray]]:
+        """The fields of ``layout`` from the column blocks of ``twin``."""
+        for batch in self._chunks([twin]):
+            for _, _, data in batch:
+                columns = decode_columns(data)
+                try:
+                    block = {"log_time_ns": columns["log_time_ns"].astype(np.int64)}
+                    n = block["log_time_ns"].shape[0]
+                    for field, (dtype, shape) in layout.items():
+                        block[field] = columns[field].astype(dtype).reshape(n, *shape)
+                except KeyError as exc:
+                    raise LogError(f"{self.path}: a {twin} block lacks column {exc}") from exc
+                except ValueError as exc:
+                    raise LogError(f"{self.path}: {twin} block: {exc}") from exc
+                yield block
 
     def _layout(self, topic: str, fields: Sequence[str]) -> dict[str, tuple[type, tuple[int, ...]]]:
         """dtype and per-message shape of each field of ``topic`` (from its schema)."""

@@ -17,6 +17,8 @@ from service.drivelog.mcapfile import ChunkedMcapFile
 from service.drivelog.records import COMPRESSIONS, BadLogTime, Compression, encode_json
 from service.errors import LogError
 from service.topics import (
+    COLUMN_TOPICS,
+    COLUMNS_ENCODING,
     MESSAGE_ENCODING,
     RAW_FRAME_ENCODING,
     RAW_TOPICS,
@@ -25,6 +27,8 @@ from service.topics import (
 )
 
 logger = logging.getLogger(__name__)
+
+COLUMN_ENCODINGS = dict.fromkeys(COLUMN_TOPICS, COLUMNS_ENCODING)
 
 
 class DriveLogWriter:
@@ -258,13 +262,14 @@ class DriveLogWriter:
 
     def _register(self, topic: str) -> int:
         """Register the schema (once per schema) and the channel of ``topic``; lock held."""
-        if topic in RAW_TOPICS:  # binary blocks, no schema (schema id 0)
-            channel_id = self._mcap.register_channel(topic, RAW_FRAME_ENCODING, 0)
+        binary = RAW_FRAME_ENCODING if topic in RAW_TOPICS else COLUMN_ENCODINGS.get(topic)
+        if binary is not None:  # binary blocks, no schema (schema id 0)
+            channel_id = self._mcap.register_channel(topic, binary, 0)
             self._channels[topic] = channel_id
             return channel_id
         spec = TOPICS.get(topic)
         if spec is None:
-            known = [*TOPICS, *RAW_TOPICS]
+            known = [*TOPICS, *RAW_TOPICS, *COLUMN_TOPICS]
             raise LogError(f"{self.path}: unknown drive log topic {topic!r}; known: {known}")
         schema_id = self._schemas.get(spec.schema_name)
         if schema_id is None:
