@@ -28,6 +28,7 @@ from sim.scenarios import get_scenario
 
 DRIVES = {
     "ramp-turn": 30.0,  # Caution, Warning, Critical, then a lift-off at 29.2 s
+    "j-turn": 15.0,  # rolls over at 3.4 s: groups lifted together (ties of |LTR| = 1)
     "double-lane-change": 20.0,  # every level, and step-downs through hold and release
     "lane-change": 20.0,
     "pothole": 20.0,
@@ -143,6 +144,9 @@ def test_equal_to_the_live_chain_on_simulated_drives(vehicle, drives, name):
         assert (np.diff(want.level) < 0).any()  # step-downs (hold and release)
     if name == "ramp-turn":
         assert (want.fn == 0.0).any()  # a lifted wheel
+    if name == "j-turn":  # the critical axle is the first of equal |LTR|
+        mags = np.abs(want.ltr_axles[want.valid])
+        assert ((mags == mags.max(axis=1, keepdims=True)).sum(axis=1) > 1).any()
 
 
 def edited(drives, edit) -> Cycles:
@@ -153,6 +157,7 @@ def edited(drives, edit) -> Cycles:
 
 def test_missing_signals_and_the_missing_cycles_rule(vehicle, drives):
     def edit(c: Cycles) -> None:
+        c.q[:4, 2] = np.nan  # the observer starts from the first complete measurement
         c.q[300:302, 3] = np.nan  # two dropped entries: predicted through, still valid
         c.q[500 : 500 + MISSING_CYCLES + 3, :] = np.nan  # a run: invalid from its third cycle
         c.ay_meas[800:805] = np.nan
@@ -162,6 +167,7 @@ def test_missing_signals_and_the_missing_cycles_rule(vehicle, drives):
     pipe, results = reference(vehicle, cycles)
     want = expected(results)
     assert want.valid[301] and not want.valid[502] and not want.valid[803]
+    assert want.q[3, 0] == 0.0 and want.q[4, 0] == cycles.q[4, 0]  # held zeros, then started
     fast, got = run_fast(vehicle, cycles)
     assert_same(got, want)
     assert fast.missing == pipe.estimator.missing > 0
@@ -175,6 +181,17 @@ def test_stale_inputs_make_the_estimate_invalid(vehicle, drives):
     _, results = reference(vehicle, cycles)
     want = expected(results)
     assert not want.valid[330:400].any() and (want.axle[330:400] == 3).all()
+    assert_same(run_fast(vehicle, cycles)[1], want)
+
+
+def test_a_drive_starting_in_a_manoeuvre(vehicle, drives):
+    """The trend filters start at a high |LTR| with an uncertain rate; the inputs stale at
+    first, so that the TTR is the trend's."""
+    cycles = Cycles(*(x[340:] for x in drives["double-lane-change"][0].copy().args()))
+    cycles.fresh[:60] = False
+    _, results = reference(vehicle, cycles)
+    want = expected(results)
+    assert np.isfinite(want.ttr[:60]).any() and not want.valid[:60].any()
     assert_same(run_fast(vehicle, cycles)[1], want)
 
 
@@ -212,6 +229,51 @@ def test_divergences_reset_and_are_logged_like_the_live_chain(vehicle, drives, c
     assert_same(got, want)
     assert fast.divergences == pipe.divergences
     assert got_logs == want_logs and len(want_logs) == 2  # 1200 is within 10 s of 400
+
+
+OTHER_SETTINGS = {
+    "lax": (
+        {"substeps": 4, "road_bw": 0.0, "max_gap_s": 0.1},
+        {"min_hold_s": 0.2, "release_s": 0.0, "ltr_hysteresis": 0.1},
+        {"model_every": 3, "screen_overshoot": 0.5},
+    ),
+    "hold": (
+        {"converge_s": 0.2},
+        {"critical_ttr_s": 1.0, "ttr_hysteresis": 0.3},
+        {"model_every": 2, "ay_rate_hold": False, "trend_min_ltr": 0.2, "horizon_s": 2.0},
+    ),
+}
+"""[observer], [warning] and [warning.ttr] keys other than the vehicle file's: no road
+model, fewer sub-steps, a shorter gap, a decimated (aged) model TTR, a lax screen, no
+a_y rate, other thresholds, hold and release."""
+
+
+@pytest.mark.parametrize("name", list(OTHER_SETTINGS))
+def test_equal_under_other_settings_of_the_vehicle_file(vehicle, drives, name):
+    observer, warning, ttr = OTHER_SETTINGS[name]
+    sections = dict(vehicle.sections)
+    sections["observer"] = {**sections["observer"], **observer}
+    sections["warning"] = {
+        **sections["warning"],
+        **warning,
+        "ttr": {**sections["warning"]["ttr"], **ttr},
+    }
+    other = replace(vehicle, sections=sections)
+
+    def edit(c: Cycles) -> None:
+        c.fresh[330:400] = False  # invalid in a Critical phase: the model TTR forgotten
+        c.t[600:] += 0.15 - c.dt[600]
+        c.dt[600] = 0.15
+
+    cycles = edited(drives, edit)
+    _, results = reference(other, cycles)
+    want = expected(results)
+    assert (np.diff(want.level) < 0).any()
+    default = expected(reference(vehicle, cycles)[1])
+    for column in ("ttr", "valid", "level"):
+        a, b = getattr(want, column), getattr(default, column)
+        assert not np.array_equal(a, b, equal_nan=True), column
+    assert_same(run_fast(other, cycles)[1], want)
 
 
 def test_results_do_not_depend_on_the_block_cuts(vehicle, drives):
