@@ -51,14 +51,20 @@ class TruthCursor:
         """Truth wheel loads (n, 6) [N] and lift-off flags (n, 6) of the cycles opened at
         ``opened_s`` (n,) [s] (increasing); NaN / False where no sample precedes."""
         last = float(opened_s[-1]) if opened_s.size else -math.inf
-        while not self._done and (self._t.size == 0 or self._t[-1] <= last):
+        parts = []
+        newest = self._t[-1] if self._t.size else -math.inf
+        while not self._done and newest <= last:
             block = next(self._blocks, None)
             if block is None:
                 self._done = True
                 break
-            self._t = np.concatenate([self._t, block["t"]])
-            self._fn = np.concatenate([self._fn, block["fn"]])
-            self._lifted = np.concatenate([self._lifted, block["lifted"]])
+            parts.append(block)
+            if block["t"].size:
+                newest = float(block["t"][-1])
+        if parts:  # one concatenation per call, not one per truth block
+            self._t = np.concatenate([self._t, *(b["t"] for b in parts)])
+            self._fn = np.concatenate([self._fn, *(b["fn"] for b in parts)])
+            self._lifted = np.concatenate([self._lifted, *(b["lifted"] for b in parts)])
         k = np.searchsorted(self._t, opened_s + 1e-9, side="right") - 1
         ok = k >= 0
         kk = np.maximum(k, 0)
