@@ -7,7 +7,8 @@ A compiled twin of ``Replay._inputs`` → :func:`service.cycle.replay` →
 by :mod:`service.analysis.fast_cycles` from the codec and the live parser, never
 written here; the rules themselves (the order of the checks, the state machines)
 follow the Python code line by line, and ``tests/test_fast_cycles.py`` proves the
-two equal.
+two equal. The helpers are inlined into :func:`run_block` (``inline="always"``): a
+call that passes a dozen arrays costs more than the frame's checks.
 
 Array layouts (column indices are the constants below): ``msg_i`` (m, MI_N) int64
 message tables; ``seq`` (m, 15) the E2E counter-step table
@@ -80,7 +81,7 @@ INITIAL = 2
 COUNTER_MODULO = 15
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pgn_of(can_id: int) -> int:
     """:func:`service.can.j1939.pgn_of`: priority, source address (and PDU1 destination)
     masked."""
@@ -90,7 +91,7 @@ def pgn_of(can_id: int) -> int:
     return pgn
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _bits(x: int) -> int:
     n = 0
     while x:
@@ -99,7 +100,7 @@ def _bits(x: int) -> int:
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _advance(m_i: np.ndarray, i: int, window: np.ndarray) -> bool:
     """:meth:`E2EStateMachine._advance` of message ``i``; returns whether it is valid."""
     if m_i[i, MS_SEEN] < window[W_SIZE]:
@@ -123,7 +124,7 @@ def _advance(m_i: np.ndarray, i: int, window: np.ndarray) -> bool:
     return state == VALID
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _fail(m_i: np.ndarray, i: int, window: np.ndarray) -> None:
     """A rejected frame of message ``i``: :meth:`E2EStateMachine.error`, then the
     parser's ``_fail`` (valid → invalid)."""
@@ -133,7 +134,7 @@ def _fail(m_i: np.ndarray, i: int, window: np.ndarray) -> None:
         m_i[i, MS_INVALIDATED] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _ok(m_i: np.ndarray, i: int, window: np.ndarray) -> None:
     """An accepted frame of message ``i``: :meth:`E2EStateMachine.ok`, then the
     parser's "valid again"."""
@@ -149,7 +150,7 @@ def _ok(m_i: np.ndarray, i: int, window: np.ndarray) -> None:
         m_i[i, MS_REVALIDATED] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _check_timeouts(
     now: float,
     g_f: np.ndarray,
@@ -172,7 +173,7 @@ def _check_timeouts(
             m_i[i, MS_TIMEOUTS] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _resolve(can_id: int, msg_i: np.ndarray) -> int:
     """The tracked message of an identifier (-1: none), as ``FrameParser._resolve`` with
     any source address accepted."""
@@ -185,7 +186,7 @@ def _resolve(can_id: int, msg_i: np.ndarray) -> int:
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _decode(
     i: int,
     row: np.ndarray,
@@ -209,7 +210,7 @@ def _decode(
             held[s] = np.nan
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _update(
     t: float,
     i: int,
@@ -279,7 +280,7 @@ def _update(
     _ok(m_i, i, window)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _close(
     opened: float,
     t: float,
@@ -332,7 +333,7 @@ def _close(
     return k + 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def expire(
     now: float,
     k: int,
@@ -410,7 +411,7 @@ def run_block(
                 continue
         tf = t[f]
         finite = tf - tf == 0.0
-        if finite:
+        if finite and tf > g_f[GF_OPENED] + scal[SC_DEADLINE]:  # saves the call; NaN: none open
             k = expire(
                 tf, k, msg_i, timeout, factor, inputs, scal, g_f, g_i, m_f, m_i, held,
                 out_f, out_q, out_b, out_fresh, out_by,
