@@ -6,8 +6,9 @@ decoded measurements that eval's estimators see (:class:`service.estimator.Measu
 bias, quantisation, latency and dropouts included) of cycles k, k−1, …, k−taps+1 —
 the group's two levels q_2j, q_2j+1 [m], heave z [m], roll θ [rad] and the lateral
 specific force a_y,meas [m/s²] — and a constant: a multi-input FIR of ``taps``
-samples (:data:`TAPS`, 0.32 s), one per wheel. Missing values are held from the
-cycle before (as the parser holds them); cycles before the first are the first.
+samples (:data:`TAPS`, 0.64 s), one per wheel (the group's two fitted together).
+Missing values are held from the cycle before (as the parser holds them); cycles
+before the first are the first.
 
 **Fit**: ordinary least squares of the true wheel load at the sample instant t_k
 on those regressors, over the cycles after ``after_s`` of runs of the same
@@ -18,11 +19,19 @@ constant (the zero-weight FIR), and the held-out seed shows how much of that is
 fitted noise.
 
 Why these regressors and this length: the level pair carries the wheel's
-suspension force and (twice differenced) its inertial force; z and θ carry the
-body side of the suspension; a_y the lateral load transfer. The sweep
-(:func:`floor_study`, ``eval --floor-study``) shows that past 32 taps a longer FIR
-changes the floor by well under a tenth of a point, and which regressor groups
-matter (each left out in turn).
+suspension force and (differenced) its inertial force, and the axle's roll; z and θ
+the body side of the suspension; a_y the lateral load transfer. ``eval
+--floor-study`` (:func:`floor_study`) fits every length of :data:`SWEEP_TAPS` and
+leaves regressor groups out. Measured (seed 1, worst wheel, straight-iso-c /
+lane-change / pothole / measured-road): 1 tap 12.7 / 6.4 / 6.5 / 8.4 %, 4 taps
+8.9 / 5.0 / 4.8 / 6.1 %, 32 taps 8.7 / 5.0 / 4.8 / 6.0 %, 64 taps 8.2 / 4.8 / 4.6 /
+5.8 %, 96 and 128 taps within ±0.3 points of 64 (the 20 s runs begin to overfit:
+lane-change 4.9 and 5.0 %). The step from 32 to 48-64 taps is the drive and
+trailer groups' (the steer group gains nothing), and only with z and θ (levels
+only: 8.9 % at 32 and 64 taps on straight-iso-c): the body's motion of 0.3-0.6 s
+ago, consistent with the body carrying the road that the steer axle met (3.8 m
+ahead of the drive group, 11 m of the trailer group). No cache: the fits and their
+training runs cost about 30 s of a full ``eval``.
 """
 
 from __future__ import annotations
