@@ -14,10 +14,10 @@ Alignment: the sensors of one cycle all sample the plant at t_k and send ``laten
 later; the cycle opens with those frames at t_k + latency [s] and its measurement is
 read when the last of them arrives (or by the cycle deadline when one was dropped);
 the truth is at t_k. The truth at *output time* (:attr:`EstimationData.fn_output`)
-is the plant at t_k + :func:`output_latency_s`: when that cycle's estimate leaves.
-A dropped frame leaves its message's last values in place (the
-parser never invents values); ``fresh`` is False while a needed message is stale
-(three cycles missed) or invalid (E2E window), as in the service.
+is the plant at t_k + :func:`output_latency_s`, when that cycle's estimate leaves.
+A dropped frame leaves its message's last values in place (the parser never
+invents values); ``fresh`` is False while a needed message is stale (three cycles
+missed) or invalid (E2E window), as in the service.
 
 Typical use::
 
@@ -237,10 +237,7 @@ def simulate(
     actual = run.actual_vehicle(nominal)
     latency = output_latency_s(spec)
     chunk, fn_output, run_log = _simulate_plant(
-        Plant(actual, sample_hz=_output_grid(latency)[0] / CYCLE),
-        run.inputs(nominal),
-        run.duration_s,
-        latency,
+        actual, run.inputs(nominal), run.duration_s, latency
     )
     db = load_database()
     sensors = SensorModel(
@@ -259,13 +256,14 @@ def simulate(
 
 
 def _simulate_plant(
-    plant: Plant, inputs: InputSource, duration_s: float, latency_s: float
+    actual: Vehicle, inputs: InputSource, duration_s: float, latency_s: float
 ) -> tuple[PlantChunk, np.ndarray, RunLog]:
-    """The plant at the sensor cycle (every ``sub``-th sample of ``plant``, which
-    runs at ``sub`` samples per cycle) and its wheel loads ``latency_s`` [s] later
-    (n, 6) [N], NaN past the end; chunk by chunk, so that only the wheel loads are
-    kept at the finer rate."""
+    """The plant of vehicle ``actual`` sampled at the sensor cycle, and its wheel
+    loads ``latency_s`` [s] later (n, 6) [N], NaN past the end. The plant is sampled
+    ``sub`` times a cycle (:func:`_output_grid`) and decimated chunk by chunk, so
+    that only the wheel loads are kept at the finer rate."""
     sub, offset = _output_grid(latency_s)
+    plant = Plant(actual, sample_hz=sub / CYCLE)
     run_log = RunLog()
     chunks, fine_fn = [], []
     for fine in plant.run(inputs, duration_s, log_out=run_log):
