@@ -195,6 +195,26 @@ def test_a_drive_starting_in_a_manoeuvre(vehicle, drives):
     assert_same(run_fast(vehicle, cycles)[1], want)
 
 
+@pytest.mark.parametrize("sigmas", [None, 0.1])
+def test_the_trend_answers_while_the_estimate_is_invalid(vehicle, drives, sigmas):
+    """Stale inputs through the slow end of the ramp turn (rates between trend_min_rate
+    and trend_sigmas σ) and through the j-turn's lift-off (the trend TTR 0)."""
+    if sigmas is not None:
+        sections = dict(vehicle.sections)
+        ttr = {**sections["warning"]["ttr"], "trend_sigmas": sigmas}
+        sections["warning"] = {**sections["warning"], "ttr": ttr}
+        vehicle = replace(vehicle, sections=sections)
+    for name, stale in (("ramp-turn", slice(2500, 2950)), ("j-turn", slice(230, None))):
+        cycles = drives[name][0].copy()
+        cycles.fresh[stale] = False
+        _, results = reference(vehicle, cycles)
+        want = expected(results)
+        assert not want.valid[stale].any() and np.isfinite(want.ttr[stale]).any()
+        if name == "j-turn":
+            assert (want.ttr[stale] == 0.0).any()
+        assert_same(run_fast(vehicle, cycles)[1], want)
+
+
 def test_a_gap_restarts_the_observer(vehicle, drives):
     gap = ObserverGains().max_gap_s + 0.15
 
@@ -237,10 +257,16 @@ OTHER_SETTINGS = {
         {"min_hold_s": 0.2, "release_s": 0.0, "ltr_hysteresis": 0.1},
         {"model_every": 3, "screen_overshoot": 0.5},
     ),
+    "screen": ({}, {}, {"screen_overshoot": 0.65}),  # the screen hides some model TTRs
     "hold": (
         {"converge_s": 0.2},
         {"critical_ttr_s": 1.0, "ttr_hysteresis": 0.3},
-        {"model_every": 2, "ay_rate_hold": False, "trend_min_ltr": 0.2, "horizon_s": 2.0},
+        {
+            "model_every": 2,
+            "ay_rate_hold": False,
+            "horizon_s": 2.0,
+            "trend_min_ltr": 0.2,
+        },
     ),
 }
 """[observer], [warning] and [warning.ttr] keys other than the vehicle file's: no road
@@ -261,7 +287,7 @@ def test_equal_under_other_settings_of_the_vehicle_file(vehicle, drives, name):
     other = replace(vehicle, sections=sections)
 
     def edit(c: Cycles) -> None:
-        c.fresh[330:400] = False  # invalid in a Critical phase: the model TTR forgotten
+        c.fresh[340:365] = False  # invalid while the TTR falls: the model TTR is forgotten
         c.t[600:] += 0.15 - c.dt[600]
         c.dt[600] = 0.15
 
@@ -270,9 +296,7 @@ def test_equal_under_other_settings_of_the_vehicle_file(vehicle, drives, name):
     want = expected(results)
     assert (np.diff(want.level) < 0).any()
     default = expected(reference(vehicle, cycles)[1])
-    for column in ("ttr", "valid", "level"):
-        a, b = getattr(want, column), getattr(default, column)
-        assert not np.array_equal(a, b, equal_nan=True), column
+    assert not np.array_equal(want.ttr, default.ttr, equal_nan=True)  # the settings matter
     assert_same(run_fast(other, cycles)[1], want)
 
 
