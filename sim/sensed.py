@@ -261,21 +261,25 @@ def _simulate_plant(
     """The plant of vehicle ``actual`` sampled at the sensor cycle, and its wheel
     loads ``latency_s`` [s] later (n, 6) [N], NaN past the end. The plant is sampled
     ``sub`` times a cycle (:func:`_output_grid`) and decimated chunk by chunk, so
-    that only the wheel loads are kept at the finer rate."""
+    that nothing is kept at the finer rate."""
     sub, offset = _output_grid(latency_s)
     plant = Plant(actual, sample_hz=sub / CYCLE)
     run_log = RunLog()
-    chunks, fine_fn = [], []
+    chunks, picked = [], []
+    start = 0  # index of the chunk's first fine sample in the run
     for fine in plant.run(inputs, duration_s, log_out=run_log):
-        fine_fn.append(fine.fn)
         # copies: views would keep every fine chunk alive until the end
         chunks.append(PlantChunk(*(getattr(fine, f.name)[::sub].copy() for f in fields(fine))))
+        # the cycles k whose output time, fine sample k·sub + offset, is in this chunk
+        first = max(0, -(-(start - offset) // sub))
+        ks = np.arange(first, (start + len(fine.t) - offset - 1) // sub + 1)
+        picked.append((ks, fine.fn[ks * sub + offset - start].copy()))
+        start += len(fine.t)
     chunk = concat_chunks(chunks)
-    fn_fine = np.concatenate(fine_fn) if fine_fn else np.zeros((0, 6))
-    idx = np.arange(len(chunk.t)) * sub + offset
     fn_output = np.full((len(chunk.t), 6), np.nan)
-    inside = idx < len(fn_fine)
-    fn_output[inside] = fn_fine[idx[inside]]
+    for ks, fn in picked:
+        inside = ks < len(chunk.t)
+        fn_output[ks[inside]] = fn[inside]
     return chunk, fn_output, run_log
 
 

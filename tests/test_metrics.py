@@ -165,11 +165,12 @@ def test_rms_over_skips_missing_rows():
 def test_truth_at_output_time_is_the_plant_latency_later():
     """With a 10 ms latency the truth at output time is the next cycle's truth; the
     plant is the same whatever the sensors' latency, and 5 ms lies between."""
-    one = simulate("pothole", 1, 3.0, spec=replace(SensorSpec(), latency_s=CYCLE))
+    # 12 s: across the plant's 10 s chunks
+    one = simulate("pothole", 1, 12.0, spec=replace(SensorSpec(), latency_s=CYCLE))
     assert one.output_latency_s == CYCLE
     np.testing.assert_array_equal(one.fn_output[:-1], one.truth.fn[1:])
     assert np.isnan(one.fn_output[-1]).all()
-    half = simulate("pothole", 1, 3.0)
+    half = simulate("pothole", 1, 12.0)
     assert half.output_latency_s == 0.005
     np.testing.assert_array_equal(half.truth.fn, one.truth.fn)
     before, after, out = one.truth.fn[:-1], one.truth.fn[1:], half.fn_output[:-1]
