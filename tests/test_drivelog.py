@@ -902,3 +902,44 @@ def test_a_failed_run_leaves_an_unfinished_log_with_its_messages(
         assert not reader.finished
         assert list(reader.messages()) == messages
     assert "salvaged" in caplog.text
+
+
+def test_binary_topics_get_chunks_of_their_own(tmp_path: Path) -> None:
+    """Raw-frame and column blocks never share a chunk with JSON messages (analyze reads
+    only them), and every message still comes back in the order written."""
+    from service.topics import encode_columns, encode_frame_block
+
+    path = tmp_path / "mixed.mcap"
+    json_messages = sample_messages(40)
+    written = []
+    with DriveLogWriter(path, chunk_size=64 * 1024) as log:
+        for k in range(0, 40, 10):
+            t = np.arange(k, k + 10) * 0.01
+            frames = encode_frame_block(
+                t, [0x18FF1000] * 10, [True] * 10, [False] * 10, [b"\0" * 8] * 10
+            )
+            truth = encode_columns({"log_time_ns": (t * 1e9).astype(np.int64), "t": t})
+            log.write_encoded(["/can/tx_raw", "/truth_raw"], [k, k], [frames, truth])
+            batch = json_messages[k : k + 10]
+            log.write_many(batch)
+            written += [("/can/tx_raw", k), ("/truth_raw", k)] + [(m[0], m[1]) for m in batch]
+    binary = {"/can/tx_raw", "/truth_raw"}
+    kinds = []
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        topic_of = {c.id: c.topic for c in summary.channels.values()}
+        for index in sorted(summary.chunk_indexes, key=lambda i: i.chunk_start_offset):
+            f.seek(index.chunk_start_offset + 9)
+            chunk = Chunk.read(ReadDataStream(f))
+            topics = {
+                topic_of[r.channel_id] for r in breakup_chunk(chunk) if isinstance(r, Message)
+            }
+            assert topics <= binary or not topics & binary, topics
+            kinds.append(bool(topics & binary))
+        f.seek(0)
+        order = [
+            (ch.topic, m.log_time)
+            for _, ch, m in make_reader(f).iter_messages(log_time_order=False)
+        ]
+    assert order == written
+    assert kinds.count(True) == 4 and kinds.count(False) >= 4

@@ -76,6 +76,10 @@ class DriveLogWriter:
         self._mcap = ChunkedMcapFile(self._file, compression, profile, library)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self._binary_ids: set[int] = set()
+        """Channels of the binary topics (raw frames, column blocks)."""
+        self._chunk_binary = False
+        """The open chunk holds binary messages (else JSON ones)."""
         self._unsynced = False  # bytes handed to the OS but not yet fsynced
         self._closed = False
         self._error: OSError | None = None  # raised from the sync thread
@@ -172,10 +176,18 @@ class DriveLogWriter:
             except LogError as exc:
                 error = exc  # the messages before it are written
             done = 0
+            binary = self._binary_ids
             while done < len(channel_ids):
+                kind = channel_ids[done] in binary
+                if self._mcap.chunk_messages and kind != self._chunk_binary:
+                    self._end_chunk()  # binary topics in chunks of their own (module docstring)
+                self._chunk_binary = kind
+                run = done + 1
+                while run < len(channel_ids) and (channel_ids[run] in binary) == kind:
+                    run += 1
                 try:
                     done = self._mcap.add_messages(
-                        channel_ids, log_times_ns, data, done, self._chunk_size
+                        channel_ids[:run], log_times_ns, data, done, self._chunk_size
                     )
                 except BadLogTime as exc:
                     channel_id, bad = exc.args
@@ -266,6 +278,7 @@ class DriveLogWriter:
         if binary is not None:  # binary blocks, no schema (schema id 0)
             channel_id = self._mcap.register_channel(topic, binary, 0)
             self._channels[topic] = channel_id
+            self._binary_ids.add(channel_id)
             return channel_id
         spec = TOPICS.get(topic)
         if spec is None:
