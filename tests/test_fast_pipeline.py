@@ -52,6 +52,7 @@ class Cycles:
         return tuple(getattr(self, f.name)[a:b] for f in fields(self))
 
     def copy(self) -> Cycles:
+        """A deep copy (to edit)."""
         return Cycles(*(np.array(x) for x in self.args()))
 
     def measurements(self) -> list[tuple[Measurement, float]]:
@@ -150,6 +151,7 @@ def test_equal_to_the_live_chain_on_simulated_drives(vehicle, drives, name):
 
 
 def edited(drives, edit) -> Cycles:
+    """The double lane change's cycles, changed in place by edit."""
     cycles = drives["double-lane-change"][0].copy()
     edit(cycles)
     return cycles
