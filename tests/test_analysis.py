@@ -17,6 +17,7 @@ from typing import Any
 import can
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from service.analysis.drive import analyze_drive
 from service.analysis.readers import FrameSource, find_logs, read_candump
@@ -145,8 +146,14 @@ def test_truncated_mcap_warns_and_gives_what_it_could_read(
     assert any("salvaged" in r.getMessage() for r in caplog.records)
     full = analyze_drive(drive[".mcap"], vehicle=vehicle).summary
     assert 0 < part["cycles"] < full["cycles"]
+    with open(drive[".mcap"], "rb") as f:  # a chunk of the raw frames that analyze reads
+        summary = make_reader(f).get_summary()
+    [raw] = [c.id for c in summary.channels.values() if c.topic == "/can/tx_raw"]
+    chunks = [i for i in summary.chunk_indexes if raw in i.message_index_offsets]
+    middle = chunks[len(chunks) // 2]
+    at = middle.chunk_start_offset + middle.chunk_length // 2
     corrupt = bytearray(data)
-    corrupt[len(data) // 3 : len(data) // 3 + 64] = bytes(64)  # a chunk's bytes zeroed
+    corrupt[at : at + 64] = bytes(64)  # a chunk's bytes zeroed
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(corrupt))
     caplog.clear()
