@@ -7,8 +7,9 @@ A compiled twin of ``Replay._inputs`` → :func:`service.cycle.replay` →
 by :mod:`service.analysis.fast_cycles` from the codec and the live parser, never
 written here; the rules themselves (the order of the checks, the state machines)
 follow the Python code line by line, and ``tests/test_fast_cycles.py`` proves the
-two equal. The helpers are inlined into :func:`run_block` (``inline="always"``): a
-call that passes a dozen arrays costs more than the frame's checks.
+two equal. The helpers are inlined into :func:`run_block` (``inline="always"``), and
+the deadline is tested before :func:`expire` is entered: passing a dozen arrays, even
+to an inlined function, costs more than a frame's checks (the arrays' reference counts).
 
 Array layouts (column indices are the constants below): ``msg_i`` (m, MI_N) int64
 message tables; ``seq`` (m, 15) the E2E counter-step table
@@ -334,6 +335,12 @@ def _close(
 
 
 @njit(cache=True, inline="always")
+def _expired(now: float, opened: float, deadline_s: float) -> bool:
+    """A cycle opened at ``opened`` [s] (NaN: none open) is past its deadline at ``now``."""
+    return not math.isnan(opened) and now > opened + deadline_s
+
+
+@njit(cache=True, inline="always")
 def expire(
     now: float,
     k: int,
@@ -355,7 +362,7 @@ def expire(
 ) -> int:
     """:meth:`CycleAssembler.expire` at ``now`` [s]; returns the next output row."""
     opened = g_f[GF_OPENED]
-    if math.isnan(opened) or not now > opened + scal[SC_DEADLINE]:
+    if not _expired(now, opened, scal[SC_DEADLINE]):
         return k
     return _close(
         opened, opened + scal[SC_DEADLINE], CLOSED_DEADLINE, k, msg_i, timeout, factor,
@@ -411,7 +418,7 @@ def run_block(
                 continue
         tf = t[f]
         finite = tf - tf == 0.0
-        if finite and tf > g_f[GF_OPENED] + scal[SC_DEADLINE]:  # saves the call; NaN: none open
+        if finite and _expired(tf, g_f[GF_OPENED], scal[SC_DEADLINE]):  # saves the call
             k = expire(
                 tf, k, msg_i, timeout, factor, inputs, scal, g_f, g_i, m_f, m_i, held,
                 out_f, out_q, out_b, out_fresh, out_by,
