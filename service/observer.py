@@ -396,7 +396,7 @@ def smo_step(
 
 
 @njit(cache=True)
-def _sane(st: np.ndarray, bounds: np.ndarray) -> bool:
+def sane(st: np.ndarray, bounds: np.ndarray) -> bool:
     """Every entry of the packed state st (6, 8) finite and |x̂1|, |y| within bounds (8,)."""
     for r in range(st.shape[0]):
         for j in range(N_DOF):
@@ -419,7 +419,9 @@ class SlidingModeObserver:
             gains = ObserverGains.from_table(vehicle.sections.get("observer", {}), vehicle.source)
         self.gains = gains
         self.m = model_arrays(vehicle)
-        self._g = np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
+        self.gain_table = np.stack(  # (6, 8): the rows of smo_step's gains argument
+            [gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")]
+        )
         self._wheel, self._scalar = self.m.wheel, self.m.scalar
         self._converge_s = gains.converge_s
         self._road_bw = gains.road_bw
@@ -487,13 +489,13 @@ class SlidingModeObserver:
             am,
             dt,
             self.gains.substeps_for(dt) if self._started else 0,
-            self._g,
+            self.gain_table,
             self._road_bw,
             self._wheel,
             self._scalar,
             out,
         )
-        if not _sane(st, Q_BOUNDS):
+        if not sane(st, Q_BOUNDS):
             raise EstimationError(
                 f"smo: state diverged at t = {m.t:.3f} s"
                 f" (q̂ = {np.array2string(st[X1], precision=3)})"

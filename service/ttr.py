@@ -124,7 +124,7 @@ log = logging.getLogger(__name__)
 SOURCE_MODEL = "model"
 SOURCE_TREND = "trend"
 SOURCE_NONE = "none"
-_WARN_EVERY_S = 10.0
+WARN_EVERY_S = 10.0
 """Rate limit of the divergence warning in the real-time loop [s]."""
 SCREEN_LTR = 0.5
 """The model is always run once some |LTR_j| reaches this (the Caution level) [-]."""
@@ -386,12 +386,12 @@ class TtrPredictor:
         self.vehicle = vehicle
         arrays = model_arrays(vehicle)  # nominal: refinements off
         self._arrays = arrays
-        self._w = np.ascontiguousarray(arrays.wheel)
-        self._sc = np.ascontiguousarray(arrays.scalar)
+        self.wheel_table = np.ascontiguousarray(arrays.wheel)
+        self.scalar_table = np.ascontiguousarray(arrays.scalar)
         self._fc = arrays.wheel[:, FC].copy()
         self._geo = arrays.wheel[:, S] * arrays.wheel[:, GEO]
         self._kt = arrays.wheel[:, KT].copy()
-        self._ltr_per_ay = float(np.max(np.abs(quasi_static(vehicle, 1.0)[1])))
+        self.ltr_per_ay = float(np.max(np.abs(quasi_static(vehicle, 1.0)[1])))
         """Quasi-static |LTR| of the worst group per m/s² of a_y [s²/m] (MODEL.md §4)."""
         self.trend = LtrTrend(cfg)
         self.ay_filter = TrendFilter(
@@ -453,7 +453,7 @@ class TtrPredictor:
             return False
         rate = abs(self.extrapolation_rate(ay))
         reach = min(cfg.ay_limit, abs(ay) + rate * cfg.ay_extrapolate_s)
-        return cfg.screen_overshoot * (float(mags.max()) + reach * self._ltr_per_ay) < 1.0
+        return cfg.screen_overshoot * (float(mags.max()) + reach * self.ltr_per_ay) < 1.0
 
     def predict_model(
         self, q: np.ndarray, qd: np.ndarray, u: np.ndarray, ay: float, ay_rate: float = 0.0
@@ -473,8 +473,8 @@ class TtrPredictor:
             cfg.step_s,
             cfg.fine_s,
             cfg.coarse_step_s,
-            self._w,
-            self._sc,
+            self.wheel_table,
+            self.scalar_table,
         )
         self.model_us = (time.perf_counter() - t0) * 1e6
         return float(out)
@@ -516,13 +516,13 @@ class TtrPredictor:
                     self._model_ttr, self._model_t = result, estimate.t
                 else:
                     self._model_t = math.nan
-                    if not estimate.t < self._warned_t + _WARN_EVERY_S:
+                    if not estimate.t < self._warned_t + WARN_EVERY_S:
                         self._warned_t = estimate.t
                         log.warning(
                             "model-based TTR diverged at t = %.3f s; using the trend"
                             " (repeats silenced for %.0f s)",
                             estimate.t,
-                            _WARN_EVERY_S,
+                            WARN_EVERY_S,
                         )
             elif math.isfinite(self._model_t):
                 result = max(0.0, self._model_ttr - (estimate.t - self._model_t))

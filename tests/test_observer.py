@@ -30,8 +30,10 @@ def test_compiled_cycle_matches_the_reference(vehicle, road_bw):
         fast = [x.copy() for x in state]
         ref = [x.copy() for x in state]
         f, fs = np.zeros(8), np.zeros(6)
-        smo_cycle(*fast, y0, y1, am0, am1, 0.01, 10, obs._g, road_bw, w, sc, f, fs)
-        f_ref = smo_cycle_reference(*ref, y0, y1, am0, am1, 0.01, 10, obs._g, road_bw, obs.m)
+        smo_cycle(*fast, y0, y1, am0, am1, 0.01, 10, obs.gain_table, road_bw, w, sc, f, fs)
+        f_ref = smo_cycle_reference(
+            *ref, y0, y1, am0, am1, 0.01, 10, obs.gain_table, road_bw, obs.m
+        )
         for a, b in zip(fast, ref, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(f, f_ref, rtol=1e-9, atol=1e-9)
@@ -39,7 +41,9 @@ def test_compiled_cycle_matches_the_reference(vehicle, road_bw):
         # (by kt·(u_r − z_w)/mu, some 10 m/s²), and only it moves the road states
         other = [x.copy() for x in state]
         f_other = np.zeros(8)
-        smo_cycle(*other, y0, y1, am0, am1, 0.01, 10, obs._g, 2.0 - road_bw, w, sc, f_other, fs)
+        smo_cycle(
+            *other, y0, y1, am0, am1, 0.01, 10, obs.gain_table, 2.0 - road_bw, w, sc, f_other, fs
+        )
         assert np.abs(f - f_other)[:6].max() > 1.0
         assert (fast[4] != state[4]).any() == (road_bw > 0)
 

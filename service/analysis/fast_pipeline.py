@@ -3,7 +3,7 @@
 :class:`FastPipeline` is ``RolloverPipeline(vehicle, "smo").step`` over whole blocks of
 cycles: one numba call per block (:func:`service.analysis.fast_pipeline_kernel.run_block`)
 instead of about 80 µs of Python per cycle. It runs the live kernels (the observer's
-``smo_step`` and ``_sane``, the TTR's ``predict_ttr`` and trend filters) and ports the
+``smo_step`` and ``sane``, the TTR's ``predict_ttr`` and trend filters) and ports the
 Python around them (the observer's start / restart / validity, the pipeline's reset on
 divergence and ``MISSING_CYCLES`` rule, the TTR's gate and bookkeeping, the warning
 state machine); the Python chain stays the reference, and tests/test_fast_pipeline.py
@@ -30,7 +30,7 @@ from service.model import N_DOF
 from service.observer import N_OUT, Q_BOUNDS, SlidingModeObserver
 from service.params import N_GROUPS, N_WHEELS, Vehicle
 from service.pipeline import ERROR_LOG_EVERY_S, MISSING_CYCLES
-from service.ttr import _WARN_EVERY_S, SCREEN_LTR, TtrPredictor
+from service.ttr import SCREEN_LTR, WARN_EVERY_S, TtrPredictor
 from service.warning import AXLE_NONE, WarningConfig, WarningLevel, WarningStateMachine
 
 log = logging.getLogger(__name__)
@@ -82,7 +82,7 @@ def _ttr_settings(ttr: TtrPredictor) -> np.ndarray:
     out[k.T_TREND_MIN_LTR] = cfg.trend_min_ltr
     out[k.T_SCREEN_OVERSHOOT] = cfg.screen_overshoot
     out[k.T_SCREEN_LTR] = SCREEN_LTR
-    out[k.T_LTR_PER_AY] = ttr._ltr_per_ay
+    out[k.T_LTR_PER_AY] = ttr.ltr_per_ay
     out[k.T_TREND_PSD] = ttr.trend.filter.psd
     out[k.T_TREND_R] = ttr.trend.filter.r
     out[k.T_AY_PSD] = ttr.ay_filter.psd
@@ -127,7 +127,7 @@ class FastPipeline:
         ttr = TtrPredictor(vehicle)
         warning = WarningStateMachine.from_vehicle(vehicle)
         gains = obs.gains
-        self._obs_model = (obs._g, obs._wheel, obs._scalar, Q_BOUNDS)
+        self._obs_model = (obs.gain_table, obs.m.wheel, obs.m.scalar, Q_BOUNDS)
         self._ocfg = np.empty(k.N_OCFG)
         self._ocfg[k.O_ROAD_BW] = gains.road_bw
         self._ocfg[k.O_MAX_GAP] = gains.max_gap_s
@@ -136,7 +136,7 @@ class FastPipeline:
         self._ocfg[k.O_NOMINAL_CYCLE] = NOMINAL_CYCLE_S
         self._ocfg[k.O_MISSING_CYCLES] = MISSING_CYCLES
         self._ocfg[k.O_G] = vehicle.g
-        self._ttr_model = (ttr._w, ttr._sc)
+        self._ttr_model = (ttr.wheel_table, ttr.scalar_table)
         self._tcfg = _ttr_settings(ttr)
         self._wcfg = _warning_settings(warning.config)
         # the state as the reference objects start
@@ -251,13 +251,13 @@ class FastPipeline:
                     why,
                     ERROR_LOG_EVERY_S,
                 )
-            if f & k.FLAG_TTR_DIVERGED and not ti < self._warned_t + _WARN_EVERY_S:
+            if f & k.FLAG_TTR_DIVERGED and not ti < self._warned_t + WARN_EVERY_S:
                 self._warned_t = ti
                 log.warning(
                     "model-based TTR diverged at t = %.3f s; using the trend"
                     " (repeats silenced for %.0f s)",
                     ti,
-                    _WARN_EVERY_S,
+                    WARN_EVERY_S,
                 )
 
     def cost_us(self) -> float:

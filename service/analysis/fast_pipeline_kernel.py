@@ -2,7 +2,7 @@
 over a block of cycles in one numba call.
 
 The numerics are the live kernels, called through their public signatures:
-:func:`service.observer.smo_step` and :func:`service.observer._sane` (the observer),
+:func:`service.observer.smo_step` and :func:`service.observer.sane` (the observer),
 :func:`service.trend.cv_kalman_step` (the TTR's trend and a_y filters),
 :func:`service.ttr.predict_ttr` (the model-based TTR), and
 :func:`service.model.centripetal_ay`, :func:`service.model.wheel_height`. What is
@@ -36,7 +36,7 @@ import numpy as np
 from numba import njit
 
 from service.model import N_DOF, centripetal_ay, wheel_height
-from service.observer import UR, X1, YP, _sane, smo_step
+from service.observer import UR, X1, YP, sane, smo_step
 from service.params import N_GROUPS, N_WHEELS
 from service.trend import cv_kalman_step
 from service.ttr import predict_ttr
@@ -156,7 +156,7 @@ def _observer_step(
         substeps = int(ocfg[O_SUBSTEPS])
         n_sub = max(substeps, math.ceil(dt / ocfg[O_NOMINAL_CYCLE] * substeps - 1e-9))
     veh, complete = smo_step(st, y, fst[F_AM], am, dt, n_sub, g, ocfg[O_ROAD_BW], w, sc, out)
-    if not _sane(st, bounds):
+    if not sane(st, bounds):
         return FLAG_DIVERGED, veh, False
     if ist[I_STARTED] and finite_am:
         fst[F_AM] = am
