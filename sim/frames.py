@@ -49,6 +49,7 @@ from sim.sensors import MessageSamples
 
 log = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True, slots=True, eq=False)
 class FrameBatch:
     """The frames of one chunk in bus order, as columns.
