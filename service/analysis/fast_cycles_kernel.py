@@ -93,6 +93,15 @@ def pgn_of(can_id: int) -> int:
 
 
 @njit(cache=True, inline="always")
+def _member(value: int, values: np.ndarray) -> bool:
+    """``value in values`` without allocating."""
+    found = False
+    for j in range(values.size):
+        found = found or values[j] == value
+    return found
+
+
+@njit(cache=True, inline="always")
 def _bits(x: int) -> int:
     n = 0
     while x:
@@ -413,7 +422,7 @@ def run_block(
         ext = extended[f]
         if ext:
             pgn = pgn_of(can_id)
-            if pgn == management[0] or pgn == management[1]:
+            if _member(pgn, management):
                 g_i[GI_MANAGEMENT] += 1
                 continue
         tf = t[f]
