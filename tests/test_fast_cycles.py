@@ -113,8 +113,9 @@ def _fast(blocks: Iterator[FrameBlock] | list[FrameBlock]) -> tuple[FastCycles, 
     return fast, joined
 
 
-def assert_same(source: FrameSource, blocks: list[FrameBlock] | Iterator[FrameBlock],
-                vehicle: Vehicle) -> tuple[Replay, list, CycleArrays]:  # fmt: skip
+def assert_same(
+    source: FrameSource, blocks: list[FrameBlock] | Iterator[FrameBlock], vehicle: Vehicle
+) -> tuple[Replay, list, CycleArrays]:
     """FastCycles over ``blocks`` equals the Python chain over ``source.frames()``."""
     chain, cycles, skipped = _python(source, vehicle)
     fast, got = _fast(blocks)
@@ -144,8 +145,9 @@ def check(frames: Frames, vehicle: Vehicle, seed: int = 0) -> tuple[Replay, Cycl
     """Edited frames: the Python chain over them in one piece vs FastCycles over the same
     frames in blocks of random sizes."""
     whole = frames.blocks()
-    chain, _, got = assert_same(BlockSource(whole), frames.blocks(np.random.default_rng(seed), 700),
-                                vehicle)  # fmt: skip
+    chain, _, got = assert_same(
+        BlockSource(whole), frames.blocks(np.random.default_rng(seed), 700), vehicle
+    )
     return chain, got
 
 
@@ -182,10 +184,8 @@ def _set_counter(frames: Frames, k: int, counter: int) -> None:
 
 
 @pytest.mark.parametrize("fmt", ["mcap", "log"])
-def test_real_drive_equals_python_chain(drive: dict[str, Path], vehicle: Vehicle,
-                                        fmt: str) -> None:  # fmt: skip
-    _, cycles, got = assert_same(FrameSource(drive[fmt]), FrameSource(drive[fmt]).blocks(),
-                                 vehicle)  # fmt: skip
+def test_real_drive_equals_python_chain(drive: dict[str, Path], vehicle: Vehicle, fmt: str) -> None:
+    _, cycles, got = assert_same(FrameSource(drive[fmt]), FrameSource(drive[fmt]).blocks(), vehicle)
     assert len(cycles) > 1900 and np.all(np.isfinite(got.q[-1]))
 
 
@@ -396,9 +396,13 @@ def _gap_frames(frames: Frames) -> Frames:
         (_gap_frames, logging.WARNING, "BodyMotion: 0 frames rejected"),
     ],
 )
-def test_health_summary_is_logged(frames: Frames, caplog: pytest.LogCaptureFixture,
-                                  edit: Callable[[Frames], Frames], level: int,
-                                  needle: str) -> None:  # fmt: skip
+def test_health_summary_is_logged(
+    frames: Frames,
+    caplog: pytest.LogCaptureFixture,
+    edit: Callable[[Frames], Frames],
+    level: int,
+    needle: str,
+) -> None:
     with caplog.at_level(logging.INFO, logger="service.analysis.fast_cycles"):
         _fast(edit(frames).blocks())
     hits = [r for r in caplog.records if needle in r.getMessage()]

@@ -114,18 +114,32 @@ class _Tables:
         for s, (msg, sig) in enumerate(outputs):
             layout = parser.database.message(msg).signal(sig)
             sign = 1 << (layout.length - 1) if layout.is_signed else 0
-            self.sig_i[s] = (row[msg], layout.start, layout.mask, layout.raw_min,
-                             layout.raw_max, sign)  # fmt: skip
+            self.sig_i[s] = (
+                row[msg],
+                layout.start,
+                layout.mask,
+                layout.raw_min,
+                layout.raw_max,
+                sign,
+            )
             self.sig_f[s] = (layout.scale, layout.offset)
         self.factor = np.array([f for _, _, f in Q_SIGNALS], np.float64)
         self.inputs = np.array([row.get(name, -1) for name in INPUT_MESSAGES], np.int64)
         w = parser.window
         full = (1 << w.window_size) - 1
         self.window = np.array(
-            [w.window_size, full if full < 2**63 else -1, w.min_ok_init, w.max_error_init,
-             w.min_ok_valid, w.max_error_valid, w.min_ok_invalid, w.max_error_invalid],
+            [
+                w.window_size,
+                full if full < 2**63 else -1,
+                w.min_ok_init,
+                w.max_error_init,
+                w.min_ok_valid,
+                w.max_error_valid,
+                w.min_ok_invalid,
+                w.max_error_invalid,
+            ],
             np.int64,
-        )  # fmt: skip
+        )
         self.crc_table = np.ascontiguousarray(CRC8_TABLE_NP)
         self.management = np.array(sorted(MANAGEMENT_PGNS), np.int64)
         self.scal = np.array(
@@ -155,7 +169,8 @@ class FastCycles:
         assembler = CycleAssembler(parser, needs=MOTION_INPUTS, deadline_s=deadline_s)
         self._t = _Tables(parser, assembler)
         m = len(self._t.names)
-        self._g_f = np.array([-math.inf, -math.inf, math.nan, math.nan], np.float64)
+        self._g_f = np.full(k.GF_N, math.nan, np.float64)  # no cycle open, none before
+        self._g_f[[k.GF_LATEST, k.GF_NEXT_CHECK]] = -math.inf
         self._g_i = np.zeros(k.GI_N, np.int64)
         self._g_i[k.GI_ALL] = self._t.all_members
         self._m_f = np.full((m, k.MF_N), math.nan, np.float64)
@@ -167,8 +182,18 @@ class FastCycles:
 
     def _state(self) -> tuple[np.ndarray, ...]:
         t = self._t
-        return (t.msg_i, t.timeout, t.factor, t.inputs, t.scal, self._g_f, self._g_i,
-                self._m_f, self._m_i, self._held)  # fmt: skip
+        return (
+            t.msg_i,
+            t.timeout,
+            t.factor,
+            t.inputs,
+            t.scal,
+            self._g_f,
+            self._g_i,
+            self._m_f,
+            self._m_i,
+            self._held,
+        )
 
     def feed(self, block: FrameBlock) -> CycleArrays:
         """The cycles closed by this block's frames (state carried across blocks)."""
@@ -181,11 +206,24 @@ class FastCycles:
             _column(block.error, np.bool_),
             _column(block.dlc, np.int64),
             _column(block.data, np.uint8),
-            t.msg_i, t.seq, t.timeout, t.sig_i, t.sig_f, t.factor, t.inputs, t.window,
-            t.crc_table, t.management, t.scal,
-            self._g_f, self._g_i, self._m_f, self._m_i, self._held,
+            t.msg_i,
+            t.seq,
+            t.timeout,
+            t.sig_i,
+            t.sig_f,
+            t.factor,
+            t.inputs,
+            t.window,
+            t.crc_table,
+            t.management,
+            t.scal,
+            self._g_f,
+            self._g_i,
+            self._m_f,
+            self._m_i,
+            self._held,
             *out,
-        )  # fmt: skip
+        )
         return _arrays(out, n)
 
     def finish(self) -> CycleArrays:
@@ -234,9 +272,15 @@ class FastCycles:
         log.info(
             "fast cycles: %d cycles %s; %d frames: %d decoded, %d dropped, %d foreign, "
             "%d management, %d error frames",
-            sum(self.closed.values()), self.closed, s.frames, s.decoded, s.dropped,
-            s.unknown_id, self.management, self.skipped,
-        )  # fmt: skip
+            sum(self.closed.values()),
+            self.closed,
+            s.frames,
+            s.decoded,
+            s.dropped,
+            s.unknown_id,
+            self.management,
+            self.skipped,
+        )
         if s.time_backwards:
             log.warning("fast cycles: frame time went backwards %d times", s.time_backwards)
         for r, name in enumerate(self._t.names):
@@ -246,10 +290,16 @@ class FastCycles:
                 log.warning(
                     "%s: %d frames rejected (DLC %d, CRC %d, counter %d, timestamp %d), "
                     "%d timeouts, invalid by its E2E window %d times, valid %d times",
-                    name, rejected, mi[k.MS_DLC], mi[k.MS_CRC], mi[k.MS_SEQUENCE],
-                    mi[k.MS_TIMESTAMP], mi[k.MS_TIMEOUTS], mi[k.MS_INVALIDATED],
+                    name,
+                    rejected,
+                    mi[k.MS_DLC],
+                    mi[k.MS_CRC],
+                    mi[k.MS_SEQUENCE],
+                    mi[k.MS_TIMESTAMP],
+                    mi[k.MS_TIMEOUTS],
+                    mi[k.MS_INVALIDATED],
                     mi[k.MS_REVALIDATED],
-                )  # fmt: skip
+                )
 
 
 def _outputs(n: int) -> tuple[np.ndarray, ...]:
