@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.analysis.fast_pipeline import FastPipeline, PipelineArrays
+from service.analysis.fast_pipeline import FastPipeline, PipelineArrays, warning_horizon_s
 from service.analysis.readers import FrameSource
 from service.errors import EstimationError
 from service.estimator import Measurement
@@ -23,6 +23,8 @@ from service.observer import ObserverGains
 from service.pipeline import MISSING_CYCLES, CycleResult, RolloverPipeline
 from service.replay import Replay
 from service.runtime import ServiceConfig
+from service.ttr import TtrConfig
+from service.warning import WarningConfig
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 
@@ -331,3 +333,31 @@ def test_arrays_of_the_wrong_shape_are_refused(vehicle, drives):
     with pytest.raises(EstimationError, match="dt must have shape"):
         fast.run(*replace(cycles, dt=cycles.dt[1:]).args())
     assert fast.cycles == 0
+
+
+@pytest.mark.parametrize("name", ["ramp-turn", "double-lane-change", "j-turn"])
+def test_the_warning_horizon_keeps_every_level(vehicle, drives, name):
+    """Predicting only as far as the levels need: the same levels and axles, the same TTR
+    wherever it is inside that horizon, none beyond."""
+    cycles, results = drives[name]
+    fast = FastPipeline(vehicle, warning_horizon=True)
+    got = fast.run(*cycles.args(0, cycles.t.size))
+    want = expected(results)
+    np.testing.assert_array_equal(got.level, want.level)
+    np.testing.assert_array_equal(got.axle, want.axle)
+    ttr_cfg, warning_cfg = TtrConfig.from_vehicle(vehicle), WarningConfig.from_vehicle(vehicle)
+    horizon = warning_horizon_s(ttr_cfg, warning_cfg)
+    assert horizon < ttr_cfg.horizon_s
+    assert horizon > warning_cfg.warning_ttr_s * (1 + warning_cfg.ttr_hysteresis)
+    inside = want.ttr < horizon
+    np.testing.assert_array_equal(got.ttr[inside], want.ttr[inside])
+    assert np.isnan(got.ttr[~inside & np.isfinite(want.ttr)]).all()
+    for f in ("fn", "ltr_axles", "valid", "q"):
+        np.testing.assert_array_equal(getattr(got, f), getattr(want, f), err_msg=f)
+
+
+def test_an_aged_ttr_keeps_the_full_horizon(vehicle):
+    """With the model decimated, an aged TTR can fall into the warning range from beyond
+    it: the horizon stays the configured one."""
+    cfg = replace(TtrConfig.from_vehicle(vehicle), model_every=2)
+    assert warning_horizon_s(cfg, WarningConfig.from_vehicle(vehicle)) == cfg.horizon_s

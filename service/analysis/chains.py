@@ -152,7 +152,7 @@ class CompiledChain:
 
     def __init__(self, vehicle: Vehicle, *, deadline_s: float) -> None:
         self._cycles = FastCycles(deadline_s=deadline_s)
-        self._pipeline = FastPipeline(vehicle)
+        self._pipeline = FastPipeline(vehicle, warning_horizon=True)  # analyze reports no TTR
         self.frames = 0
         self.first_t: float | None = None
         self._parse_s = 0.0

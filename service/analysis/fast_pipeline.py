@@ -30,7 +30,7 @@ from service.model import N_DOF
 from service.observer import N_OUT, Q_BOUNDS, SlidingModeObserver
 from service.params import N_GROUPS, N_WHEELS, Vehicle
 from service.pipeline import ERROR_LOG_EVERY_S, MISSING_CYCLES
-from service.ttr import SCREEN_LTR, WARN_EVERY_S, TtrPredictor
+from service.ttr import SCREEN_LTR, WARN_EVERY_S, TtrConfig, TtrPredictor
 from service.warning import AXLE_NONE, WarningConfig, WarningLevel, WarningStateMachine
 
 log = logging.getLogger(__name__)
@@ -113,15 +113,33 @@ def _column(name: str, x: object, n: int, dtype: type, width: int = 0) -> np.nda
     return a
 
 
+def warning_horizon_s(ttr: TtrConfig, warning: WarningConfig) -> float:
+    """The TTR horizon the warning levels need [s]: the largest TTR that can raise or
+    hold a level (the Warning entry threshold × (1 + TTR hysteresis)) plus one coarse
+    step, when the model runs every cycle; else (an aged TTR may fall into that range
+    from beyond it) the configured horizon."""
+    if ttr.model_every != 1:
+        return ttr.horizon_s
+    largest = max(
+        warning.ttr_threshold(lv) for lv in _LEVELS if math.isfinite(warning.ttr_threshold(lv))
+    )
+    return min(ttr.horizon_s, largest * (1.0 + warning.ttr_hysteresis) + ttr.coarse_step_s)
+
+
 class FastPipeline:
     """``RolloverPipeline(vehicle, "smo")`` over blocks of cycles, compiled.
 
     vehicle: the nominal parameter set; its ``[observer]``, ``[warning]`` and
     ``[warning.ttr]`` tables configure it as they configure the live chain. State is
     carried from one :meth:`run` to the next: a drive may be cut into blocks anywhere.
+
+    warning_horizon: predict the TTR only as far as the warning levels need
+    (:func:`warning_horizon_s`, 1.67 s instead of 3 s by default: 38 % fewer model
+    steps): the levels, hence every warning, are the same, but a TTR beyond that
+    horizon is reported as none (NaN). For ``analyze``, which reports no TTR.
     """
 
-    def __init__(self, vehicle: Vehicle) -> None:
+    def __init__(self, vehicle: Vehicle, *, warning_horizon: bool = False) -> None:
         self.vehicle = vehicle
         obs = SlidingModeObserver(vehicle)
         ttr = TtrPredictor(vehicle)
@@ -138,6 +156,8 @@ class FastPipeline:
         self._ocfg[k.O_G] = vehicle.g
         self._ttr_model = (ttr.wheel_table, ttr.scalar_table)
         self._tcfg = _ttr_settings(ttr)
+        if warning_horizon:
+            self._tcfg[k.T_HORIZON] = warning_horizon_s(ttr.config, warning.config)
         self._wcfg = _warning_settings(warning.config)
         # the state as the reference objects start
         self._st = np.zeros((6, N_DOF))
