@@ -50,6 +50,14 @@ INPUT_MESSAGES: tuple[str, ...] = (
 ``Measurement.inputs_fresh`` and of the ``InputsFresh`` bits): the one list."""
 
 
+AY_SIGNAL: tuple[str, str] = ("VDC2", "LateralAcceleration")
+"""(message, signal) of the IMU's lateral specific force [m/s²]."""
+SPEED_SIGNAL: tuple[str, str] = ("CCVS1", "WheelBasedVehicleSpeed")
+"""(message, signal) of the vehicle speed [km/h]."""
+KMH_PER_MS = 3.6
+"""km/h per m/s."""
+
+
 def measurement(parser: FrameParser, t: float, needs: Iterable[str] = MOTION_INPUTS) -> Measurement:
     """The measurement of the cycle ending at t [s] (the parser's timebase).
 
@@ -60,10 +68,8 @@ def measurement(parser: FrameParser, t: float, needs: Iterable[str] = MOTION_INP
     parser.check_timeouts(t)
     health = parser.health
     q = np.array([health[msg].values.get(sig, math.nan) * k for msg, sig, k in Q_SIGNALS])
-    vdc2 = health["VDC2"].values
-    speed_kmh = health["CCVS1"].values.get("WheelBasedVehicleSpeed", math.nan)
+    ay = health[AY_SIGNAL[0]].values.get(AY_SIGNAL[1], math.nan)
+    speed_kmh = health[SPEED_SIGNAL[0]].values.get(SPEED_SIGNAL[1], math.nan)
     inputs_fresh = tuple(name in health and health[name].valid for name in INPUT_MESSAGES)
     fresh = all(health[msg].valid for msg in needs)
-    return Measurement(
-        t, q, vdc2.get("LateralAcceleration", math.nan), speed_kmh / 3.6, fresh, inputs_fresh
-    )
+    return Measurement(t, q, ay, speed_kmh / KMH_PER_MS, fresh, inputs_fresh)

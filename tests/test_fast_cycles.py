@@ -19,7 +19,7 @@ from service.analysis.readers import FrameSource
 from service.can import load_database
 from service.can.address_claim import ADDRESS_CLAIM_PGN, REQUEST_PGN
 from service.can.database import MessageLayout
-from service.can.e2e import p01_crc, p01_protect
+from service.can.e2e import p01_crc
 from service.can.j1939 import make_can_id, pgn_of
 from service.errors import ConfigError
 from service.params import Vehicle
@@ -167,7 +167,7 @@ def _set_raw(frames: Frames, k: int, signal: str, raw: int) -> None:
     value = (value & ~(s.mask << s.start)) | ((raw & s.mask) << s.start)
     data = bytearray(value.to_bytes(layout.length, "little"))
     if layout.e2e is not None:
-        p01_protect(data, layout.e2e.data_id, data[1] & 0x0F)
+        data[0] = p01_crc(data, layout.e2e.data_id)  # counter kept: only the CRC redone
     frames.data[k] = bytes(data)
 
 
@@ -392,7 +392,7 @@ def _gap_frames(frames: Frames) -> Frames:
 @pytest.mark.parametrize(
     ("edit", "level", "needle"),
     [
-        (lambda f: f, logging.INFO, "fast cycles: "),
+        (lambda f: f, logging.DEBUG, "fast cycles: "),
         (_gap_frames, logging.WARNING, "BodyMotion: 0 frames rejected"),
     ],
 )
@@ -403,11 +403,11 @@ def test_health_summary_is_logged(
     level: int,
     needle: str,
 ) -> None:
-    with caplog.at_level(logging.INFO, logger="service.analysis.fast_cycles"):
+    with caplog.at_level(logging.DEBUG, logger="service.analysis.fast_cycles"):
         _fast(edit(frames).blocks())
     hits = [r for r in caplog.records if needle in r.getMessage()]
     assert hits and hits[0].levelno == level
-    if level == logging.INFO:
+    if level == logging.DEBUG:  # a clean drive: nothing for the analyst
         assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
     else:
         assert "1 timeouts" in hits[0].getMessage()

@@ -32,7 +32,7 @@ from service.can.parser import FrameParser, ParserStats
 from service.cycle import CycleAssembler
 from service.errors import ConfigError
 from service.estimator import MOTION_INPUTS
-from service.inputs import INPUT_MESSAGES, Q_SIGNALS
+from service.inputs import AY_SIGNAL, INPUT_MESSAGES, KMH_PER_MS, Q_SIGNALS, SPEED_SIGNAL
 from service.replay import MANAGEMENT_PGNS, service_parser
 from service.topics import FrameBlock
 
@@ -40,12 +40,6 @@ from . import fast_cycles_kernel as k
 
 log = logging.getLogger(__name__)
 
-AY_SIGNAL: Final = ("VDC2", "LateralAcceleration")
-"""The IMU's lateral specific force of :func:`service.inputs.measurement` [m/s²]."""
-SPEED_SIGNAL: Final = ("CCVS1", "WheelBasedVehicleSpeed")
-"""The vehicle speed of :func:`service.inputs.measurement` [km/h]."""
-KMH_PER_MS: Final = 3.6
-"""km/h per m/s (``measurement`` divides the speed by it)."""
 _FRAME_COUNTERS: Final = (k.MS_GOOD, k.MS_DLC, k.MS_CRC, k.MS_SEQUENCE, k.MS_TIMESTAMP)
 """The per-message counters whose sum is ``MessageHealth.frames``."""
 _HEALTH_COUNTERS: Final = (*_FRAME_COUNTERS, k.MS_TIMEOUTS)
@@ -84,23 +78,22 @@ class _Tables:
     """The kernel's constant tables, from the service parser and cycle assembler."""
 
     def __init__(self, parser: FrameParser, assembler: CycleAssembler) -> None:
-        rxs = parser._rx  # the compiled receive state: layout, expected SA, timeout
-        if any(rx.expected_sa is not None for rx in rxs):
+        names = list(parser.names)
+        if any(parser.expected_source_address(n) is not None for n in names):
             raise ConfigError("FastCycles takes any source address, as the service parser does")
-        names = [rx.layout.name for rx in rxs]
         row = {name: r for r, name in enumerate(names)}
-        m = len(rxs)
+        m = len(names)
         self.names = tuple(names)
         self.msg_i = np.zeros((m, k.MI_N), np.int64)
         self.seq = np.full((m, k.COUNTER_MODULO), int(k.INITIAL), np.int64)
-        self.timeout = np.array([rx.timeout_s for rx in rxs], np.float64)
+        self.timeout = np.array([parser.timeout_s(n) for n in names], np.float64)
         members = sorted(assembler.members)
-        for r, rx in enumerate(rxs):
-            layout = rx.layout
+        for r, name in enumerate(names):
+            layout = parser.database.message(name)
             e2e = layout.e2e
             self.msg_i[r] = (
                 layout.pgn,
-                rx.length,
+                layout.length,
                 e2e is not None,
                 0 if e2e is None else data_id_register(e2e.data_id),
                 members.index(layout.name) if layout.name in members else -1,
@@ -143,7 +136,7 @@ class _Tables:
         self.crc_table = np.ascontiguousarray(CRC8_TABLE_NP)
         self.management = np.array(sorted(MANAGEMENT_PGNS), np.int64)
         self.scal = np.array(
-            [assembler.deadline_s, assembler.cycle_s, parser._check_period_s, KMH_PER_MS],
+            [assembler.deadline_s, assembler.cycle_s, parser.check_period_s, KMH_PER_MS],
             np.float64,
         )
         self.all_members = (1 << len(members)) - 1
@@ -269,7 +262,7 @@ class FastCycles:
 
     def _log_summary(self) -> None:
         s = self.stats
-        log.info(
+        log.debug(
             "fast cycles: %d cycles %s; %d frames: %d decoded, %d dropped, %d foreign, "
             "%d management, %d error frames",
             sum(self.closed.values()),

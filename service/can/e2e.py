@@ -46,7 +46,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-from service.errors import ConfigError, DatabaseError, DecodeError, EncodeError
+from service.errors import ConfigError, DatabaseError, DecodeError
 from service.params import Bounds, Rule, check_fields
 
 CRC8_POLY: Final = 0x1D
@@ -152,19 +152,6 @@ def p01_crc_ok(data: bytes | bytearray | memoryview, data_id: int) -> bool:
 def next_counter(counter: int) -> int:
     """The alive counter after ``counter``: +1, wrapping 14 -> 0."""
     return (counter + 1) % COUNTER_MODULO
-
-
-def p01_protect(data: bytearray, data_id: int, counter: int) -> None:
-    """Write ``counter`` into the low nibble of byte 1, then the CRC into byte 0.
-
-    ``data`` is modified in place; the high nibble of byte 1 is kept.
-    """
-    if not 0 <= counter < COUNTER_MODULO:
-        raise EncodeError(f"E2E counter {counter} is outside 0..{COUNTER_MODULO - 1}")
-    if len(data) < 2:
-        raise EncodeError("an E2E Profile 1 frame needs at least 2 bytes")
-    data[1] = (data[1] & 0xF0) | counter
-    data[0] = p01_crc(data, data_id)
 
 
 def crc_function(data_id: int, length: int = 8) -> Callable[[bytes], int]:

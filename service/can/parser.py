@@ -336,6 +336,25 @@ class FrameParser:
         """Names of the tracked messages."""
         return tuple(rx.layout.name for rx in self._rx)
 
+    @property
+    def check_period_s(self) -> float:
+        """Frame time between the timeout checks made inside :meth:`update` [s]."""
+        return self._check_period_s
+
+    def timeout_s(self, name: str) -> float:
+        """No good frame of message ``name`` for this long = timed out [s]."""
+        return self._rx_of(name).timeout_s
+
+    def expected_source_address(self, name: str) -> int | None:
+        """The source address a frame of ``name`` must carry (None: any)."""
+        return self._rx_of(name).expected_sa
+
+    def _rx_of(self, name: str) -> _Rx:
+        for rx in self._rx:
+            if rx.layout.name == name:
+                return rx
+        raise DatabaseError(f"message {name!r} is not tracked")
+
     def can_filters(self) -> list[dict[str, int | bool]]:
         """python-can / SocketCAN receive filters that pass only tracked frames.
 
