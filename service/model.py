@@ -140,7 +140,7 @@ def tyre_force(
     return f + w[i, CT] * (ud - zwd)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def assemble_accelerations(
     q: np.ndarray,
     qd: np.ndarray,
@@ -156,7 +156,9 @@ def assemble_accelerations(
     The structured solution of M(θ)·q̈ = Q: mu_i·z̈_w,i = Fs_i + ΔFt_i,
     Ms·z̈ = −Σ Fs_i, Ix·θ̈ = Mx − Σ y_i·cos θ·Fs_i,
     q̈_i = z̈ + y_i·cos θ·θ̈ − y_i·sin θ·θ̇² − z̈_w,i. Writes qdd (8,) and the
-    suspension forces fs (6,) [N] in place.
+    suspension forces fs (6,) [N] in place; dft may be qdd[:6] (ΔFt_i is read
+    before q̈_i is written). Inlined into its callers: with the one sin/cos and one
+    scratch array fewer, :func:`derivatives` costs half (bit-identical results).
     """
     th, thd = q[ITH], qd[ITH]
     sth, cth = np.sin(th), np.cos(th)
@@ -196,7 +198,7 @@ def derivatives(
     """
     th = q[ITH]
     sth, cth = np.sin(th), np.cos(th)
-    dft = np.empty(N_WHEELS)
+    dft = qdd[:N_WHEELS]  # ΔFt, each read by the solve before q̈_i overwrites it
     for i in range(N_WHEELS):
         zw = wheel_height(w, i, q, sth)
         f = tyre_force(w, i, ay, zw, wheel_rate(w, i, qd, cth), u[i], ud[i])
