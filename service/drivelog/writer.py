@@ -231,26 +231,18 @@ class DriveLogWriter:
 
     def finish(self) -> None:
         """Write the last chunk, the summary and the index, fsync and close; idempotent."""
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-        self._sync_now.set()
-        self._syncer.join()
-        try:
-            self._mcap.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
-        except OSError as exc:
-            raise LogError(f"{self.path}: cannot finish drive log: {exc.strerror}") from exc
-        finally:
-            self._file.close()
+        self._close(complete=True)
 
     def abandon(self) -> None:
         """Close after a failure: the messages so far are written and fsynced, but no
         summary or footer, so that the file reads as unfinished (salvaged with a warning)
         rather than as a complete drive; idempotent, and quiet about a failing disk (the
         failure being handled is the one to report)."""
+        self._close(complete=False)
+
+    def _close(self, *, complete: bool) -> None:
+        """Stop the sync thread, write the last chunk (and, if complete, the summary),
+        fsync and close, once."""
         with self._lock:
             if self._closed:
                 return
@@ -258,10 +250,15 @@ class DriveLogWriter:
         self._sync_now.set()
         self._syncer.join()
         try:
-            self._mcap.end_chunk()
+            if complete:
+                self._mcap.finish()
+            else:
+                self._mcap.end_chunk()
             self._file.flush()
             os.fsync(self._file.fileno())
         except OSError as exc:
+            if complete:
+                raise LogError(f"{self.path}: cannot finish drive log: {exc.strerror}") from exc
             logger.warning("%s: abandoned drive log not synced: %s", self.path, exc.strerror)
         finally:
             self._file.close()
