@@ -26,7 +26,6 @@ import can
 from service.drivelog import read_topic_arrays
 from service.estimator import (
     ESTIMATORS,
-    MOTION_INPUTS,
     Estimator,
     Measurement,
     make_estimator,
@@ -146,19 +145,24 @@ from pathlib import Path
 from service.analysis.drive import analyze_drive
 from service.params import load_vehicle
 v = load_vehicle()
-analyze_drive(Path(sys.argv[2]), vehicle=v)  # compile / warm caches on a short drive
+compiled = sys.argv[4] == "1"
+analyze_drive(Path(sys.argv[2]), vehicle=v, compiled=compiled)  # compile / warm caches
 t0 = time.perf_counter()
-a = analyze_drive(Path(sys.argv[1]), vehicle=v, keep_series=sys.argv[3] == "1")
+a = analyze_drive(Path(sys.argv[1]), vehicle=v, keep_series=sys.argv[3] == "1", compiled=compiled)
 elapsed = time.perf_counter() - t0
 rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps({"elapsed_s": elapsed, "rss_mb": rss, "summary": a.summary}))
 """
 
 
-def _analyze_child(path: Path, warm: Path, keep_series: bool) -> dict[str, Any]:
-    """One ``analyze_drive`` in a fresh process: wall time [s], peak RSS [MB], summary."""
+def _analyze_child(
+    path: Path, warm: Path, keep_series: bool, compiled: bool = True
+) -> dict[str, Any]:
+    """One ``analyze_drive`` in a fresh process (after one on ``warm``, which loads or
+    compiles the kernels): wall time [s], peak RSS [MB], summary."""
+    flags = ["1" if keep_series else "0", "1" if compiled else "0"]
     out = subprocess.run(
-        [sys.executable, "-c", _ANALYZE_CHILD, str(path), str(warm), "1" if keep_series else "0"],
+        [sys.executable, "-c", _ANALYZE_CHILD, str(path), str(warm), *flags],
         capture_output=True,
         text=True,
         timeout=3600,
@@ -206,17 +210,17 @@ def bench_analyze(quick: bool = False) -> dict[str, float]:
     ``read_raw_fps`` (MCAP raw channel), ``read_json_fps`` (MCAP ``/can/tx``, one
     JSON message a frame), ``read_candump_fps`` (the fast reader) and
     ``read_python_can_fps`` (python-can's ``LogReader``, the baseline, same file,
-    same run). The per-cycle chain: ``analyze_chain_us`` [µs per 10 ms cycle] of
-    the estimator, TTR and warning stages (``analyze_<stage>_us``) and
-    ``analyze_parse_us`` [µs per cycle]: parser and cycle assembly alone. Fleet:
+    same run). The chain per 10 ms cycle [µs]: ``analyze_parse_us`` (frames →
+    cycles) and ``analyze_pipeline_us`` (SMO, TTR, warning) of the compiled chain.
+    Against the Python chain (the service's own objects, ``compiled=False``, the
+    reference the compiled one is tested equal to), on the 5-minute drive in the same
+    run: ``analyze_python_realtime_factor`` and ``analyze_compiled_vs_python``. Fleet:
     ``fleet_speedup`` [-], the throughput of ``fleet_workers`` processes over one
-    process's, on as many copies of a 2-minute drive as workers × 2.
+    process's, on as many copies of a 5-minute drive as workers × 2.
     """
     from service.analysis.fleet import analyze_many, default_workers
     from service.analysis.readers import FrameSource
-    from service.cycle import CycleAssembler, replay
     from service.drivelog import DriveLogReader
-    from service.replay import service_parser
 
     duration = 300.0 if quick else 3600.0
     mcap, dump = _bench_drive(duration)
@@ -234,20 +238,19 @@ def bench_analyze(quick: bool = False) -> dict[str, float]:
     }
     cost = summary["chain_us_per_cycle"]
     out.update({f"analyze_{stage}_us": us for stage, us in cost.items()})
-    out["analyze_chain_us"] = sum(cost.values())
     with DriveLogReader(mcap) as r:
         out["read_raw_fps"] = _frames_per_s(f for b in r.frame_blocks("/can/tx_raw") for f in b.t)
         out["read_json_fps"] = _frames_per_s(f for b in r.frame_blocks("/can/tx") for f in b.t)
     out["read_candump_fps"] = _frames_per_s(FrameSource(dump).frames())
     out["read_python_can_fps"] = _frames_per_s(can.LogReader(dump))
-    frames = list(FrameSource(warm).frames())
-    assembler = CycleAssembler(service_parser(), needs=MOTION_INPUTS)
-    t0 = time.perf_counter()
-    cycles = sum(1 for _ in replay(frames, assembler))
-    out["analyze_parse_us"] = (time.perf_counter() - t0) / cycles * 1e6
+    five, _ = _bench_drive(300.0)
+    fast = _analyze_child(five, warm, keep_series=False)
+    slow = _analyze_child(five, warm, keep_series=False, compiled=False)
+    out["analyze_python_realtime_factor"] = slow["summary"]["duration_s"] / slow["elapsed_s"]
+    out["analyze_compiled_vs_python"] = slow["elapsed_s"] / fast["elapsed_s"]
     workers = default_workers()
     with tempfile.TemporaryDirectory(prefix="rollover-fleet-") as tmp:
-        short, _ = _bench_drive(120.0)
+        short = five
         copies = [Path(tmp) / f"d{k}.mcap" for k in range(2 * workers)]
         for c in copies:
             shutil.copy(short, c)
