@@ -355,3 +355,23 @@ def test_the_compiled_chain_gives_what_the_service_objects_give(
         assert s["bad_frames"] > 0
     if name == "j-turn":
         assert s["max_level"] == 3
+
+
+def test_the_truth_cursor_keeps_only_what_later_cycles_can_use() -> None:
+    """Streaming: the truth held stays about one block long, whatever the drive's length
+    (it once kept every sample: an hour's analysis grew by 40 MB)."""
+    from service.analysis.accuracy import TruthCursor
+
+    t = np.arange(0.0, 600.0, 0.01)
+    blocks = (
+        {"t": t[a : a + 1000], "fn": np.ones((1000, 6)) * a, "lifted": np.zeros((1000, 6), bool)}
+        for a in range(0, t.size, 1000)
+    )
+    cursor = TruthCursor(blocks)
+    opened = t + 0.003
+    held = []
+    for a in range(0, opened.size, 4096):
+        fn, _ = cursor.at(opened[a : a + 4096])
+        np.testing.assert_array_equal(fn[:, 0], (np.arange(a, a + fn.shape[0]) // 1000) * 1000)
+        held.append(cursor._t.size)
+    assert max(held) <= 4096 + 2 * 1000

@@ -70,7 +70,7 @@ class TruthCursor:
         kk = np.maximum(k, 0)
         fn = np.where(ok[:, None], self._fn[kk] if self._t.size else np.nan, np.nan)
         lifted = ok[:, None] & (self._lifted[kk] if self._t.size else False)
-        keep = max(int(k.min(initial=0)), 0)  # drop the samples no later cycle can use
+        keep = max(int(k.min()), 0) if k.size else 0  # drop what no later cycle can use
         self._t, self._fn, self._lifted = self._t[keep:], self._fn[keep:], self._lifted[keep:]
         return fn, lifted
 
