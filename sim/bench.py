@@ -140,7 +140,7 @@ def bench_estimators(quick: bool = False) -> dict[str, float]:
 
 
 _ANALYZE_CHILD = """
-import json, resource, sys, time
+import json, sys, time
 from pathlib import Path
 from service.analysis.drive import analyze_drive
 from service.params import load_vehicle
@@ -150,7 +150,8 @@ analyze_drive(Path(sys.argv[2]), vehicle=v, compiled=compiled)  # compile / warm
 t0 = time.perf_counter()
 a = analyze_drive(Path(sys.argv[1]), vehicle=v, keep_series=sys.argv[3] == "1", compiled=compiled)
 elapsed = time.perf_counter() - t0
-rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+with open("/proc/self/status") as f:  # VmHWM: ru_maxrss keeps the forking parent's peak
+    rss = next(int(line.split()[1]) for line in f if line.startswith("VmHWM:")) / 1024
 print(json.dumps({"elapsed_s": elapsed, "rss_mb": rss, "summary": a.summary}))
 """
 
