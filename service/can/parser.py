@@ -317,17 +317,26 @@ class FrameParser:
     @property
     def stats(self) -> ParserStats:
         """Counters over all frames so far."""
-        hs = [rx.health for rx in self._rx]
+        frames = good = dlc = crc = counter = stamp = timeouts = 0
+        for rx in self._rx:  # one pass (the service builds its status every cycle)
+            h = rx.health
+            frames += h.frames
+            good += h.good_frames
+            dlc += h.wrong_dlc
+            crc += h.crc_errors
+            counter += h.counter_errors
+            stamp += h.bad_timestamp
+            timeouts += h.timeouts
         return ParserStats(
-            frames=sum(h.frames for h in hs) + self._unknown + self._ignored,
-            decoded=sum(h.good_frames for h in hs),
+            frames=frames + self._unknown + self._ignored,
+            decoded=good,
             unknown_id=self._unknown,
-            wrong_dlc=sum(h.wrong_dlc for h in hs),
-            crc_errors=sum(h.crc_errors for h in hs),
-            counter_errors=sum(h.counter_errors for h in hs),
-            bad_timestamp=sum(h.bad_timestamp for h in hs),
+            wrong_dlc=dlc,
+            crc_errors=crc,
+            counter_errors=counter,
+            bad_timestamp=stamp,
             time_backwards=self._backwards,
-            timeouts=sum(h.timeouts for h in hs),
+            timeouts=timeouts,
             ignored=self._ignored,
         )
 
