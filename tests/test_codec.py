@@ -235,7 +235,7 @@ def test_dm1_frame_with_a_manufacturer_spn():
     parser = fresh_parser(messages=["DM1"])
     assert parser.update(0.0, enc.arbitration_id("DM1"), frame) == "DM1"
     v = parser.values["DM1"]
-    assert j1939.join_spn(v["SpnLow"], v["SpnHigh"]) == 520194
+    assert (int(v["SpnHigh"]) << 16) | int(v["SpnLow"]) == 520194  # J1939-73: 19-bit SPN
     assert math.isnan(v["ProtectLampStatus"])  # sent as not available (raw 3)
 
 

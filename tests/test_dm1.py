@@ -90,7 +90,7 @@ def test_single_dtc_frame_decoded_by_pretty_j1939_and_the_dbc():
     assert d["Amber Warning Lamp Status"] == "On"
     assert d["Red Stop Lamp Status"] == "Off"
     v = DB.dbc.get_message_by_name("DM1").decode(data, decode_choices=False)
-    assert j1939.join_spn(v["SpnLow"], v["SpnHigh"]) == 520194
+    assert (int(v["SpnHigh"]) << 16) | int(v["SpnLow"]) == 520194  # J1939-73: 19-bit SPN
     assert (v["Fmi"], v["OccurrenceCount"], v["SpnConversionMethod"]) == (19, 3, 0)
     assert v["AmberWarningLampStatus"] == 1 and v["FlashAmberWarningLamp"] == 3
 

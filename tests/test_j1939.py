@@ -27,7 +27,8 @@ def test_can_id_round_trip(priority, pgn, sa, da):
 
 @given(st.integers(0, j1939.SPN_MAX))
 def test_spn_round_trip(spn):
-    assert j1939.join_spn(*j1939.split_spn(spn)) == spn
+    low, high = j1939.split_spn(spn)
+    assert (high << 16) | low == spn and 0 <= low < 2**16 and 0 <= high < 8
 
 
 def test_out_of_range_fields_raise_encode_error():

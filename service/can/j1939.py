@@ -74,7 +74,3 @@ def split_spn(spn: int) -> tuple[int, int]:
         raise EncodeError(f"SPN {spn} is outside 0..{SPN_MAX}")
     return spn & 0xFFFF, spn >> 16
 
-
-def join_spn(low: int, high: int) -> int:
-    """Join the DM1 SPN fields (low 16 bits, high 3 bits) into the 19-bit SPN."""
-    return ((int(high) & 0x7) << 16) | (int(low) & 0xFFFF)
