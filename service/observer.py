@@ -55,22 +55,60 @@ stays NaN (never clipped to a number) and makes the estimate invalid.
 The whole cycle runs in one compiled call (:func:`smo_cycle`); the plain
 reference :func:`smo_cycle_reference` (numpy, one operation per line of the
 equations) is kept, and the tests hold the two to 1e-12.
+
+**The noise-aware form** (``[observer] form = "noise-aware"``, :func:`na_cycle`;
+issue 11). Inside its boundary layer the form above is a fixed-gain second-order
+observer on a linear interpolation of y: its wheel acceleration is a backward second
+difference, a cycle late, with gains not set against the sensor noise. This form
+keeps the sliding mode structure and changes the linear part:
+
+    prediction   x̂⁻ = the nominal model over the cycle (RK4, tyre springs on û_r,
+                 lift-off), the road states moving along their slopes
+    correction   x̂ = x̂⁻ + K·φ(y − q̂⁻),  φ(e) = e           |e| ≤ ε
+                                          e + ρ·sign(e)   |e| > ε   (per coordinate)
+
+on the state [q, q̇, û_r, u̇_r, d_z, d_θ] (30): the measurement enters at its sample
+instant; K is the steady-state Kalman gain of the nominal model linearised at rest
+with Gauss–Markov road slopes (ISO 8608 spectrum of the road input Gd(n0)·V),
+unknown heave and roll accelerations (random walks), the sensors' noise and the
+unmodelled accelerations (:func:`noise_aware_design`, scipy's DARE); ε is
+``layer_sigmas`` σ of each steady-state innovation, ρ = ``outer_gain``·ε.
+:data:`N_GRID` designs, from a class A road at 8 m/s to a class D road at 30 m/s,
+are computed once at construction (:func:`na_gain_table`); each cycle uses the one,
+interpolated between neighbours, whose predicted level innovation variance matches
+the measured one (a 2 s filter of the innovations inside the layer): the gains
+follow the road and the speed without being told either (on class A roads a gain
+designed for class B/C left the form worse than the naive estimate: steady-turn 3.3
+% against 3.26 %). Outside the layer the discontinuous injection adds a correction
+of at least K·ρ per cycle whatever the error, so a wrong start or a matched
+disturbance (an unknown force on a wheel row: a pothole's step, a lift-off) is
+brought into the layer in finitely many cycles, sooner than by the linear part alone
+(tests/test_observer.py); inside, the observer is the noise-optimal linear filter of
+its design model. The wheel loads are the model's, F̂n_i = max(0, Fc_i + s_i·ΔFgeo_j
++ kt_i·(û_r,i − ẑ_w,i)) at the corrected state, and û = û_r. ρ is kept small (0.25
+ε): a discrete sign injection as large as the layer makes the levels chatter beyond
+it (worst-wheel Fn 38 % on straight-iso-c with ρ = ε, in a first version with one
+design). The numpy reference :func:`na_cycle_reference` is held equal to the
+compiled cycle to 1e-9.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields, make_dataclass
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 from numba import njit
 
-from service.errors import EstimationError
+from service.errors import ConfigError, EstimationError
 from service.estimator import MOTION_INPUTS, NOMINAL_CYCLE_S, Estimate, Measurement
 from service.model import (
     FC,
     GEO,
+    ITH,
+    IZ,
     KT,
     MSHR,
     MU,
@@ -78,9 +116,11 @@ from service.model import (
     G,
     ModelArrays,
     S,
+    Y,
     accelerations_reference,
     assemble_accelerations,
     centripetal_ay,
+    derivatives,
     jacobian,
     ltr_into,
     model_arrays,
@@ -110,22 +150,53 @@ _GAIN_RULES: dict[str, Rule] = {
     "substeps": Bounds(1, 100),
     "converge_s": NONNEG,
     "road_bw": NONNEG,
+    "na_substeps": Bounds(1, 100),
+    "level_resolution_m": NONNEG,
+    "outer_gain": NONNEG,
 }
 """Rules of the ``[observer]`` keys (:func:`service.params.check_fields`); the gain
-triples and ``max_gap_s`` must be > 0."""
+triples, the noise figures and ``max_gap_s`` must be > 0."""
+FORMS = ("model", "noise-aware")
+"""Values of ``observer.form``: MODEL.md §5's observer, or the noise-aware one."""
 
 
 @dataclass(frozen=True)
 class ObserverGains:
     """Gains and filter constants per kind of coordinate (wheel, heave, roll).
 
-    h1 [m/s | rad/s], eps1 [m | rad], tau1 [s]; h2 [m/s² | rad/s²],
+    form: ``"model"`` (MODEL.md §5, :func:`smo_cycle`) or ``"noise-aware"``
+    (:func:`na_cycle`, gains from :func:`noise_aware_design`).
+
+    Model form: h1 [m/s | rad/s], eps1 [m | rad], tau1 [s]; h2 [m/s² | rad/s²],
     eps2 [m/s | rad/s], tau2 [s]; substeps per nominal 10 ms sensor cycle [-] (a
     longer cycle gets proportionally more, so a sub-step is never longer than
-    10 ms / substeps); converge_s: time after a reset before the estimate is
-    reported valid [s]; road_bw: bandwidth of the road states [rad/s] (0: no road
-    model, f without tyre terms as in MODEL.md); max_gap_s: a cycle longer than
-    this [s] restarts the observer from the measurement (> 0).
+    10 ms / substeps); road_bw: bandwidth of the road states [rad/s] (0: no road
+    model, f without tyre terms as in MODEL.md).
+
+    Noise-aware form (the design of :func:`noise_aware_design`): na_substeps, RK4
+    sub-steps of the prediction per nominal cycle [-]; level_noise_m,
+    heave_noise_m [m], roll_noise_rad [rad]: white-noise σ of the measurements
+    (CAN.md / sim's SensorSpec: 0.2 mm, 0.5 mm, 0.02°); level_resolution_m: the
+    level signals' quantisation step [m] (DBC: 0.05 mm; adds step²/12 to the
+    variance); accel_noise: σ of the unmodelled acceleration per kind [m/s²,
+    m/s², rad/s²], white over one nominal cycle; road_gd0_min_m3, road_gd0_max_m3:
+    the range of ISO 8608 Gd(n0) designed for [m³] (MODEL.md §7; 16e-6 and 1024e-6:
+    the class A and D means) and speed_min_m_s, speed_max_m_s the range of speeds
+    [m/s]: the road input is Gd(n0)·V, and :data:`N_GRID` designs span it
+    log-spaced, from the smoothest road at the lowest speed to the roughest at the
+    highest (a maximum below the minimum: one design); adapt_s: the time constant
+    of the innovation mean square that selects among them [s]; road_cutoff_n: the
+    corner of the road slope's Gauss–Markov spectrum [cycle/m] (correlation time
+    1/(2π·n·V) at the range's geometric-mean speed V); layer_sigmas:
+    the boundary layer's half-width per measured coordinate in σ of its
+    steady-state innovation [-]; outer_gain: the sign injection outside the layer,
+    in layer widths [-] (0: none, a plain Kalman correction); heave_walk [m/s²/√s],
+    roll_walk [rad/s²/√s]: the random walks of the unknown heave and roll
+    accelerations (a payload, a roll moment the nominal model does not know).
+
+    Both: converge_s, time after a reset before the estimate is reported valid
+    [s]; max_gap_s: a cycle longer than this [s] restarts the observer from the
+    measurement (> 0).
     """
 
     h1: tuple[float, float, float] = (1.2, 0.16, 0.08)
@@ -138,23 +209,66 @@ class ObserverGains:
     converge_s: float = 0.5
     road_bw: float = 2.0
     max_gap_s: float = 0.25
+    na_substeps: int = 2
+    level_noise_m: float = 0.2e-3
+    heave_noise_m: float = 0.5e-3
+    roll_noise_rad: float = 3.4907e-4
+    level_resolution_m: float = 0.05e-3
+    accel_noise: tuple[float, float, float] = (1.0, 0.3, 0.1)
+    road_gd0_min_m3: float = 16e-6
+    road_gd0_max_m3: float = 1024e-6
+    speed_min_m_s: float = 8.0
+    speed_max_m_s: float = 30.0
+    adapt_s: float = 2.0
+    road_cutoff_n: float = 3.0
+    layer_sigmas: float = 4.0
+    outer_gain: float = 0.25
+    heave_walk: float = 0.05
+    roll_walk: float = 0.02
+    form: str = "model"
 
     def __post_init__(self) -> None:
-        check_fields(self, "observer.", _GAIN_RULES, item_names=_KINDS)
+        if self.form not in FORMS:
+            raise ConfigError(
+                f"key 'observer.form' must be one of {', '.join(FORMS)}, got {self.form!r}"
+            )
+        numbers = _ObserverNumbers(
+            **{f.name: getattr(self, f.name) for f in fields(_ObserverNumbers)}
+        )
+        check_fields(numbers, "observer.", _GAIN_RULES, item_names=_KINDS)
 
     @classmethod
     def from_table(cls, table: dict[str, Any], src: str = "[observer]") -> ObserverGains:
         """Gains from the vehicle TOML's ``[observer]`` table (missing keys: defaults)."""
         return table_to_dataclass(cls, table, "observer.", src)
 
+    @property
+    def noise_aware(self) -> bool:
+        """The noise-aware form is configured."""
+        return self.form == "noise-aware"
+
+    @property
+    def cycle_substeps(self) -> int:
+        """Sub-steps per nominal cycle of the configured form [-]."""
+        return self.na_substeps if self.noise_aware else self.substeps
+
     def substeps_for(self, dt: float) -> int:
-        """Sub-steps for a cycle of dt [s]: ``substeps`` per nominal cycle, at least
-        ``substeps`` (so a sub-step is at most 10 ms / substeps long)."""
-        return max(self.substeps, math.ceil(dt / NOMINAL_CYCLE_S * self.substeps - 1e-9))
+        """Sub-steps for a cycle of dt [s]: :attr:`cycle_substeps` per nominal cycle, at
+        least that many (so a sub-step is at most 10 ms / cycle_substeps long)."""
+        n = self.cycle_substeps
+        return max(n, math.ceil(dt / NOMINAL_CYCLE_S * n - 1e-9))
 
     def rows(self, name: str) -> np.ndarray:
         """The gain ``name`` expanded to the eight coordinates (8,)."""
         return np.asarray(getattr(self, name), float)[_ROW_KIND]
+
+
+_ObserverNumbers = make_dataclass(
+    "_ObserverNumbers",
+    [(f.name, f.type, field(default=f.default)) for f in fields(ObserverGains) if f.name != "form"],
+    frozen=True,
+)
+"""The numeric keys of :class:`ObserverGains` (what :func:`check_fields` checks)."""
 
 
 @njit(cache=True, inline="always")
@@ -313,6 +427,318 @@ def smo_outputs(
     return ltr_into(fn, axles)
 
 
+# The noise-aware form: its linear state [q (8), q̇ (8), u_r (6), u̇_r (6), d (2)] (d: the
+# unknown accelerations of heave and roll) and the rows of its gain table (na_cycle's g).
+_NA_U, _NA_S, _NA_D = 2 * N_DOF, 2 * N_DOF + N_WHEELS, 2 * N_DOF + 2 * N_WHEELS
+N_NA = _NA_D + 2
+NA_EPS, NA_RHO, NA_WC = N_NA, N_NA + 1, N_NA + 2
+"""Rows of the noise-aware gain table after the gain K (rows 0..29): the layer
+half-widths ε (8,) [m, m, rad], the outer sign amplitudes ρ (8,) (same units) and, in
+its first entry, the road slope's corner frequency ω_c [rad/s]."""
+NA_BLOCK = N_NA + 3
+"""Rows of one design in the gain table."""
+N_GRID = N_DOF
+"""Designs per gain table (road input Gd(n0)·V log-spaced over its range)."""
+NA_S2, NA_ADAPT = N_GRID * NA_BLOCK, N_GRID * NA_BLOCK + 1
+"""Rows of the gain table after the designs: the mean innovation variance of the level
+coordinates per design (N_GRID,) [m²], and adapt_s, converge_s [s] in its first two
+entries."""
+N_NA_ROWS = N_GRID * NA_BLOCK + 2
+_N0 = 0.1
+"""ISO 8608's reference spatial frequency n0 [cycle/m]."""
+
+
+def _linear_model(m: ModelArrays, wc: float) -> np.ndarray:
+    """The continuous-time system matrix (30, 30) of [q, q̇, u_r, u̇_r, d] at rest (a_y =
+    0): the nominal accelerations linearised by central differences of
+    :func:`service.model.accelerations_reference`, the body accelerations d entering
+    as in :func:`_add_body_accel`, u_r' = u̇_r, u̇_r' = −ω_c·u̇_r, d' = 0."""
+    a = np.zeros((N_NA, N_NA))
+    a[:N_DOF, N_DOF:_NA_U] = np.eye(N_DOF)
+    a[_NA_U:_NA_S, _NA_S:_NA_D] = np.eye(N_WHEELS)
+    a[_NA_S:_NA_D, _NA_S:_NA_D] = -wc * np.eye(N_WHEELS)
+    zero_ud = np.zeros(N_WHEELS)
+    h = 1e-6
+    for c in range(_NA_S):
+        d = np.zeros(_NA_S)
+        d[c] = h
+        fp, _ = accelerations_reference(d[:8], d[8:16], d[16:], zero_ud, 0.0, m)
+        fm, _ = accelerations_reference(-d[:8], -d[8:16], -d[16:], zero_ud, 0.0, m)
+        a[N_DOF:_NA_U, c] = (fp - fm) / (2 * h)
+    a[N_DOF : N_DOF + N_WHEELS, _NA_D] = 1.0
+    a[N_DOF : N_DOF + N_WHEELS, _NA_D + 1] = m.wheel[:, Y]
+    a[N_DOF + IZ, _NA_D] = 1.0
+    a[N_DOF + ITH, _NA_D + 1] = 1.0
+    return a
+
+
+def road_inputs(gains: ObserverGains) -> np.ndarray:
+    """The road inputs Gd(n0)·V (N_GRID,) [m³/s] of the designs, log-spaced from the
+    smoothest road at the lowest speed to the roughest at the highest."""
+    lo = gains.road_gd0_min_m3 * gains.speed_min_m_s
+    hi = gains.road_gd0_max_m3 * gains.speed_max_m_s
+    return np.geomspace(lo, max(lo, hi), N_GRID)
+
+
+def corner_frequency(gains: ObserverGains) -> float:
+    """ω_c = 2π·road_cutoff_n·V at the geometric-mean speed of the range [rad/s]."""
+    return 2 * math.pi * gains.road_cutoff_n * math.sqrt(gains.speed_min_m_s * gains.speed_max_m_s)
+
+
+def noise_aware_design(
+    m: ModelArrays, gains: ObserverGains, road_input: float, dt: float = NOMINAL_CYCLE_S
+) -> tuple[np.ndarray, np.ndarray]:
+    """The steady-state Kalman gain of the noise-aware form for one road input, from
+    the parameters and the sensor figures of ``gains`` (no tuning per scenario).
+
+    The design model: the nominal model linearised at rest (:func:`_linear_model`)
+    with a road state per wheel whose slope is Gauss–Markov, u̇_r' = −ω_c·u̇_r + w,
+    w white with the intensity that gives ISO 8608's flat slope spectrum below the
+    corner, G_u̇(f) = (2π·n0)²·Gd(n0)·V (one-sided), for road_input = Gd(n0)·V
+    [m³/s] (ω_c: :func:`corner_frequency`); white unmodelled accelerations of
+    σ = accel_noise per kind over one cycle on the q̇ rows; random-walk unknown
+    accelerations of heave and roll (heave_walk, roll_walk: a payload, a roll moment the nominal
+    model does not know); y = q with the sensors' white noise (plus the level
+    quantisation, step²/12). Discretised exactly over dt [s] (Van Loan), the a
+    priori covariance from the discrete algebraic Riccati equation. Returns K
+    (30, 8), the correction of the state by the innovation y − q̂⁻, and σ of each
+    innovation (8,) [m, m, rad]. Raises :class:`~service.errors.ConfigError` if the
+    design has no stabilising solution.
+    """
+    wc = corner_frequency(gains)
+    a = _linear_model(m, wc)
+    qc = np.zeros((N_NA, N_NA))
+    sa = np.asarray(gains.accel_noise, float)[_ROW_KIND]
+    qc[N_DOF:_NA_U, N_DOF:_NA_U] = np.diag(sa**2 * NOMINAL_CYCLE_S)
+    slope_psd = (2 * math.pi * _N0) ** 2 * road_input  # one-sided [m²/s]
+    qc[_NA_S:_NA_D, _NA_S:_NA_D] = wc**2 * slope_psd / 2 * np.eye(N_WHEELS)
+    qc[_NA_D:, _NA_D:] = np.diag([gains.heave_walk**2, gains.roll_walk**2])
+    vl = scipy.linalg.expm(np.block([[-a, qc], [np.zeros_like(a), a.T]]) * dt)
+    phi = vl[N_NA:, N_NA:].T
+    qd = phi @ vl[:N_NA, N_NA:]
+    qd = (qd + qd.T) / 2
+    c = np.zeros((N_DOF, N_NA))
+    c[:, :N_DOF] = np.eye(N_DOF)
+    level_var = gains.level_noise_m**2 + gains.level_resolution_m**2 / 12
+    r = np.diag([level_var] * N_WHEELS + [gains.heave_noise_m**2, gains.roll_noise_rad**2])
+    try:
+        p = scipy.linalg.solve_discrete_are(phi.T, c.T, qd, r)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ConfigError(f"observer: no steady-state Kalman design ({exc})") from exc
+    s = c @ p @ c.T + r
+    k = p @ c.T @ np.linalg.inv(s)
+    return k, np.sqrt(np.diag(s))
+
+
+def na_gain_table(m: ModelArrays, gains: ObserverGains) -> np.ndarray:
+    """The packed gain table (N_NA_ROWS, 8) of :func:`na_step`: per design of
+    :func:`road_inputs` a block of :data:`NA_BLOCK` rows, K (rows 0..29), the layer
+    half-widths ε = layer_sigmas·σ_innovation, the outer amplitudes ρ = outer_gain·ε,
+    ω_c [rad/s] (:data:`NA_EPS`, :data:`NA_RHO`, :data:`NA_WC` within the block);
+    then the mean innovation variance of the levels per design (:data:`NA_S2`) and
+    adapt_s (:data:`NA_ADAPT`)."""
+    g = np.zeros((N_NA_ROWS, N_DOF))
+    for b, road in enumerate(road_inputs(gains)):
+        k, sigma = noise_aware_design(m, gains, float(road))
+        block = g[b * NA_BLOCK : (b + 1) * NA_BLOCK]
+        block[:N_NA] = k
+        block[NA_EPS] = gains.layer_sigmas * sigma
+        block[NA_RHO] = gains.outer_gain * block[NA_EPS]
+        block[NA_WC, 0] = corner_frequency(gains)
+        g[NA_S2, b] = np.mean(sigma[:N_WHEELS] ** 2)
+    g[NA_ADAPT, 0] = gains.adapt_s
+    g[NA_ADAPT, 1] = gains.converge_s
+    return g
+
+
+@njit(cache=True)
+def _add_body_accel(qdd: np.ndarray, d: np.ndarray, th: float, w: np.ndarray) -> None:
+    """Unknown heave and roll accelerations d[6], d[7] [m/s², rad/s²] added to q̈ (8,) in
+    place: z̈ += d_z, θ̈ += d_θ, and so q̈_i += d_z + y_i·cos θ·d_θ (the wheels do not
+    feel them directly, z_w,i = z + y_i·sin θ − q_i)."""
+    cth = np.cos(th)
+    for i in range(N_WHEELS):
+        qdd[i] += d[IZ] + w[i, Y] * cth * d[ITH]
+    qdd[IZ] += d[IZ]
+    qdd[ITH] += d[ITH]
+
+
+@njit(cache=True)
+def _na_accel(
+    q: np.ndarray,
+    qd: np.ndarray,
+    u: np.ndarray,
+    ud: np.ndarray,
+    ay: float,
+    d: np.ndarray,
+    w: np.ndarray,
+    sc: np.ndarray,
+    qdd: np.ndarray,
+    fn: np.ndarray,
+) -> None:
+    """The noise-aware form's accelerations: :func:`service.model.derivatives` plus the
+    body accelerations d (:func:`_add_body_accel`); writes qdd (8,) and fn (6,) [N]."""
+    derivatives(q, qd, u, ud, ay, w, sc, qdd, fn)
+    _add_body_accel(qdd, d, q[ITH], w)
+
+
+@njit(cache=True)
+def na_cycle(
+    x1: np.ndarray,
+    x2: np.ndarray,
+    ur: np.ndarray,
+    sr: np.ndarray,
+    d: np.ndarray,
+    y: np.ndarray,
+    am0: float,
+    am1: float,
+    dt: float,
+    n_sub: int,
+    g: np.ndarray,
+    w: np.ndarray,
+    sc: np.ndarray,
+    f: np.ndarray,
+    fn: np.ndarray,
+) -> float:
+    """One sensor cycle of the noise-aware form, state updated in place.
+
+    x1, x2 (8,): q̂, q̂̇; ur, sr (≥ 6,): road states û_r [m] and their slopes [m/s];
+    d (8,): entries 6, 7 the unknown heave and roll accelerations [m/s², rad/s²]
+    (held over the cycle; the others unused); y (8,): the measurement at the end of
+    the cycle (a non-finite entry: no correction from it); am0, am1: lateral
+    specific force at the start and end [m/s²]; g (NA_BLOCK, 8): one design's block
+    of :func:`na_gain_table`.
+    Prediction: the nominal model (:func:`_na_accel`: tyre springs on û_r,
+    lift-off) in n_sub RK4 sub-steps with the road moving along its Gauss–Markov
+    slope and a_y from the specific force interpolated across the cycle (θ of the
+    sub-step's start); correction at the sample instant: the state moves by
+    K·φ(y − q̂), φ(e) = e inside the boundary layer |e| ≤ ε, e + ρ·sign(e) outside
+    (the sliding mode injection). Writes f (8,), the accelerations, and fn (6,),
+    the wheel loads [N], of the corrected state; returns the mean square of the
+    level innovations y_i − q̂⁻_i that were measured and inside the layer [m²] (NaN:
+    none; what is outside is the reaching phase, not the noise and the road).
+    """
+    ts = dt / n_sub
+    wc = g[NA_WC, 0]
+    decay = math.exp(-wc * ts)
+    decay_mid = math.exp(-wc * ts / 2)
+    ks = np.empty((4, N_DOF))
+    vs = np.empty((4, N_DOF))
+    qs = np.empty(N_DOF)
+    u_mid, s_mid = np.empty(N_WHEELS), np.empty(N_WHEELS)
+    u_end, s_end = np.empty(N_WHEELS), np.empty(N_WHEELS)
+    for k in range(n_sub):
+        th = x1[ITH]
+        ay0 = centripetal_ay(am0 + k / n_sub * (am1 - am0), th, sc[G])
+        ay_mid = centripetal_ay(am0 + (k + 0.5) / n_sub * (am1 - am0), th, sc[G])
+        ay1 = centripetal_ay(am0 + (k + 1.0) / n_sub * (am1 - am0), th, sc[G])
+        for i in range(N_WHEELS):
+            u_mid[i] = ur[i] + sr[i] * (1.0 - decay_mid) / wc
+            s_mid[i] = sr[i] * decay_mid
+            u_end[i] = ur[i] + sr[i] * (1.0 - decay) / wc
+            s_end[i] = sr[i] * decay
+        # classical RK4: stages at the start, twice at the midpoint, at the end
+        for j in range(N_DOF):
+            vs[0, j] = x2[j]
+        _na_accel(x1, x2, ur, sr, ay0, d, w, sc, ks[0], fn)
+        for st in range(1, 4):
+            c = 0.5 * ts if st < 3 else ts
+            for j in range(N_DOF):
+                qs[j] = x1[j] + c * vs[st - 1, j]
+                vs[st, j] = x2[j] + c * ks[st - 1, j]
+            if st < 3:
+                _na_accel(qs, vs[st], u_mid, s_mid, ay_mid, d, w, sc, ks[st], fn)
+            else:
+                _na_accel(qs, vs[st], u_end, s_end, ay1, d, w, sc, ks[st], fn)
+        for j in range(N_DOF):
+            x1[j] += ts / 6.0 * (vs[0, j] + 2.0 * vs[1, j] + 2.0 * vs[2, j] + vs[3, j])
+            x2[j] += ts / 6.0 * (ks[0, j] + 2.0 * ks[1, j] + 2.0 * ks[2, j] + ks[3, j])
+        for i in range(N_WHEELS):
+            ur[i] = u_end[i]
+            sr[i] = s_end[i]
+    phi = np.zeros(N_DOF)
+    sq, n_sq = 0.0, 0
+    for j in range(N_DOF):
+        if np.isfinite(y[j]):
+            e = y[j] - x1[j]
+            eps, rho = g[NA_EPS, j], g[NA_RHO, j]
+            phi[j] = e if abs(e) <= eps else e + (rho if e > 0.0 else -rho)
+            if j < N_WHEELS and abs(e) <= eps:
+                sq += e * e
+                n_sq += 1
+    for r in range(N_NA):
+        dx = 0.0
+        for j in range(N_DOF):
+            dx += g[r, j] * phi[j]
+        if r < N_DOF:
+            x1[r] += dx
+        elif r < _NA_U:
+            x2[r - N_DOF] += dx
+        elif r < _NA_S:
+            ur[r - _NA_U] += dx
+        elif r < _NA_D:
+            sr[r - _NA_S] += dx
+        else:
+            d[IZ + r - _NA_D] += dx
+    _na_accel(x1, x2, ur, sr, centripetal_ay(am1, x1[ITH], sc[G]), d, w, sc, f, fn)
+    return sq / n_sq if n_sq > 0 else np.nan
+
+
+def na_cycle_reference(
+    x: np.ndarray,
+    y: np.ndarray,
+    am0: float,
+    am1: float,
+    dt: float,
+    n_sub: int,
+    g: np.ndarray,
+    m: ModelArrays,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`na_cycle` with numpy vectors, on the stacked state x = [q̂, q̂̇, û_r, u̇_r,
+    d_z, d_θ] (30,), which it returns updated with the wheel loads F̂n (6,) [N] and
+    the mean square level innovation [m²]: the
+    accelerations from :func:`service.model.accelerations_reference` (the M(θ) solve)
+    plus M(θ)-consistent body accelerations, RK4 written out."""
+    ts = dt / n_sub
+    wc = g[NA_WC, 0]
+    q, qd = x[:N_DOF], x[N_DOF:_NA_U]
+    u, s, d = x[_NA_U:_NA_S], x[_NA_S:_NA_D], x[_NA_D:]
+    g_acc, y_i = m.scalar[G], m.wheel[:, Y]
+
+    def acc(qq: np.ndarray, vv: np.ndarray, r: tuple[np.ndarray, np.ndarray, float]) -> np.ndarray:
+        body = np.r_[d[0] + y_i * np.cos(qq[ITH]) * d[1], d]
+        return accelerations_reference(qq, vv, r[0], r[1], r[2], m)[0] + body
+
+    for k in range(n_sub):
+        th = q[ITH]
+        r = []
+        for frac in (0.0, 0.5, 1.0):
+            ay = centripetal_ay(am0 + (k + frac) / n_sub * (am1 - am0), th, g_acc)
+            decay = math.exp(-wc * frac * ts)
+            r.append((u + s * (1 - decay) / wc, s * decay, ay))
+        k1 = acc(q, qd, r[0])
+        v2 = qd + ts / 2 * k1
+        k2 = acc(q + ts / 2 * qd, v2, r[1])
+        v3 = qd + ts / 2 * k2
+        k3 = acc(q + ts / 2 * v2, v3, r[1])
+        v4 = qd + ts * k3
+        k4 = acc(q + ts * v3, v4, r[2])
+        q = q + ts / 6 * (qd + 2 * v2 + 2 * v3 + v4)
+        qd = qd + ts / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        u, s = r[2][0], r[2][1]
+    xs = np.concatenate([q, qd, u, s, d])
+    e = y - q
+    eps, rho = g[NA_EPS], g[NA_RHO]
+    phi = np.where(np.abs(e) <= eps, e, e + rho * np.sign(e))
+    phi = np.where(np.isfinite(y), phi, 0.0)
+    xs = xs + g[:N_NA] @ phi
+    inside = np.isfinite(y[:N_WHEELS]) & (np.abs(e[:N_WHEELS]) <= eps[:N_WHEELS])
+    ms = float(np.mean(e[:N_WHEELS][inside] ** 2)) if inside.any() else math.nan
+    q, u = xs[:N_DOF], xs[_NA_U:_NA_S]
+    ay = centripetal_ay(am1, q[ITH], g_acc)
+    return xs, accelerations_reference(q, xs[N_DOF:_NA_U], u, xs[_NA_S:_NA_D], ay, m)[1], ms
+
+
 # Rows of the packed observer state and slices of the packed outputs.
 X1, X2, S1, V2, YP, UR = range(6)
 _QD, _QDD, _FN, _U, _LTR, _Q = (
@@ -396,6 +822,103 @@ def smo_step(
 
 
 @njit(cache=True)
+def _interpolate_design(g: np.ndarray, ms: float, block: np.ndarray) -> float:
+    """The design for a level innovation mean square ms [m²]: the two neighbouring
+    designs of the gain table g whose predicted variances bracket it, interpolated
+    linearly in log(variance) (the ends held beyond the range), written into block
+    (NA_BLOCK, 8); returns its position on the grid [-] (0 … N_GRID − 1)."""
+    k, a = 0, 0.0
+    if ms >= g[NA_S2, N_GRID - 1]:
+        k, a = N_GRID - 2, 1.0
+    elif ms > g[NA_S2, 0]:
+        while ms >= g[NA_S2, k + 1]:
+            k += 1
+        a = math.log(ms / g[NA_S2, k]) / math.log(g[NA_S2, k + 1] / g[NA_S2, k])
+    lo, hi = k * NA_BLOCK, (k + 1) * NA_BLOCK
+    for r in range(NA_BLOCK):
+        for j in range(N_DOF):
+            block[r, j] = (1.0 - a) * g[lo + r, j] + a * g[hi + r, j]
+    return k + a
+
+
+@njit(cache=True)
+def na_step(
+    st: np.ndarray,
+    y: np.ndarray,
+    am_prev: float,
+    am: float,
+    dt: float,
+    n_sub: int,
+    g: np.ndarray,
+    w: np.ndarray,
+    sc: np.ndarray,
+    out: np.ndarray,
+) -> tuple[float, bool]:
+    """:func:`smo_step` of the noise-aware form, same arguments but g (N_NA_ROWS, 8), the
+    table of :func:`na_gain_table`, and no road_bw; st's rows are x̂1 = q̂, x̂2 = q̂̇, the
+    road slopes (row S1, first six entries), row V2: the mean square level innovation
+    [m²] (entry 0; 0: not yet), the position of the design in use on the grid
+    (entry 1), the time since the start [s] (entry 2) and the unknown heave and roll
+    accelerations (entries 6, 7), the measurement held, û_r.
+
+    Runs :func:`na_cycle` (0 sub-steps skips it: not started yet) with the design
+    that the innovation mean square selects (:func:`_interpolate_design`: the gains
+    follow the road's roughness and the speed) and the missing entries of y left out
+    of the correction (held in the state's measurement row); then updates the mean
+    square with this cycle's level innovations inside the layer (first-order filter
+    of adapt_s), once converge_s has passed since the start: what the settling of a
+    wrong start leaves in the innovations is not the road's, and a run started wrong
+    then adapts as one started right. Writes out (39,): q̂̇, the accelerations, F̂n,
+    û_r, LTR per group, the measured q in force. Returns the vehicle LTR [-] and
+    whether y and am were complete.
+    """
+    f = np.zeros(N_DOF)
+    complete = np.isfinite(am)
+    for j in range(N_DOF):
+        if np.isfinite(y[j]):
+            st[YP, j] = y[j]
+        else:
+            complete = False
+    am_use = am if np.isfinite(am) else am_prev
+    fn = out[_FN]
+    if n_sub > 0:
+        if st[V2, 0] <= 0.0:  # first cycle: the middle design
+            st[V2, 0] = g[NA_S2, N_GRID // 2]
+        block = np.empty((NA_BLOCK, N_DOF))
+        st[V2, 1] = _interpolate_design(g, st[V2, 0], block)
+        ms = na_cycle(
+            st[X1],
+            st[X2],
+            st[UR],
+            st[S1],
+            st[V2],
+            y,
+            am_prev,
+            am_use,
+            dt,
+            n_sub,
+            block,
+            w,
+            sc,
+            f,
+            fn,
+        )
+        st[V2, 2] += dt
+        if np.isfinite(ms) and st[V2, 2] > g[NA_ADAPT, 1]:
+            st[V2, 0] += min(1.0, dt / g[NA_ADAPT, 0]) * (ms - st[V2, 0])
+    else:
+        ay = centripetal_ay(am_use, st[X1, ITH], sc[G])
+        _na_accel(st[X1], st[X2], st[UR], st[S1], ay, st[V2], w, sc, f, fn)
+    for j in range(N_DOF):
+        out[j] = st[X2, j]
+        out[8 + j] = f[j]
+        out[31 + j] = st[YP, j]
+    for i in range(N_WHEELS):
+        out[22 + i] = st[UR, i]
+    return ltr_into(fn, out[_LTR]), complete
+
+
+@njit(cache=True)
 def sane(st: np.ndarray, bounds: np.ndarray) -> bool:
     """Every entry of the packed state st (6, 8) finite and |x̂1|, |y| within bounds (8,)."""
     for r in range(st.shape[0]):
@@ -419,8 +942,10 @@ class SlidingModeObserver:
             gains = ObserverGains.from_table(vehicle.sections.get("observer", {}), vehicle.source)
         self.gains = gains
         self.m = model_arrays(vehicle)
-        self.gain_table = np.stack(  # (6, 8): the rows of smo_step's gains argument
-            [gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")]
+        self.gain_table = (  # smo_step's g (6, 8) or na_step's (31, 8)
+            na_gain_table(self.m, gains)
+            if gains.noise_aware
+            else np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
         )
         self._wheel, self._scalar = self.m.wheel, self.m.scalar
         self._converge_s = gains.converge_s
@@ -436,7 +961,10 @@ class SlidingModeObserver:
 
     @property
     def v2(self) -> np.ndarray:
-        """The equivalent output injection of step 2 (8,) [m/s², rad/s²]."""
+        """Model form: the equivalent output injection of step 2 (8,) [m/s², rad/s²].
+        Noise-aware form: the level innovation mean square [m²], the design in use,
+        the time since the start [s] and, in entries 6 and 7, the unknown heave and
+        roll accelerations (:func:`na_step`)."""
         return self._st[V2]
 
     def _wheel_heights(self, q: np.ndarray) -> np.ndarray:
@@ -460,7 +988,8 @@ class SlidingModeObserver:
             self._st[X2] = x0[N_DOF:]
 
     def step(self, m: Measurement, dt: float) -> Estimate:
-        """One sensor cycle of dt [s]: sub-stepped SMO, then F̂n, LTR and û.
+        """One sensor cycle of dt [s]: sub-stepped SMO (the configured form), then F̂n,
+        LTR and û.
 
         Raises :class:`~service.errors.EstimationError` for a dt that is not a
         positive number and when the state diverged (non-finite or beyond
@@ -482,19 +1011,25 @@ class SlidingModeObserver:
         if self._started and self._t_start is None:
             self._t_start = m.t
         out = np.empty(N_OUT)
-        veh, complete = smo_step(
-            st,
-            m.q,
-            self._am,
-            am,
-            dt,
-            self.gains.substeps_for(dt) if self._started else 0,
-            self.gain_table,
-            self._road_bw,
-            self._wheel,
-            self._scalar,
-            out,
-        )
+        n_sub = self.gains.substeps_for(dt) if self._started else 0
+        if self.gains.noise_aware:
+            veh, complete = na_step(
+                st, m.q, self._am, am, dt, n_sub, self.gain_table, self._wheel, self._scalar, out
+            )
+        else:
+            veh, complete = smo_step(
+                st,
+                m.q,
+                self._am,
+                am,
+                dt,
+                n_sub,
+                self.gain_table,
+                self._road_bw,
+                self._wheel,
+                self._scalar,
+                out,
+            )
         if not sane(st, Q_BOUNDS):
             raise EstimationError(
                 f"smo: state diverged at t = {m.t:.3f} s"

@@ -1,15 +1,39 @@
 """The sliding mode observer: fast kernel vs reference, finite-time convergence,
-bounded errors under noise, road reconstruction, wheel loads against the plant."""
+bounded errors under noise, road reconstruction, wheel loads against the plant; the
+noise-aware form: its kernel vs its reference, its design from the sensor figures,
+its convergence and accuracy, the compiled pipeline running it."""
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
+import scipy.linalg
 
+from service.analysis.fast_pipeline import FastPipeline
 from service.errors import ConfigError, EstimationError
 from service.estimator import Measurement, make_estimator
-from service.model import ltr
-from service.observer import ObserverGains, SlidingModeObserver, smo_cycle, smo_cycle_reference
+from service.model import ltr, model_arrays
+from service.observer import (
+    N_GRID,
+    N_NA,
+    NA_BLOCK,
+    NA_EPS,
+    NA_S2,
+    ObserverGains,
+    SlidingModeObserver,
+    _interpolate_design,
+    _linear_model,
+    corner_frequency,
+    na_cycle,
+    na_cycle_reference,
+    na_gain_table,
+    noise_aware_design,
+    road_inputs,
+    smo_cycle,
+    smo_cycle_reference,
+)
+from service.pipeline import RolloverPipeline
 from sim.rate_study import gains_for_rate, smo_fn_nrmse
 from sim.sensed import fn_nrmse, ltr_rmse, run_estimator, simulate
 from sim.sensors import SensorSpec
@@ -219,3 +243,200 @@ def test_gain_table_validation():
     with pytest.raises(ConfigError, match=r"observer\.road_bw' must be >= 0"):
         ObserverGains.from_table({"road_bw": -1.0})
     assert ObserverGains.from_table({"road_bw": 0}).road_bw == 0.0
+
+
+NOISE_AWARE = ObserverGains(form="noise-aware")
+
+
+def noise_aware_vehicle(vehicle, **keys):
+    """The vehicle with the noise-aware form (and other ``[observer]`` keys) configured."""
+    sections = dict(vehicle.sections)
+    sections["observer"] = {**sections["observer"], "form": "noise-aware", **keys}
+    return replace(vehicle, sections=sections)
+
+
+def test_noise_aware_cycle_matches_the_reference(vehicle):
+    """Random states, innovations inside and outside the boundary layer, missing entries."""
+    obs = SlidingModeObserver(vehicle, NOISE_AWARE)
+    w, sc = obs.m.wheel, obs.m.scalar
+    rng = np.random.default_rng(5)
+    outside = 0
+    for k in range(24):
+        block = k % N_GRID * NA_BLOCK
+        g = obs.gain_table[block : block + NA_BLOCK]
+        sizes = ((0.01, 8), (0.1, 8), (0.01, 12), (0.5, 2))
+        x = np.concatenate([rng.normal(0, s, n) for s, n in sizes])
+        y = x[:8] + rng.normal(0, 0.003, 8)
+        if k % 3 == 0:
+            y[rng.integers(8)] = np.nan
+        am0, am1 = rng.normal(0, 2, 2)
+        x1, x2, ur, sr = x[:8].copy(), x[8:16].copy(), x[16:22].copy(), x[22:28].copy()
+        d = np.r_[np.zeros(6), x[28:]]
+        f, fn = np.zeros(8), np.zeros(6)
+        ms = na_cycle(x1, x2, ur, sr, d, y, am0, am1, 0.01, 2, g, w, sc, f, fn)
+        x_ref, fn_ref, ms_ref = na_cycle_reference(x, y, am0, am1, 0.01, 2, g, obs.m)
+        got = np.concatenate([x1, x2, ur, sr, d[6:]])
+        np.testing.assert_allclose(got, x_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(fn, fn_ref, rtol=1e-9, atol=1e-6)
+        assert ms == pytest.approx(ms_ref, rel=1e-9)
+        assert (d[:6] == 0).all()
+        outside += int((np.abs(y - x[:8]) > g[NA_EPS]).sum())
+    assert outside > 0, "the sign injection was exercised"
+
+
+def test_noise_aware_gains_come_from_the_sensor_figures_and_the_vehicle(vehicle):
+    """A stable steady-state design; noisier levels get a smaller level gain, a stiffer
+    tyre another gain, a rougher design road a faster road state."""
+    m = model_arrays(vehicle)
+    road = 128e-6 * 22.0  # class B/C at 80 km/h [m³/s]
+    k, sigma = noise_aware_design(m, NOISE_AWARE, road)
+    assert k.shape == (N_NA, 8)
+    assert (sigma[:6] > NOISE_AWARE.level_noise_m).all()  # the innovation: noise + prediction
+    noisy, _ = noise_aware_design(m, replace(NOISE_AWARE, level_noise_m=0.8e-3), road)
+    assert (np.diag(noisy)[:6] < 0.9 * np.diag(k)[:6]).all()
+    rough, _ = noise_aware_design(m, NOISE_AWARE, 8 * road)
+    assert np.abs(rough[16:22, :6]).max() > 1.5 * np.abs(k[16:22, :6]).max()
+    axles = [replace(a, kt=2 * a.kt) for a in vehicle.axles]
+    stiff, _ = noise_aware_design(model_arrays(replace(vehicle, axles=axles)), NOISE_AWARE, road)
+    assert np.abs(stiff - k).max() > 0.01 * np.abs(k).max()
+    # the table: one design per road input, their innovation variances rising with it
+    table = na_gain_table(m, NOISE_AWARE)
+    roads = road_inputs(NOISE_AWARE)
+    assert roads[0] == pytest.approx(16e-6 * 8.0) and roads[-1] == pytest.approx(1024e-6 * 30.0)
+    k3, sigma3 = noise_aware_design(m, NOISE_AWARE, float(roads[3]))
+    np.testing.assert_array_equal(table[3 * NA_BLOCK : 3 * NA_BLOCK + N_NA], k3)
+    np.testing.assert_allclose(table[3 * NA_BLOCK + NA_EPS], NOISE_AWARE.layer_sigmas * sigma3)
+    assert (np.diff(table[NA_S2]) > 0).all()
+
+
+def test_noise_aware_converges_in_finite_time_from_a_wrong_start(vehicle):
+    """Velocities 5 cm/s wrong and levels 2 cm wrong (far outside the layer): by
+    converge_s the rates and the wheel loads are those of a run started right (the
+    eval's criterion: loads within 1 % of Fc), and the rates track the plant's."""
+    data = simulate("lane-change", seed=2, spec=NOISELESS)
+    right = run_estimator(SlidingModeObserver(vehicle, NOISE_AWARE), data)
+    obs = SlidingModeObserver(vehicle, NOISE_AWARE)
+    q0 = data.measurements[0].q + np.r_[np.full(6, 0.02), 0.0, 0.0]
+    obs.reset(np.concatenate([q0, np.full(8, 0.05)]))
+    wrong = run_estimator(obs, data)
+    t = data.truth.t
+    late = t > t[0] + NOISE_AWARE.converge_s
+    assert np.abs(wrong.qd - right.qd)[0, 6:].min() > 0.02, "starts wrong"
+    assert np.abs(wrong.qd - right.qd)[late].max() < 0.01
+    assert (np.abs(wrong.fn - right.fn)[late] < 0.01 * data.fc).all()
+    err = np.abs(right.qd - data.truth.qd)
+    assert err[late, 6:].max() < 0.01, "heave and roll rates"
+    wheel_rms = np.sqrt((err[late, :6] ** 2).mean(0))
+    assert (wheel_rms < 0.4 * data.truth.qd[late, :6].std(0)).all()
+
+
+def test_the_sign_injection_reaches_the_layer_sooner(vehicle):
+    """A level that jumps by 3 cm (a matched disturbance far beyond the noise): with the
+    injection outside the layer the estimate is back inside it in fewer cycles than
+    with the linear (Kalman) correction alone (outer_gain = 0)."""
+
+    def cycles_to_layer(gains: ObserverGains) -> int:
+        obs = SlidingModeObserver(vehicle, gains)
+        eps = obs.gain_table[NA_EPS::NA_BLOCK][:N_GRID]
+        q = np.zeros(8)
+        for k in range(20):
+            obs.step(Measurement(k * 0.01, q, 0.0), 0.01)
+        q = q.copy()
+        q[2] = 0.03
+        for k in range(200):
+            e = obs.step(Measurement(0.2 + k * 0.01, q, 0.0), 0.01)
+            if np.abs(q - obs.x1).max() <= eps.min() and np.isfinite(e.fn).all():
+                return k
+        return 200
+
+    linear = cycles_to_layer(replace(NOISE_AWARE, outer_gain=0.0))
+    sliding = cycles_to_layer(NOISE_AWARE)
+    assert sliding < linear < 200, (sliding, linear)
+
+
+@pytest.mark.parametrize(
+    ("name", "bound"),
+    [
+        ("straight-iso-c", 0.095),
+        ("j-turn", 0.086),
+        ("steady-turn", 0.029),
+        ("payload-offset", 0.012),
+    ],
+)
+def test_noise_aware_wheel_loads_beat_the_model_form_and_the_naive_estimate(vehicle, name, bound):
+    """Seed 1, CAN.md noise: the noise-aware form is more accurate than the model form
+    (9.65 / 9.28 / 3.80 / 3.13 %) and than the naive estimate (14.1 / 9.3 / 3.26 /
+    1.37 %), and meets its regression bound (measured 9.36 / 7.88 / 2.89 / 0.91 %)."""
+    data = simulate(name, seed=1)
+    model = fn_nrmse(run_estimator(SlidingModeObserver(vehicle), data), data).max()
+    naive = fn_nrmse(run_estimator(make_estimator("naive", vehicle), data), data).max()
+    aware = fn_nrmse(run_estimator(SlidingModeObserver(vehicle, NOISE_AWARE), data), data).max()
+    assert aware < model
+    assert aware < naive
+    assert aware < bound, "regression bound"
+
+
+def test_the_design_follows_the_road(vehicle):
+    """The innovation picks a smoother design on steady-turn (class A, 60 km/h) than on
+    straight-iso-c (class C, 80 km/h), inside the range; every design between two
+    neighbours on the grid is stable (spectral radius of the closed loop < 1)."""
+    chosen = {}
+    for name in ("steady-turn", "straight-iso-c"):
+        obs = SlidingModeObserver(vehicle, NOISE_AWARE)
+        run_estimator(obs, simulate(name, seed=1, duration_s=10.0))
+        chosen[name] = float(obs.v2[1])
+    assert 0 < chosen["steady-turn"] < chosen["straight-iso-c"] - 1 < N_GRID - 2, chosen
+    table = obs.gain_table
+    phi = scipy.linalg.expm(_linear_model(obs.m, corner_frequency(NOISE_AWARE)) * 0.01)
+    c = np.zeros((8, N_NA))
+    c[:, :8] = np.eye(8)
+    for k in range(N_GRID - 1):
+        for a in (0.0, 0.5):
+            block = np.empty((NA_BLOCK, 8))
+            s2 = table[NA_S2, k] ** (1 - a) * table[NA_S2, k + 1] ** a
+            assert _interpolate_design(table, s2, block) == pytest.approx(k + a)
+            loop = (np.eye(N_NA) - block[:N_NA] @ c) @ phi
+            assert np.abs(np.linalg.eigvals(loop)).max() < 1.0
+
+
+def test_the_compiled_pipeline_runs_the_noise_aware_form(vehicle):
+    """FastPipeline equals the live chain bit for bit with form = "noise-aware", through
+    missing entries, a stale stretch and a gap (restart)."""
+    other = noise_aware_vehicle(vehicle)
+    data = simulate("lane-change", seed=1)
+    ms = data.measurements[:900]
+    t = np.array([m.t for m in ms])
+    q = np.array([m.q for m in ms])
+    q[100:103, 2] = np.nan
+    am = np.array([m.ay_meas for m in ms])
+    am[200] = np.nan
+    fresh = np.ones(len(ms), bool)
+    fresh[300:320] = False
+    t[600:] += 0.3
+    dt = np.diff(t, prepend=t[0] - 0.01)
+    speed = np.full(len(ms), 22.0)
+    pipe = RolloverPipeline(other, "smo")
+    want = [
+        pipe.step(Measurement(t[i], q[i], am[i], speed[i], bool(fresh[i])), dt[i]).estimate
+        for i in range(len(ms))
+    ]
+    fast = FastPipeline(other)
+    got = fast.run(t, q, am, speed, fresh, dt)
+    assert pipe.estimator.restarts == fast.restarts == 1
+    for name in ("qd", "qdd", "fn", "u", "ltr_axles", "q"):
+        np.testing.assert_array_equal(
+            getattr(got, name), np.array([getattr(e, name) for e in want])
+        )
+    np.testing.assert_array_equal(got.valid, [e.valid for e in want])
+    model = FastPipeline(vehicle).run(t, q, am, speed, fresh, dt)
+    assert not np.array_equal(model.fn, got.fn), "the form matters"
+
+
+def test_form_validation():
+    assert ObserverGains.from_table({"form": "noise-aware"}).noise_aware
+    assert ObserverGains.from_table({}).form == "model"
+    with pytest.raises(ConfigError, match=r"observer\.form' must be one of model, noise-aware"):
+        ObserverGains.from_table({"form": "kalman"})
+    with pytest.raises(ConfigError, match=r"observer\.level_noise_m' must be > 0"):
+        ObserverGains.from_table({"level_noise_m": 0.0})
+    assert ObserverGains(form="noise-aware").substeps_for(0.02) == 4

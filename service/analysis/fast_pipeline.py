@@ -3,11 +3,12 @@
 :class:`FastPipeline` is ``RolloverPipeline(vehicle, "smo").step`` over whole blocks of
 cycles: one numba call per block (:func:`service.analysis.fast_pipeline_kernel.run_block`)
 instead of about 80 µs of Python per cycle. It runs the live kernels (the observer's
-``smo_step`` and ``sane``, the TTR's ``predict_ttr`` and trend filters) and ports the
-Python around them (the observer's start / restart / validity, the pipeline's reset on
-divergence and ``MISSING_CYCLES`` rule, the TTR's gate and bookkeeping, the warning
-state machine); the Python chain stays the reference, and tests/test_fast_pipeline.py
-holds the two equal, bit for bit, on simulated drives and edited measurements.
+``smo_step`` or ``na_step``, whichever form ``[observer]`` configures, and ``sane``,
+the TTR's ``predict_ttr`` and trend filters) and ports the Python around them (the
+observer's start / restart / validity, the pipeline's reset on divergence and
+``MISSING_CYCLES`` rule, the TTR's gate and bookkeeping, the warning state machine);
+the Python chain stays the reference, and tests/test_fast_pipeline.py holds the two
+equal, bit for bit, on simulated drives and edited measurements.
 
 Every setting comes from the objects the live chain uses (:class:`ObserverGains`,
 :class:`TtrConfig`, :class:`WarningConfig` and the reference objects built from the
@@ -150,7 +151,8 @@ class FastPipeline:
         self._ocfg[k.O_ROAD_BW] = gains.road_bw
         self._ocfg[k.O_MAX_GAP] = gains.max_gap_s
         self._ocfg[k.O_CONVERGE] = gains.converge_s
-        self._ocfg[k.O_SUBSTEPS] = gains.substeps
+        self._ocfg[k.O_SUBSTEPS] = gains.cycle_substeps
+        self._ocfg[k.O_FORM] = 1.0 if gains.noise_aware else 0.0
         self._ocfg[k.O_NOMINAL_CYCLE] = NOMINAL_CYCLE_S
         self._ocfg[k.O_MISSING_CYCLES] = MISSING_CYCLES
         self._ocfg[k.O_G] = vehicle.g

@@ -2,7 +2,8 @@
 over a block of cycles in one numba call.
 
 The numerics are the live kernels, called through their public signatures:
-:func:`service.observer.smo_step` and :func:`service.observer.sane` (the observer),
+:func:`service.observer.smo_step` or :func:`service.observer.na_step` (the observer's
+configured form, ``O_FORM``) and :func:`service.observer.sane`,
 :func:`service.trend.cv_kalman_step` (the TTR's trend and a_y filters),
 :func:`service.ttr.predict_ttr` (the model-based TTR), and
 :func:`service.model.centripetal_ay`, :func:`service.model.wheel_height`. What is
@@ -36,7 +37,7 @@ import numpy as np
 from numba import njit
 
 from service.model import N_DOF, centripetal_ay, wheel_height
-from service.observer import UR, X1, YP, sane, smo_step
+from service.observer import UR, X1, YP, na_step, sane, smo_step
 from service.params import N_GROUPS, N_WHEELS
 from service.trend import cv_kalman_step
 from service.ttr import predict_ttr
@@ -50,7 +51,8 @@ F_AM, F_T_START, F_AY_RATE, F_MODEL_TTR, F_MODEL_T, F_T_ENTERED, F_UNSUPPORTED =
 N_FSTATE = 7
 # observer settings (ocfg)
 O_ROAD_BW, O_MAX_GAP, O_CONVERGE, O_SUBSTEPS, O_NOMINAL_CYCLE, O_MISSING_CYCLES, O_G = range(7)
-N_OCFG = 7
+O_FORM = 7  # 0: the model form (smo_step), 1: the noise-aware form (na_step)
+N_OCFG = 8
 # TTR settings (tcfg)
 (
     T_HORIZON,
@@ -155,7 +157,10 @@ def _observer_step(
     if ist[I_STARTED]:  # ObserverGains.substeps_for
         substeps = int(ocfg[O_SUBSTEPS])
         n_sub = max(substeps, math.ceil(dt / ocfg[O_NOMINAL_CYCLE] * substeps - 1e-9))
-    veh, complete = smo_step(st, y, fst[F_AM], am, dt, n_sub, g, ocfg[O_ROAD_BW], w, sc, out)
+    if ocfg[O_FORM] == 1.0:
+        veh, complete = na_step(st, y, fst[F_AM], am, dt, n_sub, g, w, sc, out)
+    else:
+        veh, complete = smo_step(st, y, fst[F_AM], am, dt, n_sub, g, ocfg[O_ROAD_BW], w, sc, out)
     if not sane(st, bounds):
         return FLAG_DIVERGED, veh, False
     if ist[I_STARTED] and finite_am:
@@ -413,7 +418,7 @@ def run_block(
     Inputs (n,): t [s], ay_meas [m/s²], fresh, dt [s]; q (n, 8) [m, m, rad]. State:
     st (6, 8) the observer's packed state, ist (N_ISTATE,), fst (N_FSTATE,), the TTR's
     trend filter trend_x (3, 2), trend_p (3, 2, 2) and a_y filter ay_x (1, 2),
-    ay_p (1, 2, 2). Settings: g (6, 8) the observer's gain rows, w_obs, sc_obs its
+    ay_p (1, 2, 2). Settings: g the observer's gain table (its form's), w_obs, sc_obs its
     model, bounds (8,) Q_BOUNDS, ocfg, tcfg, wcfg (indices above), w_ttr, sc_ttr the
     TTR's model. Out (n rows): est (n, 39) smo_step's packed estimate (q, or
     Estimate.invalid's on a divergence), veh the vehicle LTR, valid, ttr [s] (NaN:
