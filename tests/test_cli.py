@@ -236,13 +236,41 @@ def test_an_output_under_a_file_exits_2_naming_it(tmp_path, option):
     assert r.returncode == 2 and str(target) in r.stderr and "Traceback" not in r.stderr
 
 
-def test_warm_up_compiles_the_ttr_model_propagation():
+def test_warm_up_leaves_no_kernel_for_the_drive_to_compile():
     """`rollover run --warm-up` (the unit's ExecStartPre) must leave no kernel for the
-    drive to compile: the TTR's model propagation runs only near rollover (found by the
-    HIL guest: compiled mid-drive it cost the warning)."""
-    code = (
-        "from service.cli.run_cmd import warm_up; warm_up(); import service.ttr as t; "
-        "import sys; sys.exit(0 if t.predict_ttr.signatures else 1)"
+    drive to compile: after it, a j-turn through the service (the TTR's propagation near
+    rollover, the road statistics' Sayers loop, every output) compiles nothing more.
+    Found twice by the HIL guest, where a kernel compiled mid-drive cost the warning."""
+    code = """
+import sys
+from numba.core.registry import CPUDispatcher
+from service.cli.run_cmd import warm_up
+warm_up()
+def compiled():
+    return {
+        f"{m.__name__}.{k}": len(v.signatures)
+        for m in list(sys.modules.values())
+        if getattr(m, "__name__", "").startswith("service")
+        for k, v in vars(m).items()
+        if isinstance(v, CPUDispatcher)
+    }
+before = compiled()
+from service_harness import Harness, scenario_frames
+frames = scenario_frames("j-turn", 4.0)
+h = Harness()
+h.play(frames)
+h.advance(frames[-1][0] + 0.2)
+h.close()
+assert h.service.max_abs_ltr > 0.9, h.service.max_abs_ltr
+new = {k: n for k, n in compiled().items() if n > before.get(k, 0)}
+print(new)
+sys.exit(1 if new else 0)
+"""
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=Path(__file__).parent,
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 0, r.stdout + r.stderr[-2000:]

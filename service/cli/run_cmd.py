@@ -110,12 +110,14 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) every kernel the service runs, before the
     first cycle needs it: the pipeline's stages on a quiet measurement, then the TTR's
     model propagation on an estimate near rollover, which a quiet drive never reaches
-    (compiled mid-drive, it once cost the HIL guest the warning)."""
+    (compiled mid-drive, it once cost the HIL guest the warning), and the road
+    statistics' compiled Sayers loop."""
     import numpy as np
 
     from service.estimator import Estimate, Measurement
     from service.model import model_arrays
     from service.pipeline import RolloverPipeline
+    from service.roadstats import RoadStats
 
     vehicle = load_vehicle()
     pipe = RolloverPipeline(vehicle)
@@ -135,6 +137,9 @@ def warm_up() -> None:
     )
     for _ in range(3):
         pipe.ttr.update(near, 4.0, 0.01)
+    road = RoadStats()
+    for _ in range(5):  # 1 m: the road profile reaches the compiled Sayers loop
+        road.update(near, 20.0, 0.01)
 
 
 def open_link(interface: str, channel: str, bitrate: int | None) -> BusLink:
