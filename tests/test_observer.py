@@ -365,8 +365,8 @@ def test_the_sign_injection_reaches_the_layer_sooner(vehicle):
 )
 def test_noise_aware_wheel_loads_beat_the_model_form_and_the_naive_estimate(vehicle, name, bound):
     """Seed 1, CAN.md noise: the noise-aware form is more accurate than the model form
-    (9.65 / 9.28 / 3.80 / 3.13 %) and than the naive estimate (14.1 / 9.3 / 3.26 /
-    1.37 %), and meets its regression bound (measured 9.36 / 7.88 / 2.89 / 0.91 %)."""
+    (9.65 / 9.28 / 3.80 / 3.13 %) and than the naive estimate (14.1 / 9.28 / 3.26 /
+    1.37 %), and meets its regression bound (measured 9.31 / 8.41 / 2.64 / 1.08 %)."""
     data = simulate(name, seed=1)
     model = fn_nrmse(run_estimator(SlidingModeObserver(vehicle), data), data).max()
     naive = fn_nrmse(run_estimator(make_estimator("naive", vehicle), data), data).max()
