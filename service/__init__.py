@@ -5,14 +5,15 @@ CAN I/O, estimation, warnings, the drive log and log analysis.
 
 Importing it keys numba's cache on the package's sources (:func:`numba_cache_dir`):
 numba checks only the timestamp of a kernel's own file, so a kernel that calls
-kernels of other modules (the analysis chain calls the observer's and the TTR's)
-would keep stale machine code after those change, in a checkout as after an
-upgrade that keeps ``/var/cache/rollover``.
+kernels of other modules (the analysis chain calls the observer's and the TTR's) or
+reads their constants would keep stale machine code after those change, in a
+checkout as after an upgrade that keeps ``/var/cache/rollover``.
 """
 
 import hashlib
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 __version__ = "0.1.0"
@@ -21,15 +22,14 @@ _PACKAGE = Path(__file__).resolve().parent
 
 
 def source_digest() -> str:
-    """The first 16 hex digits of the SHA-256 of the package's modules that use numba
-    (paths and contents, sorted): a kernel can call only kernels, so a change anywhere
-    else (the CLI, the service loop) keeps the cache."""
+    """The first 16 hex digits of the SHA-256 of every ``.py`` file of the package (paths
+    and contents, sorted; about 3 ms): numba freezes the globals a kernel reads from
+    other modules (``params.N_WHEELS``, the J1939 masks) into its machine code, so any
+    module may matter."""
     digest = hashlib.sha256()
     for path in sorted(_PACKAGE.rglob("*.py")):
-        text = path.read_bytes()
-        if b"numba" in text:
-            digest.update(str(path.relative_to(_PACKAGE)).encode())
-            digest.update(text)
+        digest.update(str(path.relative_to(_PACKAGE)).encode())
+        digest.update(path.read_bytes())
     return digest.hexdigest()[:16]
 
 
@@ -45,7 +45,12 @@ def numba_cache_dir() -> Path:
     if base and Path(base).name == digest:
         return Path(base)
     if not base:
-        xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        if not xdg:
+            try:
+                xdg = str(Path.home() / ".cache")
+            except RuntimeError:  # no home directory (a bare service account)
+                xdg = tempfile.gettempdir()
         base = str(Path(xdg) / "rollover" / "numba")
     return Path(base) / digest
 

@@ -288,7 +288,7 @@ class LiveSimulator:
             self._run(stop)
         else:
             make_parent(self.out)
-            with DriveLogWriter(self.out) as writer:
+            with DriveLogWriter(self.out, binary_chunks=True) as writer:
                 self._writer = writer
                 self._write_metadata(writer)
                 try:

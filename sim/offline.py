@@ -349,7 +349,7 @@ def write_drive(
         writer: DriveLogWriter | None = None
         if out is not None:
             make_parent(out)
-            writer = stack.enter_context(DriveLogWriter(out))
+            writer = stack.enter_context(DriveLogWriter(out, binary_chunks=True))
             write_run_metadata(writer, run, nominal, spec, db)
         dump: CanutilsLogWriter | None = None
         if candump is not None:

@@ -375,3 +375,21 @@ def test_the_truth_cursor_keeps_only_what_later_cycles_can_use() -> None:
         np.testing.assert_array_equal(fn[:, 0], (np.arange(a, a + fn.shape[0]) // 1000) * 1000)
         held.append(cursor._t.size)
     assert max(held) <= 4096 + 2 * 1000
+
+
+def test_the_truth_cursor_warns_when_time_goes_back_past_what_it_kept(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from service.analysis.accuracy import TruthCursor
+
+    t = np.arange(0.0, 200.0, 0.01)
+    blocks = (
+        {"t": t[a : a + 1000], "fn": np.ones((1000, 6)), "lifted": np.zeros((1000, 6), bool)}
+        for a in range(0, t.size, 1000)
+    )
+    cursor = TruthCursor(blocks)
+    cursor.at(np.arange(100.0, 140.0, 0.01))
+    with caplog.at_level(logging.WARNING):
+        fn, _ = cursor.at(np.arange(10.0, 20.0, 0.01))  # the clock stepped back 130 s
+    assert np.isnan(fn).all()  # not scored, and said so
+    assert "frame time went back" in caplog.text

@@ -912,7 +912,7 @@ def test_binary_topics_get_chunks_of_their_own(tmp_path: Path) -> None:
     path = tmp_path / "mixed.mcap"
     json_messages = sample_messages(40)
     written = []
-    with DriveLogWriter(path, chunk_size=64 * 1024) as log:
+    with DriveLogWriter(path, chunk_size=64 * 1024, binary_chunks=True) as log:
         for k in range(0, 40, 10):
             t = np.arange(k, k + 10) * 0.01
             frames = encode_frame_block(
@@ -943,3 +943,22 @@ def test_binary_topics_get_chunks_of_their_own(tmp_path: Path) -> None:
         ]
     assert order == written
     assert kinds.count(True) == 4 and kinds.count(False) >= 4
+
+
+def test_interleaved_binary_blocks_end_no_chunk_by_default(tmp_path: Path) -> None:
+    """The service's recorder pattern (JSON frames with a raw block every few hundred):
+    without ``binary_chunks`` the chunks are ended by size and sync only."""
+    from service.topics import encode_frame_block
+
+    path = tmp_path / "recorder.mcap"
+    with DriveLogWriter(path, flush_interval_s=3600.0) as log:
+        for k in range(50):
+            t = np.arange(k * 10, k * 10 + 10) * 0.01
+            ids, flags, zeros = [0x18FF1000] * 10, [True] * 10, [b"\0" * 8] * 10
+            block = encode_frame_block(t, ids, flags, [False] * 10, zeros)
+            record = frame_to_record(float(t[0]), 0x18FF1000, True, False, b"\0" * 8)
+            log.write_many([("/can/rx", int(t[0] * 1e9), record)] * 5)
+            log.write_encoded("/can/rx_raw", [int(t[0] * 1e9)], [block])
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert len(summary.chunk_indexes) == 1

@@ -47,7 +47,6 @@ def test_any_source_change_gives_another_folder(
     observer.write_text(observer.read_text() + "\n# changed\n")
     assert service.source_digest() != before
     after = service.source_digest()
-    runtime = copy / "runtime.py"  # no kernel there: the cache stays
-    assert b"numba" not in runtime.read_bytes()
-    runtime.write_text(runtime.read_text() + "\n# changed\n")
-    assert service.source_digest() == after
+    params = copy / "params.py"  # no kernel, but constants the kernels read (N_WHEELS)
+    params.write_text(params.read_text() + "\n# changed\n")
+    assert service.source_digest() != after

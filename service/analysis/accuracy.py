@@ -21,6 +21,7 @@ sampling, less than a cycle).
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterator
 
@@ -28,6 +29,8 @@ import numpy as np
 
 from service.model import ltr
 from service.warning import WarningLevel
+
+log = logging.getLogger(__name__)
 
 AFTER_S = 1.0
 """Accuracy is scored from this long after the drive's start at the earliest [s] (eval's)."""
@@ -46,6 +49,9 @@ class TruthCursor:
         self._fn = np.empty((0, 6))
         self._lifted = np.empty((0, 6), bool)
         self._done = False
+        self._trimmed_to: float | None = None
+        """The oldest sample kept after a trim [s] (None: nothing dropped yet)."""
+        self._warned = False
 
     def at(self, opened_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Truth wheel loads (n, 6) [N] and lift-off flags (n, 6) of the cycles opened at
@@ -65,12 +71,24 @@ class TruthCursor:
             self._t = np.concatenate([self._t, *(b["t"] for b in parts)])
             self._fn = np.concatenate([self._fn, *(b["fn"] for b in parts)])
             self._lifted = np.concatenate([self._lifted, *(b["lifted"] for b in parts)])
+        back = self._trimmed_to is not None and opened_s.size and opened_s.min() < self._trimmed_to
+        if back and not self._warned:  # frame time went back beyond what is kept
+            log.warning(
+                "truth: cycles at %.3f s after cycles at %.3f s (frame time went back): "
+                "the truth before %.3f s is no longer kept, those cycles are not scored",
+                float(opened_s.min()),
+                self._trimmed_to,
+                self._trimmed_to,
+            )
+            self._warned = True
         k = np.searchsorted(self._t, opened_s + 1e-9, side="right") - 1
         ok = k >= 0
         kk = np.maximum(k, 0)
         fn = np.where(ok[:, None], self._fn[kk] if self._t.size else np.nan, np.nan)
         lifted = ok[:, None] & (self._lifted[kk] if self._t.size else False)
         keep = max(int(k.min()), 0) if k.size else 0  # drop what no later cycle can use
+        if keep > 0:
+            self._trimmed_to = float(self._t[keep])
         self._t, self._fn, self._lifted = self._t[keep:], self._fn[keep:], self._lifted[keep:]
         return fn, lifted
 

@@ -136,8 +136,11 @@ class FastPipeline:
 
     warning_horizon: predict the TTR only as far as the warning levels need
     (:func:`warning_horizon_s`, 1.67 s instead of 3 s by default: 38 % fewer model
-    steps): the levels, hence every warning, are the same, but a TTR beyond that
-    horizon is reported as none (NaN). For ``analyze``, which reports no TTR.
+    steps): the levels, hence every warning, are the same (tested), but a TTR beyond
+    that horizon is reported as none (NaN), and in one case the levels can differ: a
+    propagation that would diverge between that horizon and 3 s makes the live chain
+    fall back to the trend TTR, here it ends as none. For ``analyze``, which reports
+    no TTR.
     """
 
     def __init__(self, vehicle: Vehicle, *, warning_horizon: bool = False) -> None:

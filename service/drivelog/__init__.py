@@ -8,10 +8,11 @@ back and checked) and :mod:`.reader` (summary, index, salvage).
 (start → register → add → finish) as a context manager, and bounds what a
 crash can lose: a background thread ends the open chunk and fsyncs the file
 every ``flush_interval_s`` of wall-clock time, and a chunk is also ended (and
-synced) as soon as it reaches ``chunk_size``. Messages of the binary topics
-(raw frames, column blocks: :data:`service.topics.RAW_TOPICS`,
-:data:`service.topics.COLUMN_TOPICS`) go into chunks of their own, so that
-``analyze``, which reads only those, decompresses a tenth of the file. A process killed with SIGKILL
+synced) as soon as it reaches ``chunk_size``. In the simulator's logs
+(``binary_chunks``) the messages of the binary topics (raw frames, column blocks:
+:data:`service.topics.RAW_TOPICS`, :data:`service.topics.COLUMN_TOPICS`) go into
+chunks of their own, so that ``analyze``, which reads only those, decompresses a
+tenth of the file. A process killed with SIGKILL
 therefore loses at most the last ``flush_interval_s`` of messages; a power
 cut, that plus one fsync.
 

@@ -140,7 +140,8 @@ class ChunkedMcapFile:
             the messages before it are added.
         """
         pack = MESSAGE_RECORD.pack
-        append = self._parts.append
+        extend = self._parts.extend  # header and payload in one call: a signal between
+        # bytecodes (Ctrl-C) never leaves a header without its payload
         offsets = self._chunk_offsets
         position = self.chunk_bytes
         message_bytes = self.message_bytes
@@ -149,17 +150,19 @@ class ChunkedMcapFile:
             for channel_id, log_time_ns, payload in zip(
                 channel_ids[start:], log_times_ns[start:], data[start:], strict=False
             ):
-                append(
-                    pack(
-                        Opcode.MESSAGE,
-                        MESSAGE_HEAD + len(payload),
-                        channel_id,
-                        0,
-                        log_time_ns,
-                        log_time_ns,
+                extend(
+                    (
+                        pack(
+                            Opcode.MESSAGE,
+                            MESSAGE_HEAD + len(payload),
+                            channel_id,
+                            0,
+                            log_time_ns,
+                            log_time_ns,
+                        ),
+                        payload,
                     )
                 )
-                append(payload)
                 offsets.append(position)
                 size = MESSAGE_RECORD.size + len(payload)
                 position += size
@@ -191,10 +194,21 @@ class ChunkedMcapFile:
         """
         if not self._chunk_offsets:
             return
-        records = b"".join(self._parts)
-        channels = np.array(self._chunk_channels, dtype=np.uint16)
-        times = np.array(self._chunk_times, dtype=np.uint64)
-        at = np.array(self._chunk_offsets, dtype=np.uint64)
+        # the open chunk taken out first: an exception while it is written (a full disk,
+        # Ctrl-C) never leaves it open to be written a second time by abandon()
+        parts, chunk_channels, chunk_times, chunk_offsets = (
+            self._parts,
+            self._chunk_channels,
+            self._chunk_times,
+            self._chunk_offsets,
+        )
+        self._parts, self._chunk_channels, self._chunk_times, self._chunk_offsets = [], [], [], []
+        self.chunk_bytes = 0
+        self.message_bytes = 0
+        records = b"".join(parts)
+        channels = np.array(chunk_channels, dtype=np.uint16)
+        times = np.array(chunk_times, dtype=np.uint64)
+        at = np.array(chunk_offsets, dtype=np.uint64)
         start_ns, end_ns = int(times.min()), int(times.max())
         compressed = self._compress(records) if self._compress is not None else records
         chunk = Chunk(
@@ -241,13 +255,7 @@ class ChunkedMcapFile:
         else:
             self._start_ns = min(self._start_ns, start_ns)
             self._end_ns = max(self._end_ns, end_ns)
-        self._message_count += len(self._chunk_offsets)
-        self._parts = []
-        self._chunk_channels = []
-        self._chunk_times = []
-        self._chunk_offsets = []
-        self.chunk_bytes = 0
-        self.message_bytes = 0
+        self._message_count += len(chunk_offsets)
 
     def finish(self) -> None:
         """End the chunk; write the data end, the summary, the footer and the closing magic."""

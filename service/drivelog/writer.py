@@ -43,6 +43,10 @@ class DriveLogWriter:
     :param flush_interval_s: the open chunk is ended and the file fsynced at
         least this often [s of wall-clock time]; the most a crash can lose.
     :param profile: the MCAP header profile.
+    :param binary_chunks: put the binary topics' messages in chunks of their own (the
+        simulator, which writes each kind in batches of its own: ``analyze`` then reads
+        a tenth of the file); off for the service's recorder, which interleaves a raw
+        block every 0.5 s with its JSON and would end four times as many chunks.
 
     Each topic's schema and channel are registered on first use (topics that
     share a schema share one schema record). Not for use after :meth:`finish`.
@@ -57,8 +61,10 @@ class DriveLogWriter:
         chunk_size: int = 1024 * 1024,
         flush_interval_s: float = 1.0,
         profile: str = "rollover",
+        binary_chunks: bool = False,
     ) -> None:
         self.path = Path(path)
+        self._binary_chunks = binary_chunks
         if compression not in COMPRESSIONS:
             raise LogError(f"{self.path}: unknown compression {compression!r}")
         if chunk_size <= 0 or not flush_interval_s > 0:
@@ -178,12 +184,15 @@ class DriveLogWriter:
             done = 0
             binary = self._binary_ids
             while done < len(channel_ids):
-                kind = channel_ids[done] in binary
+                kind = self._binary_chunks and channel_ids[done] in binary
                 if self._mcap.chunk_messages and kind != self._chunk_binary:
                     self._end_chunk()  # binary topics in chunks of their own (module docstring)
                 self._chunk_binary = kind
                 run = done + 1
-                while run < len(channel_ids) and (channel_ids[run] in binary) == kind:
+                while (
+                    run < len(channel_ids)
+                    and (self._binary_chunks and channel_ids[run] in binary) == kind
+                ):
                     run += 1
                 try:
                     done = self._mcap.add_messages(
