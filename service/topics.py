@@ -406,6 +406,11 @@ COLUMN_TOPICS: dict[str, str] = {"/truth_raw": "/truth"}
 """Column-block topic → its JSON twin: the same samples, one message per block of them
 (the simulator's truth: ``analyze`` scores against it without one JSON decode per
 sample; the JSON topic stays for Foxglove)."""
+BINARY_ENCODINGS: dict[str, str] = {
+    **dict.fromkeys(RAW_TOPICS, RAW_FRAME_ENCODING),
+    **dict.fromkeys(COLUMN_TOPICS, COLUMNS_ENCODING),
+}
+"""Every binary topic (raw frames, column blocks) → its message encoding (no schema)."""
 _COLUMNS_HEAD = struct.Struct("<4sIH2x")  # magic, rows n, columns
 _COLUMN_HEAD = struct.Struct("<B1sH")  # name length [bytes], kind (f, i, b), width
 _COLUMNS_MAGIC = b"RCB1"

@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields
-from typing import Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -37,6 +37,8 @@ from service.replay import Replay
 
 BLOCK_CYCLES = 4096
 """Cycles handed out at a time (41 s of drive) [-]."""
+T = TypeVar("T", bound=Any)
+"""A dataclass of per-cycle arrays (:class:`CycleArrays`, :class:`PipelineArrays`)."""
 COMPILED_ESTIMATORS = frozenset({"smo"})
 """The estimators :class:`CompiledChain` runs."""
 
@@ -98,29 +100,35 @@ def make_chain(vehicle: Vehicle, estimator: str, *, deadline_s: float, compiled:
     return PythonChain(vehicle, estimator, deadline_s=deadline_s)
 
 
+def rows(columns: T, a: int, b: int | None = None, *, copy: bool = False) -> T:
+    """Rows a..b of a dataclass of per-cycle arrays (CycleArrays, PipelineArrays): views,
+    or copies (``copy``: the rest of the arrays may then be freed)."""
+    return type(columns)(
+        **{
+            f.name: getattr(columns, f.name)[a:b].copy() if copy else getattr(columns, f.name)[a:b]
+            for f in fields(columns)
+        }
+    )
+
+
+def joined(parts: Sequence[T]) -> T:
+    """Dataclasses of per-cycle arrays of one kind, one after the other."""
+    if len(parts) == 1:
+        return parts[0]
+    kind = type(parts[0])
+    return kind(
+        **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(kind)}
+    )
+
+
 def _rows(block: ChainBlock, a: int, b: int) -> ChainBlock:
     """Rows a..b of a block."""
-    return ChainBlock(
-        CycleArrays(**{f.name: getattr(block.cycles, f.name)[a:b] for f in fields(CycleArrays)}),
-        PipelineArrays(
-            **{f.name: getattr(block.results, f.name)[a:b] for f in fields(PipelineArrays)}
-        ),
-    )
+    return ChainBlock(rows(block.cycles, a, b), rows(block.results, a, b))
 
 
 def _concat(parts: list[ChainBlock]) -> ChainBlock:
     """One block of several (in order)."""
-    if len(parts) == 1:
-        return parts[0]
-    cycles = {
-        f.name: np.concatenate([getattr(p.cycles, f.name) for p in parts])
-        for f in fields(CycleArrays)
-    }
-    results = {
-        f.name: np.concatenate([getattr(p.results, f.name) for p in parts])
-        for f in fields(PipelineArrays)
-    }
-    return ChainBlock(CycleArrays(**cycles), PipelineArrays(**results))
+    return ChainBlock(joined([p.cycles for p in parts]), joined([p.results for p in parts]))
 
 
 def _rebatch(parts: Iterator[ChainBlock]) -> Iterator[ChainBlock]:
@@ -135,12 +143,12 @@ def _rebatch(parts: Iterator[ChainBlock]) -> Iterator[ChainBlock]:
         pending.append(part)
         n += len(part)
         if n >= BLOCK_CYCLES:
-            joined = _concat(pending)
+            whole = _concat(pending)
             k = 0
             while n - k >= BLOCK_CYCLES:
-                yield _rows(joined, k, k + BLOCK_CYCLES)
+                yield _rows(whole, k, k + BLOCK_CYCLES)
                 k += BLOCK_CYCLES
-            pending = [_rows(joined, k, n)] if k < n else []
+            pending = [_rows(whole, k, n)] if k < n else []
             n -= k
     if pending:
         yield _concat(pending)

@@ -26,7 +26,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from service.analysis.accuracy import TRUTH_FIELDS, AccuracySums, TruthCursor
-from service.analysis.chains import ChainBlock, make_chain
+from service.analysis.chains import ChainBlock, joined, make_chain, rows
 from service.analysis.fast_cycles import CycleArrays
 from service.analysis.readers import FrameSource
 from service.analysis.summary import DriveTotals, drive_summary
@@ -105,27 +105,13 @@ class _WindowedSmoother:
             return None
         parts = [p for p in (self._tail, previous.cycles) if p is not None]
         if block is not None:
-            parts.append(_head(block.cycles, SMOOTH_MARGIN_CYCLES))
-        c = _join_cycles(parts)
+            parts.append(rows(block.cycles, 0, SMOOTH_MARGIN_CYCLES))
+        c = joined(parts)
         out = self.smoother.smooth_arrays(c.q, c.ay_meas, c.speed, c.fresh, c.dt)
         a = len(self._tail) if self._tail is not None else 0
         b = a + len(previous)
-        self._tail = _tail(previous.cycles, SMOOTH_MARGIN_CYCLES)
+        self._tail = rows(previous.cycles, -SMOOTH_MARGIN_CYCLES, copy=True)
         return previous, np.asarray(out.fn)[a:b], np.asarray(out.u)[a:b]
-
-
-def _head(c: CycleArrays, n: int) -> CycleArrays:
-    return CycleArrays(**{f.name: getattr(c, f.name)[:n] for f in fields(CycleArrays)})
-
-
-def _tail(c: CycleArrays, n: int) -> CycleArrays:
-    return CycleArrays(**{f.name: getattr(c, f.name)[-n:].copy() for f in fields(CycleArrays)})
-
-
-def _join_cycles(parts: list[CycleArrays]) -> CycleArrays:
-    return CycleArrays(
-        **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(CycleArrays)}
-    )
 
 
 def analyze_drive(

@@ -73,4 +73,3 @@ def split_spn(spn: int) -> tuple[int, int]:
     if not 0 <= spn <= SPN_MAX:
         raise EncodeError(f"SPN {spn} is outside 0..{SPN_MAX}")
     return spn & 0xFFFF, spn >> 16
-

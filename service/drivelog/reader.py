@@ -29,6 +29,7 @@ from service.drivelog.chunks import CorruptChunk, chunk_messages, decompress, in
 from service.drivelog.records import DATA_END, FOOTER, KNOWN_OPCODES, MAGIC, RECORD
 from service.errors import LogError
 from service.topics import (
+    BINARY_ENCODINGS,
     COLUMN_TOPICS,
     RAW_TOPICS,
     TOPICS,
@@ -103,7 +104,7 @@ class DriveLogReader:
     ) -> Iterator[tuple[str, int, dict[str, Any]]]:
         """Yield ``(topic, log_time_ns, message)`` for every JSON message (on ``topics``, if
         given); the binary raw-frame topics are read with :meth:`frame_blocks`."""
-        binary = RAW_TOPICS.keys() | COLUMN_TOPICS.keys()
+        binary = BINARY_ENCODINGS
         wanted = [t for t in topics if t not in binary] if topics is not None else None
         for batch in self._chunks(wanted):
             for topic, log_time, data in batch:

@@ -17,18 +17,13 @@ from service.drivelog.mcapfile import ChunkedMcapFile
 from service.drivelog.records import COMPRESSIONS, BadLogTime, Compression, encode_json
 from service.errors import LogError
 from service.topics import (
-    COLUMN_TOPICS,
-    COLUMNS_ENCODING,
+    BINARY_ENCODINGS,
     MESSAGE_ENCODING,
-    RAW_FRAME_ENCODING,
-    RAW_TOPICS,
     SCHEMA_ENCODING,
     TOPICS,
 )
 
 logger = logging.getLogger(__name__)
-
-COLUMN_ENCODINGS = dict.fromkeys(COLUMN_TOPICS, COLUMNS_ENCODING)
 
 
 class DriveLogWriter:
@@ -182,17 +177,14 @@ class DriveLogWriter:
             except LogError as exc:
                 error = exc  # the messages before it are written
             done = 0
-            binary = self._binary_ids
+            binary = self._binary_ids if self._binary_chunks else frozenset()
             while done < len(channel_ids):
-                kind = self._binary_chunks and channel_ids[done] in binary
+                kind = channel_ids[done] in binary
                 if self._mcap.chunk_messages and kind != self._chunk_binary:
                     self._end_chunk()  # binary topics in chunks of their own (module docstring)
                 self._chunk_binary = kind
                 run = done + 1
-                while (
-                    run < len(channel_ids)
-                    and (self._binary_chunks and channel_ids[run] in binary) == kind
-                ):
+                while run < len(channel_ids) and (channel_ids[run] in binary) == kind:
                     run += 1
                 try:
                     done = self._mcap.add_messages(
@@ -280,7 +272,7 @@ class DriveLogWriter:
 
     def _register(self, topic: str) -> int:
         """Register the schema (once per schema) and the channel of ``topic``; lock held."""
-        binary = RAW_FRAME_ENCODING if topic in RAW_TOPICS else COLUMN_ENCODINGS.get(topic)
+        binary = BINARY_ENCODINGS.get(topic)
         if binary is not None:  # binary blocks, no schema (schema id 0)
             channel_id = self._mcap.register_channel(topic, binary, 0)
             self._channels[topic] = channel_id
@@ -288,7 +280,7 @@ class DriveLogWriter:
             return channel_id
         spec = TOPICS.get(topic)
         if spec is None:
-            known = [*TOPICS, *RAW_TOPICS, *COLUMN_TOPICS]
+            known = [*TOPICS, *BINARY_ENCODINGS]
             raise LogError(f"{self.path}: unknown drive log topic {topic!r}; known: {known}")
         schema_id = self._schemas.get(spec.schema_name)
         if schema_id is None:
