@@ -393,3 +393,51 @@ def test_the_truth_cursor_warns_when_time_goes_back_past_what_it_kept(
         fn, _ = cursor.at(np.arange(10.0, 20.0, 0.01))  # the clock stepped back 130 s
     assert np.isnan(fn).all()  # not scored, and said so
     assert "frame time went back" in caplog.text
+
+
+def test_a_live_simulator_log_is_read_from_the_frames_it_sent(drive: dict, tmp_path: Path) -> None:
+    """`sim --live` records the service's output frames it received on /can/rx: in a log
+    with /truth the sensor frames it sent (/can/tx) are the inputs."""
+    path = tmp_path / "live-sim.mcap"
+    with DriveLogReader(drive[".mcap"]) as r:
+        messages = list(r.messages(["/truth", "/can/tx"]))
+    with DriveLogWriter(path) as w:
+        for topic, ns, m in messages:
+            w.write(topic, ns, m)
+        w.write(
+            "/can/rx",
+            1,
+            {
+                "timestamp": 0.0,
+                "id": 0x18EEFF2A,
+                "is_extended": True,
+                "is_error": False,
+                "dlc": 8,
+                "data": "AAAAAAAAAAA=",
+            },
+        )
+    source = FrameSource(path)
+    assert source.has_truth and source.topic == "/can/tx"
+
+
+def test_truth_on_another_clock_gives_no_accuracy_block(
+    drive: dict, vehicle: Vehicle, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A `sim --live` log stamps its frames with bus time and its /truth with simulation
+    time: nothing pairs, so no accuracy block (and a warning), never figures against a
+    stale sample."""
+    path = tmp_path / "other-clock.mcap"
+    with DriveLogReader(drive[".mcap"]) as r:
+        messages = list(r.messages(["/truth", "/can/tx"]))
+    with DriveLogWriter(path) as w:
+        for topic, ns, m in messages:
+            if topic == "/can/tx":
+                m = {**m, "timestamp": m["timestamp"] + 1.8e9}
+            w.write(topic, ns, m)
+    with caplog.at_level(logging.WARNING):
+        s = analyze_drive(path, vehicle=vehicle).summary
+    assert s["accuracy"] is None and s["cycles"] > 1000
+    assert "another clock" in caplog.text
+    assert (
+        analyze_drive(drive[".mcap"], vehicle=vehicle).summary["accuracy"]["scored_cycles"] > 1000
+    )

@@ -38,6 +38,10 @@ FALSE_ALARM_LTR = 0.6
 """A drive whose true |LTR| stays at or below this should never warn [-] (eval's)."""
 
 TRUTH_FIELDS = ("t", "fn", "lifted")
+MAX_TRUTH_AGE_S = 0.02
+"""A cycle is paired with the last truth sample at or before its opening, if that sample
+is at most this old [s] (two 100 Hz samples; the sensors' latency is 5 ms): truth on
+another clock than the frames pairs with nothing instead of with a stale sample."""
 
 
 class TruthCursor:
@@ -82,8 +86,10 @@ class TruthCursor:
             )
             self._warned = True
         k = np.searchsorted(self._t, opened_s + 1e-9, side="right") - 1
-        ok = k >= 0
         kk = np.maximum(k, 0)
+        ok = k >= 0
+        if self._t.size:
+            ok &= opened_s - self._t[kk] <= MAX_TRUTH_AGE_S
         fn = np.where(ok[:, None], self._fn[kk] if self._t.size else np.nan, np.nan)
         lifted = ok[:, None] & (self._lifted[kk] if self._t.size else False)
         keep = max(int(k.min()), 0) if k.size else 0  # drop what no later cycle can use
@@ -108,6 +114,8 @@ class AccuracySums:
         self.first_lift_s: float | None = None
         self.first_critical_s: float | None = None
         self.warnings_entered = 0
+        self.paired = 0
+        """Cycles that found a truth sample [-] (0: the truth is on another clock)."""
 
     def add(
         self,
@@ -131,6 +139,7 @@ class AccuracySums:
             if self.start_s is not None
             else np.zeros(t.size, bool)
         )
+        self.paired += int(np.count_nonzero(np.isfinite(truth_fn).all(axis=1)))
         err = fn[scored] - truth_fn[scored]
         self._sq += np.nansum(err**2, axis=0)
         self._n += int(scored.sum())

@@ -198,6 +198,12 @@ def analyze_drive(
         if truth_reader is not None:
             truth_reader.close()
     stats = chain.stats
+    if accuracy is not None and not accuracy.paired:
+        log.warning(
+            "%s: its /truth is on another clock than its frames (a `sim --live` log: bus "
+            "time against simulation time): no accuracy block",
+            path,
+        )
     if stats.decoded == 0:
         raise LogError(
             f"{path}: no frames of the bus contract (CAN.md inputs) among {chain.frames} frames"
@@ -220,7 +226,7 @@ def analyze_drive(
             "divergences": chain.divergences,
             "chain_us_per_cycle": chain.cost_us(),
         },
-        accuracy=accuracy.figures(True) if accuracy is not None else None,
+        accuracy=accuracy.figures(True) if accuracy is not None and accuracy.paired else None,
         elapsed_s=elapsed,
     )
     config = WarningConfig.from_vehicle(vehicle)

@@ -6,7 +6,9 @@ python-can's :func:`can.LogReader` reads — candump ``-L`` ``.log``, Vector
 (with asammdf) — and their gzip-compressed forms (``.log.gz``, …).
 
 * MCAP: the frames the service *received* (``/can/rx``, a service recording)
-  when present, else those the simulator *sent* (``/can/tx``, a simulator log);
+  when present, else those the simulator *sent* (``/can/tx``, a simulator log; in a
+  log with ``/truth`` these first, since ``sim --live`` records the service's output
+  frames it received on ``/can/rx``);
   of each, the compact raw-frame twin (``/can/rx_raw``, ``/can/tx_raw``,
   :data:`service.topics.RAW_TOPICS`) when the file has it — the same frames, read
   without one JSON decode per frame. A truncated or damaged file is salvaged by
@@ -48,7 +50,9 @@ FRAME_TOPICS: tuple[tuple[str, str], ...] = (
     ("/can/rx_raw", "/can/rx"),
     ("/can/tx_raw", "/can/tx"),
 )
-"""(raw twin, JSON topic) in order of preference: received frames, then sent frames."""
+"""(raw twin, JSON topic) in order of preference: received frames, then sent frames;
+in a simulator's log (it has ``/truth``) the other way round: the frames it sent are
+the sensor inputs, those it received (``sim --live``) the service's outputs."""
 _CAN_ERR_FLAG = 0x20000000
 _CAN_ERR_BUSERROR = 0x00000080
 _ID_MASK = 0x1FFFFFFF
@@ -131,7 +135,8 @@ class FrameSource:
             with DriveLogReader(path) as reader:
                 topics = reader.topics()
             self.has_truth = topics.get("/truth", 0) > 0
-            for raw, json_topic in FRAME_TOPICS:
+            order = FRAME_TOPICS[::-1] if self.has_truth else FRAME_TOPICS
+            for raw, json_topic in order:
                 if topics.get(raw, 0) > 0 or topics.get(json_topic, 0) > 0:
                     self.topic = raw if topics.get(raw, 0) > 0 else json_topic
                     break
