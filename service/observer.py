@@ -138,6 +138,15 @@ from service.params import (
     check_fields,
     table_to_dataclass,
 )
+from service.preview import (
+    N_PREVIEW,
+    PV_B,
+    PV_LAG,
+    preview_advance,
+    preview_lookup,
+    preview_smooth,
+    preview_state,
+)
 
 Q_BOUNDS = np.array([1.0] * N_WHEELS + [1.0, math.pi / 2])
 """|q̂| or a held |q| beyond these (8,) [m, m, rad] is no vehicle: the observer
@@ -153,6 +162,7 @@ _GAIN_RULES: dict[str, Rule] = {
     "na_substeps": Bounds(1, 100),
     "level_resolution_m": NONNEG,
     "outer_gain": NONNEG,
+    "preview_track_m": NONNEG,
 }
 """Rules of the ``[observer]`` keys (:func:`service.params.check_fields`); the gain
 triples, the noise figures and ``max_gap_s`` must be > 0."""
@@ -192,7 +202,11 @@ class ObserverGains:
     steady-state innovation [-]; outer_gain: the sign injection outside the layer,
     in layer widths [-] (0: none, a plain Kalman correction); heave_walk [m/s²/√s],
     roll_walk [rad/s²/√s]: the random walks of the unknown heave and roll
-    accelerations (a payload, a roll moment the nominal model does not know).
+    accelerations (a payload, a roll moment the nominal model does not know);
+    preview: the wheelbase preview of the rear groups' road (:mod:`service.preview`),
+    preview_track_m: the RMS difference between the road under a rear wheel and the
+    steer wheel's at the same distance [m] (track offsets, twin tyres, the distance
+    error), preview_offset_walk: the random walk of the offset between them [m/√s].
 
     Both: converge_s, time after a reset before the estimate is reported valid
     [s]; max_gap_s: a cycle longer than this [s] restarts the observer from the
@@ -225,6 +239,9 @@ class ObserverGains:
     outer_gain: float = 0.25
     heave_walk: float = 0.05
     roll_walk: float = 0.02
+    preview_track_m: float = 1.0e-3
+    preview_offset_walk: float = 0.2e-3
+    preview: bool = True
     form: str = "model"
 
     def __post_init__(self) -> None:
@@ -232,6 +249,8 @@ class ObserverGains:
             raise ConfigError(
                 f"key 'observer.form' must be one of {', '.join(FORMS)}, got {self.form!r}"
             )
+        if not isinstance(self.preview, bool):
+            raise ConfigError(f"key 'observer.preview' must be true or false, got {self.preview!r}")
         numbers = _ObserverNumbers(
             **{f.name: getattr(self, f.name) for f in fields(_ObserverNumbers)}
         )
@@ -265,7 +284,11 @@ class ObserverGains:
 
 _ObserverNumbers = make_dataclass(
     "_ObserverNumbers",
-    [(f.name, f.type, field(default=f.default)) for f in fields(ObserverGains) if f.name != "form"],
+    [
+        (f.name, f.type, field(default=f.default))
+        for f in fields(ObserverGains)
+        if f.name not in ("form", "preview")
+    ],
     frozen=True,
 )
 """The numeric keys of :class:`ObserverGains` (what :func:`check_fields` checks)."""
@@ -428,24 +451,38 @@ def smo_outputs(
 
 
 # The noise-aware form: its linear state [q (8), q̇ (8), u_r (6), u̇_r (6), d (2)] (d: the
-# unknown accelerations of heave and roll) and the rows of its gain table (na_cycle's g).
+# unknown accelerations of heave and roll), with the wheelbase preview four offsets b
+# more, and the rows of its gain table (na_cycle's g).
 _NA_U, _NA_S, _NA_D = 2 * N_DOF, 2 * N_DOF + N_WHEELS, 2 * N_DOF + 2 * N_WHEELS
 N_NA = _NA_D + 2
-NA_EPS, NA_RHO, NA_WC = N_NA, N_NA + 1, N_NA + 2
-"""Rows of the noise-aware gain table after the gain K (rows 0..29): the layer
-half-widths ε (8,) [m, m, rad], the outer sign amplitudes ρ (8,) (same units) and, in
-its first entry, the road slope's corner frequency ω_c [rad/s]."""
-NA_BLOCK = N_NA + 3
+N_NA_PV = N_NA + N_PREVIEW
+"""States of the preview design: the 30 of the form and the offsets b (4,) [m]."""
+NA_COLS = N_DOF + N_PREVIEW
+"""Columns of the gain table: the eight measured coordinates, then the four previewed
+roads (:mod:`service.preview`)."""
+NA_KNP = N_NA_PV
+NA_KLAG = NA_KNP + N_NA
+NA_EPS = NA_KLAG + 2 * PV_LAG
+NA_RHO, NA_WC = NA_EPS + 1, NA_EPS + 2
+"""Rows of one design in the gain table: K with the preview (rows 0..33, 12 columns),
+K without it (:data:`NA_KNP`, 30 rows, 8 columns), the steer road smoother's lag rows
+(:data:`NA_KLAG`, 2·PV_LAG rows, 8 columns), the layer half-widths ε (8,) [m, m, rad],
+the outer sign amplitudes ρ (8,) (same units) and, in its first entry, the road slope's
+corner frequency ω_c [rad/s]."""
+NA_BLOCK = NA_WC + 1
 """Rows of one design in the gain table."""
 N_GRID = N_DOF
 """Designs per gain table (road input Gd(n0)·V log-spaced over its range)."""
-NA_S2, NA_ADAPT = N_GRID * NA_BLOCK, N_GRID * NA_BLOCK + 1
-"""Rows of the gain table after the designs: the mean innovation variance of the level
-coordinates per design (N_GRID,) [m²], and adapt_s, converge_s [s] in its first two
-entries."""
-N_NA_ROWS = N_GRID * NA_BLOCK + 2
+NA_S2, NA_ADAPT, NA_X = N_GRID * NA_BLOCK, N_GRID * NA_BLOCK + 1, N_GRID * NA_BLOCK + 2
+"""Rows of the gain table after the designs: the innovation variance of the steer
+levels per design (N_GRID,) [m²]; adapt_s, converge_s [s] and the preview switch (1/0)
+in its first three entries; each wheel's distance behind the steer axle x_m (6,) [m]."""
+N_NA_ROWS = N_GRID * NA_BLOCK + 3
 _N0 = 0.1
 """ISO 8608's reference spatial frequency n0 [cycle/m]."""
+_STEER = slice(0, 2)
+"""The steer wheels, whose innovations select the design (the preview leaves them
+alone)."""
 
 
 def _linear_model(m: ModelArrays, wc: float) -> np.ndarray:
@@ -485,6 +522,60 @@ def corner_frequency(gains: ObserverGains) -> float:
     return 2 * math.pi * gains.road_cutoff_n * math.sqrt(gains.speed_min_m_s * gains.speed_max_m_s)
 
 
+def _design_model(
+    m: ModelArrays, gains: ObserverGains, road_input: float, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The discrete design model of :func:`noise_aware_design` over dt [s]: Φ (30, 30),
+    the process noise Qd (30, 30) (Van Loan), C (8, 30) and the measurement noise R
+    (8, 8)."""
+    wc = corner_frequency(gains)
+    a = _linear_model(m, wc)
+    qc = np.zeros((N_NA, N_NA))
+    sa = np.asarray(gains.accel_noise, float)[_ROW_KIND]
+    qc[N_DOF:_NA_U, N_DOF:_NA_U] = np.diag(sa**2 * NOMINAL_CYCLE_S)
+    slope_psd = (2 * math.pi * _N0) ** 2 * road_input  # one-sided [m²/s]
+    qc[_NA_S:_NA_D, _NA_S:_NA_D] = wc**2 * slope_psd / 2 * np.eye(N_WHEELS)
+    qc[_NA_D:, _NA_D:] = np.diag([gains.heave_walk**2, gains.roll_walk**2])
+    vl = scipy.linalg.expm(np.block([[-a, qc], [np.zeros_like(a), a.T]]) * dt)
+    phi = vl[N_NA:, N_NA:].T
+    qd = phi @ vl[:N_NA, N_NA:]
+    c = np.zeros((N_DOF, N_NA))
+    c[:, :N_DOF] = np.eye(N_DOF)
+    level_var = gains.level_noise_m**2 + gains.level_resolution_m**2 / 12
+    r = np.diag([level_var] * N_WHEELS + [gains.heave_noise_m**2, gains.roll_noise_rad**2])
+    return phi, (qd + qd.T) / 2, c, r
+
+
+def filter_riccati(
+    phi: np.ndarray, c: np.ndarray, q: np.ndarray, r: np.ndarray, iterations: int = 64
+) -> np.ndarray:
+    """The a priori steady-state covariance P of the filter x⁺ = Φx + w, y = Cx + v
+    (the discrete algebraic Riccati equation P = Φ(P − PCᵀ(CPCᵀ + R)⁻¹CP)Φᵀ + Q, what
+    ``scipy.linalg.solve_discrete_are(Φᵀ, Cᵀ, Q, R)`` solves) by the structured
+    doubling algorithm (quadratic convergence; it also solves the preview designs,
+    whose ill-conditioned pencil scipy's QZ reordering refuses). Raises
+    :class:`~service.errors.ConfigError` if it does not converge."""
+    a, h = phi.T.copy(), q.copy()
+    gm = c.T @ np.linalg.solve(r, c)
+    eye = np.eye(len(phi))
+    for _ in range(iterations):
+        w = eye + gm @ h
+        wa, wg = np.linalg.solve(w, a), np.linalg.solve(w, gm)
+        gm = gm + a @ wg @ a.T
+        h = h + a.T @ h @ wa
+        a = a @ wa
+        if np.abs(a).max() < 1e-13:
+            break
+    p = (h + h.T) / 2
+    s = c @ p @ c.T + r
+    residual = phi @ (p - p @ c.T @ np.linalg.solve(s, c @ p)) @ phi.T + q - p
+    if not (np.isfinite(p).all() and np.abs(residual).max() <= 1e-8 * max(np.abs(p).max(), 1e-30)):
+        raise ConfigError(
+            "observer: no steady-state Kalman design (the Riccati iteration did not converge)"
+        )
+    return p
+
+
 def noise_aware_design(
     m: ModelArrays, gains: ObserverGains, road_input: float, dt: float = NOMINAL_CYCLE_S
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -505,22 +596,7 @@ def noise_aware_design(
     innovation (8,) [m, m, rad]. Raises :class:`~service.errors.ConfigError` if the
     design has no stabilising solution.
     """
-    wc = corner_frequency(gains)
-    a = _linear_model(m, wc)
-    qc = np.zeros((N_NA, N_NA))
-    sa = np.asarray(gains.accel_noise, float)[_ROW_KIND]
-    qc[N_DOF:_NA_U, N_DOF:_NA_U] = np.diag(sa**2 * NOMINAL_CYCLE_S)
-    slope_psd = (2 * math.pi * _N0) ** 2 * road_input  # one-sided [m²/s]
-    qc[_NA_S:_NA_D, _NA_S:_NA_D] = wc**2 * slope_psd / 2 * np.eye(N_WHEELS)
-    qc[_NA_D:, _NA_D:] = np.diag([gains.heave_walk**2, gains.roll_walk**2])
-    vl = scipy.linalg.expm(np.block([[-a, qc], [np.zeros_like(a), a.T]]) * dt)
-    phi = vl[N_NA:, N_NA:].T
-    qd = phi @ vl[:N_NA, N_NA:]
-    qd = (qd + qd.T) / 2
-    c = np.zeros((N_DOF, N_NA))
-    c[:, :N_DOF] = np.eye(N_DOF)
-    level_var = gains.level_noise_m**2 + gains.level_resolution_m**2 / 12
-    r = np.diag([level_var] * N_WHEELS + [gains.heave_noise_m**2, gains.roll_noise_rad**2])
+    phi, qd, c, r = _design_model(m, gains, road_input, dt)
     try:
         p = scipy.linalg.solve_discrete_are(phi.T, c.T, qd, r)
     except (np.linalg.LinAlgError, ValueError) as exc:
@@ -530,24 +606,87 @@ def noise_aware_design(
     return k, np.sqrt(np.diag(s))
 
 
-def na_gain_table(m: ModelArrays, gains: ObserverGains) -> np.ndarray:
-    """The packed gain table (N_NA_ROWS, 8) of :func:`na_step`: per design of
-    :func:`road_inputs` a block of :data:`NA_BLOCK` rows, K (rows 0..29), the layer
-    half-widths ε = layer_sigmas·σ_innovation, the outer amplitudes ρ = outer_gain·ε,
-    ω_c [rad/s] (:data:`NA_EPS`, :data:`NA_RHO`, :data:`NA_WC` within the block);
-    then the mean innovation variance of the levels per design (:data:`NA_S2`) and
-    adapt_s (:data:`NA_ADAPT`)."""
-    g = np.zeros((N_NA_ROWS, N_DOF))
+def preview_design(
+    m: ModelArrays, gains: ObserverGains, road_input: float, dt: float = NOMINAL_CYCLE_S
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """The wheelbase preview's part of the design for one road input
+    (:mod:`service.preview`), on :func:`noise_aware_design`'s model.
+
+    The steer road's fixed-lag smoother: the state augmented by PV_LAG delayed copies
+    of the two steer road states (lag_1(k+1) = û_r(k), lag_j(k+1) = lag_j−1(k)); its
+    steady-state gain's lag rows K_lag (2·PV_LAG, 8) correct them by each cycle's level
+    innovations, and its a posteriori variance at the full lag is the smoothed steer
+    road's. The preview measurement of a rear road, p_i = u_r,i − b_i + v, has that
+    variance plus preview_track_m² (white v), through an offset b_i per rear wheel,
+    a random walk of preview_offset_walk [m/√s]. Returns K_lag, the gain with the
+    preview K_pv (34, 12) (columns: the eight measured coordinates, then the four
+    previews; rows: the 30 states and the offsets) and the preview's σ [m].
+    """
+    phi, qd, c, r = _design_model(m, gains, road_input, dt)
+    n_lag = 2 * PV_LAG
+    n1 = N_NA + n_lag
+    f1 = np.zeros((n1, n1))
+    f1[:N_NA, :N_NA] = phi
+    f1[N_NA : N_NA + 2, _NA_U : _NA_U + 2] = np.eye(2)
+    for j in range(1, PV_LAG):
+        f1[N_NA + 2 * j : N_NA + 2 * j + 2, N_NA + 2 * j - 2 : N_NA + 2 * j] = np.eye(2)
+    q1 = np.zeros((n1, n1))
+    q1[:N_NA, :N_NA] = qd
+    c1 = np.zeros((N_DOF, n1))
+    c1[:, :N_NA] = c
+    p1 = filter_riccati(f1, c1, q1, r)
+    s1 = c1 @ p1 @ c1.T + r
+    k1 = p1 @ c1.T @ np.linalg.inv(s1)
+    post = np.diag(p1 - k1 @ s1 @ k1.T)
+    sigma_p = math.sqrt(float(np.mean(post[n1 - 2 :])) + gains.preview_track_m**2)
+    f2 = np.eye(N_NA_PV)
+    f2[:N_NA, :N_NA] = phi
+    q2 = np.zeros((N_NA_PV, N_NA_PV))
+    q2[:N_NA, :N_NA] = qd
+    q2[N_NA:, N_NA:] = gains.preview_offset_walk**2 * dt * np.eye(N_PREVIEW)
+    c2 = np.zeros((NA_COLS, N_NA_PV))
+    c2[:N_DOF, :N_NA] = c
+    for j in range(N_PREVIEW):
+        c2[N_DOF + j, _NA_U + 2 + j] = 1.0
+        c2[N_DOF + j, N_NA + j] = -1.0
+    r2 = scipy.linalg.block_diag(r, sigma_p**2 * np.eye(N_PREVIEW))
+    p2 = filter_riccati(f2, c2, q2, r2)
+    k2 = p2 @ c2.T @ np.linalg.inv(c2 @ p2 @ c2.T + r2)
+    return k1[N_NA:], k2, sigma_p
+
+
+def wheel_offsets(vehicle: Vehicle) -> np.ndarray:
+    """Each wheel's distance behind the steer axle x_m (6,) [m] (the road delay)."""
+    return np.array([ax.x_m for ax in vehicle.axles for _ in (0, 1)], float)
+
+
+def na_gain_table(m: ModelArrays, gains: ObserverGains, x_m: np.ndarray) -> np.ndarray:
+    """The packed gain table (N_NA_ROWS, 12) of :func:`na_step` for wheels x_m (6,) [m]
+    behind the steer axle (:func:`wheel_offsets`): per design of
+    :func:`road_inputs` a block of :data:`NA_BLOCK` rows, K with the preview (rows
+    0..33), K without it (:data:`NA_KNP`), the steer smoother's lag rows
+    (:data:`NA_KLAG`), the layer half-widths ε = layer_sigmas·σ_innovation, the outer
+    amplitudes ρ = outer_gain·ε, ω_c [rad/s] (:data:`NA_EPS`, :data:`NA_RHO`,
+    :data:`NA_WC` within the block); then the innovation variance of the steer levels
+    per design (:data:`NA_S2`), adapt_s, converge_s and the preview switch
+    (:data:`NA_ADAPT`) and the wheels' x_m (:data:`NA_X`)."""
+    g = np.zeros((N_NA_ROWS, NA_COLS))
     for b, road in enumerate(road_inputs(gains)):
         k, sigma = noise_aware_design(m, gains, float(road))
         block = g[b * NA_BLOCK : (b + 1) * NA_BLOCK]
-        block[:N_NA] = k
-        block[NA_EPS] = gains.layer_sigmas * sigma
-        block[NA_RHO] = gains.outer_gain * block[NA_EPS]
+        block[NA_KNP : NA_KNP + N_NA, :N_DOF] = k
+        if gains.preview:
+            k_lag, k_pv, _ = preview_design(m, gains, float(road))
+            block[:N_NA_PV] = k_pv
+            block[NA_KLAG : NA_KLAG + 2 * PV_LAG, :N_DOF] = k_lag
+        block[NA_EPS, :N_DOF] = gains.layer_sigmas * sigma
+        block[NA_RHO, :N_DOF] = gains.outer_gain * block[NA_EPS, :N_DOF]
         block[NA_WC, 0] = corner_frequency(gains)
-        g[NA_S2, b] = np.mean(sigma[:N_WHEELS] ** 2)
+        g[NA_S2, b] = np.mean(sigma[_STEER] ** 2)
     g[NA_ADAPT, 0] = gains.adapt_s
     g[NA_ADAPT, 1] = gains.converge_s
+    g[NA_ADAPT, 2] = 1.0 if gains.preview else 0.0
+    g[NA_X, :N_WHEELS] = x_m
     return g
 
 
@@ -589,7 +728,9 @@ def na_cycle(
     ur: np.ndarray,
     sr: np.ndarray,
     d: np.ndarray,
+    b: np.ndarray,
     y: np.ndarray,
+    yp: np.ndarray,
     am0: float,
     am1: float,
     dt: float,
@@ -599,24 +740,29 @@ def na_cycle(
     sc: np.ndarray,
     f: np.ndarray,
     fn: np.ndarray,
+    phi: np.ndarray,
 ) -> float:
     """One sensor cycle of the noise-aware form, state updated in place.
 
     x1, x2 (8,): q̂, q̂̇; ur, sr (≥ 6,): road states û_r [m] and their slopes [m/s];
     d (8,): entries 6, 7 the unknown heave and roll accelerations [m/s², rad/s²]
-    (held over the cycle; the others unused); y (8,): the measurement at the end of
-    the cycle (a non-finite entry: no correction from it); am0, am1: lateral
-    specific force at the start and end [m/s²]; g (NA_BLOCK, 8): one design's block
-    of :func:`na_gain_table`.
+    (held over the cycle; the others unused); b (4,): the preview offsets [m]; y (8,):
+    the measurement at the end of the cycle (a non-finite entry: no correction from
+    it); yp (4,): the previewed road under wheels 2..5 [m] (:mod:`service.preview`;
+    any NaN: no preview this cycle); am0, am1: lateral specific force at the start
+    and end [m/s²]; g (NA_BLOCK, 12): one design's block of :func:`na_gain_table`.
     Prediction: the nominal model (:func:`_na_accel`: tyre springs on û_r,
     lift-off) in n_sub RK4 sub-steps with the road moving along its Gauss–Markov
     slope and a_y from the specific force interpolated across the cycle (θ of the
     sub-step's start); correction at the sample instant: the state moves by
     K·φ(y − q̂), φ(e) = e inside the boundary layer |e| ≤ ε, e + ρ·sign(e) outside
-    (the sliding mode injection). Writes f (8,), the accelerations, and fn (6,),
-    the wheel loads [N], of the corrected state; returns the mean square of the
-    level innovations y_i − q̂⁻_i that were measured and inside the layer [m²] (NaN:
-    none; what is outside is the reaching phase, not the noise and the road).
+    (the sliding mode injection), with the preview by the preview design's K on
+    [φ, yp − (û_r,rear − b)] (the offsets corrected too), without it by the 30-state
+    K. Writes f (8,), the accelerations, and fn (6,), the wheel loads [N], of the
+    corrected state, and phi (8,), the injected φ (0 where y is missing); returns the
+    mean square of the steer level innovations y_i − q̂⁻_i that were measured and
+    inside the layer [m²] (NaN: none; what is outside is the reaching phase, not the
+    noise and the road).
     """
     ts = dt / n_sub
     wc = g[NA_WC, 0]
@@ -656,20 +802,32 @@ def na_cycle(
         for i in range(N_WHEELS):
             ur[i] = u_end[i]
             sr[i] = s_end[i]
-    phi = np.zeros(N_DOF)
     sq, n_sq = 0.0, 0
     for j in range(N_DOF):
+        phi[j] = 0.0
         if np.isfinite(y[j]):
             e = y[j] - x1[j]
             eps, rho = g[NA_EPS, j], g[NA_RHO, j]
             phi[j] = e if abs(e) <= eps else e + (rho if e > 0.0 else -rho)
-            if j < N_WHEELS and abs(e) <= eps:
+            if j < 2 and abs(e) <= eps:  # the steer levels: the design's selector
                 sq += e * e
                 n_sq += 1
-    for r in range(N_NA):
+    use_pv = True
+    for r in range(N_PREVIEW):
+        if not np.isfinite(yp[r]):
+            use_pv = False
+    inn = np.empty(NA_COLS)
+    for j in range(N_DOF):
+        inn[j] = phi[j]
+    n_rows, n_cols, row0 = N_NA, N_DOF, NA_KNP
+    if use_pv:
+        for r in range(N_PREVIEW):  # both corrections from the predicted state
+            inn[N_DOF + r] = yp[r] - (ur[2 + r] - b[r])
+        n_rows, n_cols, row0 = N_NA_PV, NA_COLS, 0
+    for r in range(n_rows):
         dx = 0.0
-        for j in range(N_DOF):
-            dx += g[r, j] * phi[j]
+        for j in range(n_cols):
+            dx += g[row0 + r, j] * inn[j]
         if r < N_DOF:
             x1[r] += dx
         elif r < _NA_U:
@@ -678,8 +836,10 @@ def na_cycle(
             ur[r - _NA_U] += dx
         elif r < _NA_D:
             sr[r - _NA_S] += dx
-        else:
+        elif r < N_NA:
             d[IZ + r - _NA_D] += dx
+        else:
+            b[r - N_NA] += dx
     _na_accel(x1, x2, ur, sr, centripetal_ay(am1, x1[ITH], sc[G]), d, w, sc, f, fn)
     return sq / n_sq if n_sq > 0 else np.nan
 
@@ -687,6 +847,7 @@ def na_cycle(
 def na_cycle_reference(
     x: np.ndarray,
     y: np.ndarray,
+    yp: np.ndarray,
     am0: float,
     am1: float,
     dt: float,
@@ -695,14 +856,14 @@ def na_cycle_reference(
     m: ModelArrays,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """:func:`na_cycle` with numpy vectors, on the stacked state x = [q̂, q̂̇, û_r, u̇_r,
-    d_z, d_θ] (30,), which it returns updated with the wheel loads F̂n (6,) [N] and
-    the mean square level innovation [m²]: the
+    d_z, d_θ, b] (34,) and the preview yp (4,), which it returns updated with the wheel
+    loads F̂n (6,) [N] and the mean square steer level innovation [m²]: the
     accelerations from :func:`service.model.accelerations_reference` (the M(θ) solve)
     plus M(θ)-consistent body accelerations, RK4 written out."""
     ts = dt / n_sub
     wc = g[NA_WC, 0]
     q, qd = x[:N_DOF], x[N_DOF:_NA_U]
-    u, s, d = x[_NA_U:_NA_S], x[_NA_S:_NA_D], x[_NA_D:]
+    u, s, d, b = x[_NA_U:_NA_S], x[_NA_S:_NA_D], x[_NA_D:N_NA], x[N_NA:]
     g_acc, y_i = m.scalar[G], m.wheel[:, Y]
 
     def acc(qq: np.ndarray, vv: np.ndarray, r: tuple[np.ndarray, np.ndarray, float]) -> np.ndarray:
@@ -726,14 +887,17 @@ def na_cycle_reference(
         q = q + ts / 6 * (qd + 2 * v2 + 2 * v3 + v4)
         qd = qd + ts / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         u, s = r[2][0], r[2][1]
-    xs = np.concatenate([q, qd, u, s, d])
+    xs = np.concatenate([q, qd, u, s, d, b])
     e = y - q
-    eps, rho = g[NA_EPS], g[NA_RHO]
+    eps, rho = g[NA_EPS, :N_DOF], g[NA_RHO, :N_DOF]
     phi = np.where(np.abs(e) <= eps, e, e + rho * np.sign(e))
     phi = np.where(np.isfinite(y), phi, 0.0)
-    xs = xs + g[:N_NA] @ phi
-    inside = np.isfinite(y[:N_WHEELS]) & (np.abs(e[:N_WHEELS]) <= eps[:N_WHEELS])
-    ms = float(np.mean(e[:N_WHEELS][inside] ** 2)) if inside.any() else math.nan
+    if np.isfinite(yp).all():
+        xs = xs + g[:N_NA_PV] @ np.r_[phi, yp - (u[2:] - b)]
+    else:
+        xs[:N_NA] += g[NA_KNP : NA_KNP + N_NA, :N_DOF] @ phi
+    inside = np.isfinite(y[_STEER]) & (np.abs(e[_STEER]) <= eps[_STEER])
+    ms = float(np.mean(e[_STEER][inside] ** 2)) if inside.any() else math.nan
     q, u = xs[:N_DOF], xs[_NA_U:_NA_S]
     ay = centripetal_ay(am1, q[ITH], g_acc)
     return xs, accelerations_reference(q, xs[N_DOF:_NA_U], u, xs[_NA_S:_NA_D], ay, m)[1], ms
@@ -826,7 +990,7 @@ def _interpolate_design(g: np.ndarray, ms: float, block: np.ndarray) -> float:
     """The design for a level innovation mean square ms [m²]: the two neighbouring
     designs of the gain table g whose predicted variances bracket it, interpolated
     linearly in log(variance) (the ends held beyond the range), written into block
-    (NA_BLOCK, 8); returns its position on the grid [-] (0 … N_GRID − 1)."""
+    (NA_BLOCK, 12); returns its position on the grid [-] (0 … N_GRID − 1)."""
     k, a = 0, 0.0
     if ms >= g[NA_S2, N_GRID - 1]:
         k, a = N_GRID - 2, 1.0
@@ -836,7 +1000,7 @@ def _interpolate_design(g: np.ndarray, ms: float, block: np.ndarray) -> float:
         a = math.log(ms / g[NA_S2, k]) / math.log(g[NA_S2, k + 1] / g[NA_S2, k])
     lo, hi = k * NA_BLOCK, (k + 1) * NA_BLOCK
     for r in range(NA_BLOCK):
-        for j in range(N_DOF):
+        for j in range(NA_COLS):
             block[r, j] = (1.0 - a) * g[lo + r, j] + a * g[hi + r, j]
     return k + a
 
@@ -844,9 +1008,11 @@ def _interpolate_design(g: np.ndarray, ms: float, block: np.ndarray) -> float:
 @njit(cache=True)
 def na_step(
     st: np.ndarray,
+    pv: np.ndarray,
     y: np.ndarray,
     am_prev: float,
     am: float,
+    speed: float,
     dt: float,
     n_sub: int,
     g: np.ndarray,
@@ -854,22 +1020,25 @@ def na_step(
     sc: np.ndarray,
     out: np.ndarray,
 ) -> tuple[float, bool]:
-    """:func:`smo_step` of the noise-aware form, same arguments but g (N_NA_ROWS, 8), the
+    """:func:`smo_step` of the noise-aware form, same arguments but pv, the preview
+    state (:mod:`service.preview`), the vehicle speed [m/s], g (N_NA_ROWS, 12), the
     table of :func:`na_gain_table`, and no road_bw; st's rows are x̂1 = q̂, x̂2 = q̂̇, the
-    road slopes (row S1, first six entries), row V2: the mean square level innovation
-    [m²] (entry 0; 0: not yet), the position of the design in use on the grid
-    (entry 1), the time since the start [s] (entry 2) and the unknown heave and roll
-    accelerations (entries 6, 7), the measurement held, û_r.
+    road slopes (row S1, first six entries), row V2: the mean square steer level
+    innovation [m²] (entry 0; 0: not yet), the position of the design in use on the
+    grid (entry 1), the time since the start [s] (entry 2) and the unknown heave and
+    roll accelerations (entries 6, 7), the measurement held, û_r.
 
     Runs :func:`na_cycle` (0 sub-steps skips it: not started yet) with the design
     that the innovation mean square selects (:func:`_interpolate_design`: the gains
-    follow the road's roughness and the speed) and the missing entries of y left out
-    of the correction (held in the state's measurement row); then updates the mean
-    square with this cycle's level innovations inside the layer (first-order filter
-    of adapt_s), once converge_s has passed since the start: what the settling of a
-    wrong start leaves in the innovations is not the road's, and a run started wrong
-    then adapts as one started right. Writes out (39,): q̂̇, the accelerations, F̂n,
-    û_r, LTR per group, the measured q in force. Returns the vehicle LTR [-] and
+    follow the road's roughness and the speed), the missing entries of y left out
+    of the correction (held in the state's measurement row) and, when the preview is
+    on and covers the rear axles, the previewed road (:func:`preview_lookup`), whose
+    smoother it then corrects (:func:`preview_smooth`); then updates the mean
+    square with this cycle's steer level innovations inside the layer (first-order
+    filter of adapt_s), once converge_s has passed since the start: what the settling
+    of a wrong start leaves in the innovations is not the road's, and a run started
+    wrong then adapts as one started right. Writes out (39,): q̂̇, the accelerations,
+    F̂n, û_r, LTR per group, the measured q in force. Returns the vehicle LTR [-] and
     whether y and am were complete.
     """
     f = np.zeros(N_DOF)
@@ -884,15 +1053,23 @@ def na_step(
     if n_sub > 0:
         if st[V2, 0] <= 0.0:  # first cycle: the middle design
             st[V2, 0] = g[NA_S2, N_GRID // 2]
-        block = np.empty((NA_BLOCK, N_DOF))
+        block = np.empty((NA_BLOCK, NA_COLS))
         st[V2, 1] = _interpolate_design(g, st[V2, 0], block)
+        yp = np.full(N_PREVIEW, np.nan)
+        phi = np.empty(N_DOF)
+        preview = g[NA_ADAPT, 2] > 0.0
+        if preview:
+            preview_advance(pv, st[UR], speed, dt)
+            preview_lookup(pv, g[NA_X], yp)
         ms = na_cycle(
             st[X1],
             st[X2],
             st[UR],
             st[S1],
             st[V2],
+            pv[PV_B : PV_B + N_PREVIEW],
             y,
+            yp,
             am_prev,
             am_use,
             dt,
@@ -902,7 +1079,10 @@ def na_step(
             sc,
             f,
             fn,
+            phi,
         )
+        if preview:
+            preview_smooth(pv, block[NA_KLAG : NA_KLAG + 2 * PV_LAG], phi)
         st[V2, 2] += dt
         if np.isfinite(ms) and st[V2, 2] > g[NA_ADAPT, 1]:
             st[V2, 0] += min(1.0, dt / g[NA_ADAPT, 0]) * (ms - st[V2, 0])
@@ -942,8 +1122,8 @@ class SlidingModeObserver:
             gains = ObserverGains.from_table(vehicle.sections.get("observer", {}), vehicle.source)
         self.gains = gains
         self.m = model_arrays(vehicle)
-        self.gain_table = (  # smo_step's g (6, 8) or na_step's (31, 8)
-            na_gain_table(self.m, gains)
+        self.gain_table = (  # smo_step's g (6, 8) or na_step's (N_NA_ROWS, 12)
+            na_gain_table(self.m, gains, wheel_offsets(vehicle))
             if gains.noise_aware
             else np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
         )
@@ -974,6 +1154,7 @@ class SlidingModeObserver:
     def reset(self, x0: np.ndarray | None = None) -> None:
         """Start over; x0 = [q̂, q̂̇] (16,) or None: initialised from the first measurement."""
         self._st = np.zeros((6, N_DOF))
+        self._pv = preview_state()
         self._started = x0 is not None
         self._am = 0.0
         self._t_start: float | None = None
@@ -1014,7 +1195,18 @@ class SlidingModeObserver:
         n_sub = self.gains.substeps_for(dt) if self._started else 0
         if self.gains.noise_aware:
             veh, complete = na_step(
-                st, m.q, self._am, am, dt, n_sub, self.gain_table, self._wheel, self._scalar, out
+                st,
+                self._pv,
+                m.q,
+                self._am,
+                am,
+                m.speed,
+                dt,
+                n_sub,
+                self.gain_table,
+                self._wheel,
+                self._scalar,
+                out,
             )
         else:
             veh, complete = smo_step(

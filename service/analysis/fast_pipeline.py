@@ -31,6 +31,7 @@ from service.model import N_DOF
 from service.observer import N_OUT, Q_BOUNDS, SlidingModeObserver
 from service.params import N_GROUPS, N_WHEELS, Vehicle
 from service.pipeline import ERROR_LOG_EVERY_S, MISSING_CYCLES
+from service.preview import preview_state
 from service.ttr import SCREEN_LTR, WARN_EVERY_S, TtrConfig, TtrPredictor
 from service.warning import AXLE_NONE, WarningConfig, WarningLevel, WarningStateMachine
 
@@ -166,6 +167,7 @@ class FastPipeline:
         self._wcfg = _warning_settings(warning.config)
         # the state as the reference objects start
         self._st = np.zeros((6, N_DOF))
+        self._pv = preview_state()
         self._ist = np.zeros(k.N_ISTATE, np.int64)
         self._fst = np.empty(k.N_FSTATE)
         self._fst[k.F_AM] = 0.0
@@ -211,8 +213,8 @@ class FastPipeline:
         dt: np.ndarray,
     ) -> PipelineArrays:
         """One block of n cycles: t (n,) [s]; q (n, 8) [m, m, rad] (NaN: missing);
-        ay_meas (n,) the IMU's lateral specific force [m/s²]; speed (n,) [m/s] (checked
-        only: no stage of the SMO chain reads it); fresh (n,) bool; dt (n,) [s].
+        ay_meas (n,) the IMU's lateral specific force [m/s²]; speed (n,) [m/s] (the
+        noise-aware form's wheelbase preview reads it); fresh (n,) bool; dt (n,) [s].
 
         Raises :class:`EstimationError` for arrays of the wrong shape; an estimator
         divergence is counted, reset and logged (rate-limited) as the pipeline does.
@@ -224,7 +226,7 @@ class FastPipeline:
         n = t.shape[0]
         q = _column("q", q, n, float, N_DOF)
         ay_meas = _column("ay_meas", ay_meas, n, float)
-        _column("speed", speed, n, float)
+        speed = _column("speed", speed, n, float)
         fresh = _column("fresh", fresh, n, bool)
         dt = _column("dt", dt, n, float)
         est = np.empty((n, N_OUT))
@@ -233,8 +235,8 @@ class FastPipeline:
         level, axle, flags = np.empty(n, np.int8), np.empty(n, np.int8), np.empty(n, np.int8)
         div_x1 = np.empty((n, N_DOF))
         k.run_block(
-            t, q, ay_meas, fresh, dt,
-            self._st, self._ist, self._fst, *self._filters,
+            t, q, ay_meas, speed, fresh, dt,
+            self._st, self._pv, self._ist, self._fst, *self._filters,
             *self._obs_model, self._ocfg, *self._ttr_model, self._tcfg, self._wcfg,
             est, veh, valid, ttr, level, axle, flags, div_x1,
         )  # fmt: skip

@@ -108,9 +108,10 @@ def _all_finite(x: np.ndarray) -> bool:
 
 
 @njit(cache=True)
-def _reset_observer(st: np.ndarray, ist: np.ndarray, fst: np.ndarray) -> None:
+def _reset_observer(st: np.ndarray, pv: np.ndarray, ist: np.ndarray, fst: np.ndarray) -> None:
     """SlidingModeObserver.reset() (no x0)."""
     st[:] = 0.0
+    pv[:] = 0.0
     ist[I_STARTED] = 0
     ist[I_MISSING] = 0
     fst[F_AM] = 0.0
@@ -122,9 +123,11 @@ def _observer_step(
     t: float,
     y: np.ndarray,
     am: float,
+    speed: float,
     fresh: bool,
     dt: float,
     st: np.ndarray,
+    pv: np.ndarray,
     ist: np.ndarray,
     fst: np.ndarray,
     g: np.ndarray,
@@ -139,7 +142,7 @@ def _observer_step(
     if not (dt > 0 and math.isfinite(dt)):
         return FLAG_BAD_DT, np.nan, False
     if dt > ocfg[O_MAX_GAP] and ist[I_STARTED]:
-        _reset_observer(st, ist, fst)
+        _reset_observer(st, pv, ist, fst)
         ist[I_RESTARTS] += 1
     finite_am = math.isfinite(am)
     if not ist[I_STARTED] and finite_am and _all_finite(y):
@@ -158,7 +161,7 @@ def _observer_step(
         substeps = int(ocfg[O_SUBSTEPS])
         n_sub = max(substeps, math.ceil(dt / ocfg[O_NOMINAL_CYCLE] * substeps - 1e-9))
     if ocfg[O_FORM] == 1.0:
-        veh, complete = na_step(st, y, fst[F_AM], am, dt, n_sub, g, w, sc, out)
+        veh, complete = na_step(st, pv, y, fst[F_AM], am, speed, dt, n_sub, g, w, sc, out)
     else:
         veh, complete = smo_step(st, y, fst[F_AM], am, dt, n_sub, g, ocfg[O_ROAD_BW], w, sc, out)
     if not sane(st, bounds):
@@ -386,9 +389,11 @@ def run_block(
     t: np.ndarray,
     q: np.ndarray,
     ay_meas: np.ndarray,
+    speed: np.ndarray,
     fresh: np.ndarray,
     dt: np.ndarray,
     st: np.ndarray,
+    pv: np.ndarray,
     ist: np.ndarray,
     fst: np.ndarray,
     trend_x: np.ndarray,
@@ -415,8 +420,9 @@ def run_block(
 ) -> None:
     """RolloverPipeline("smo").step for each of n cycles, state carried in place.
 
-    Inputs (n,): t [s], ay_meas [m/s²], fresh, dt [s]; q (n, 8) [m, m, rad]. State:
-    st (6, 8) the observer's packed state, ist (N_ISTATE,), fst (N_FSTATE,), the TTR's
+    Inputs (n,): t [s], ay_meas [m/s²], speed [m/s], fresh, dt [s]; q (n, 8) [m, m,
+    rad]. State: st (6, 8) the observer's packed state, pv its preview state
+    (:mod:`service.preview`), ist (N_ISTATE,), fst (N_FSTATE,), the TTR's
     trend filter trend_x (3, 2), trend_p (3, 2, 2) and a_y filter ay_x (1, 2),
     ay_p (1, 2, 2). Settings: g the observer's gain table (its form's), w_obs, sc_obs its
     model, bounds (8,) Q_BOUNDS, ocfg, tcfg, wcfg (indices above), w_ttr, sc_ttr the
@@ -430,14 +436,29 @@ def run_block(
     for k in range(t.shape[0]):
         tk, yk, amk, row = t[k], q[k], ay_meas[k], est[k]
         status, vk, ok = _observer_step(
-            tk, yk, amk, fresh[k], dt[k], st, ist, fst, g, w_obs, sc_obs, bounds, ocfg, row
+            tk,
+            yk,
+            amk,
+            speed[k],
+            fresh[k],
+            dt[k],
+            st,
+            pv,
+            ist,
+            fst,
+            g,
+            w_obs,
+            sc_obs,
+            bounds,
+            ocfg,
+            row,
         )
         flag = status
         if status:  # the pipeline: count, reset the estimator, report Estimate.invalid
             if status == FLAG_DIVERGED:
                 div_x1[k] = st[X1]
             ist[I_DIVERGENCES] += 1
-            _reset_observer(st, ist, fst)
+            _reset_observer(st, pv, ist, fst)
             row[:] = np.nan
             row[OUT_Q : OUT_Q + N_DOF] = yk
             vk, ok = np.nan, False
