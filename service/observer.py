@@ -144,6 +144,7 @@ from service.preview import (
     PV_LAG,
     preview_advance,
     preview_lookup,
+    preview_offsets,
     preview_smooth,
     preview_state,
 )
@@ -1033,7 +1034,8 @@ def na_step(
     follow the road's roughness and the speed), the missing entries of y left out
     of the correction (held in the state's measurement row) and, when the preview is
     on and covers the rear axles, the previewed road (:func:`preview_lookup`), whose
-    smoother it then corrects (:func:`preview_smooth`); then updates the mean
+    smoother it then corrects (:func:`preview_smooth`; the ring is written from
+    converge_s after the start on); then updates the mean
     square with this cycle's steer level innovations inside the layer (first-order
     filter of adapt_s), once converge_s has passed since the start: what the settling
     of a wrong start leaves in the innovations is not the road's, and a run started
@@ -1060,7 +1062,7 @@ def na_step(
         preview = g[NA_ADAPT, 2] > 0.0
         if preview:
             preview_advance(pv, st[UR], speed, dt)
-            preview_lookup(pv, g[NA_X], yp)
+            preview_offsets(pv, st[UR], yp, preview_lookup(pv, g[NA_X], yp))
         ms = na_cycle(
             st[X1],
             st[X2],
@@ -1081,9 +1083,10 @@ def na_step(
             fn,
             phi,
         )
-        if preview:
-            preview_smooth(pv, block[NA_KLAG : NA_KLAG + 2 * PV_LAG], phi)
         st[V2, 2] += dt
+        if preview:
+            converged = st[V2, 2] > g[NA_ADAPT, 1]
+            preview_smooth(pv, block[NA_KLAG : NA_KLAG + 2 * PV_LAG], phi, converged)
         if np.isfinite(ms) and st[V2, 2] > g[NA_ADAPT, 1]:
             st[V2, 0] += min(1.0, dt / g[NA_ADAPT, 0]) * (ms - st[V2, 0])
     else:

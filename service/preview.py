@@ -19,7 +19,8 @@ This module holds the preview state and its per-cycle kernels; the design is the
 observer's (:func:`service.observer.noise_aware_designs`).
 
 The preview state pv (:data:`PV_SIZE`,) float64: distance s [m], the last speed
-[m/s], lag entries filled, ring head and count, the four offsets b [m] (drive L/R,
+[m/s], lag entries filled, ring head and count, whether the last cycle had a preview
+(1/0), the four offsets b [m] (drive L/R,
 trailer L/R), then :data:`PV_LAG` lag entries (s, û_L, û_R) (newest first) and
 :data:`PV_RING` ring entries (s, û_L, û_R) [m], written at least
 :data:`PV_SPACING_M` apart so the ring covers ≥ 51 m at any speed.
@@ -45,8 +46,8 @@ PV_SPACING_M = 0.05
 PV_MIN_SPEED_M_S = 1.0
 """Below this speed [m/s] no preview is used (the distance integral drifts, and there
 is no road to preview)."""
-PV_S, PV_V, PV_NLAG, PV_HEAD, PV_COUNT = range(5)
-PV_B = 5
+PV_S, PV_V, PV_NLAG, PV_HEAD, PV_COUNT, PV_ON = range(6)
+PV_B = 6
 """First of the N_PREVIEW offsets b in pv."""
 PV_LAGS = PV_B + N_PREVIEW
 PV_RING0 = PV_LAGS + 3 * PV_LAG
@@ -123,11 +124,25 @@ def preview_lookup(pv: np.ndarray, x_m: np.ndarray, yp: np.ndarray) -> bool:
 
 
 @njit(cache=True)
-def preview_smooth(pv: np.ndarray, k_lag: np.ndarray, phi: np.ndarray) -> None:
+def preview_offsets(pv: np.ndarray, ur: np.ndarray, yp: np.ndarray, ok: bool) -> None:
+    """When the preview starts (ok, after a cycle without one), the offsets b are the
+    differences between the rear road states û_r[2..5] and the previewed road yp (4,)
+    [m] at that moment (the level sensors' zeros, a payload: what differs at low
+    frequency), so the preview adds only the road the rear levels have not seen yet;
+    they then follow their slow random walk."""
+    if ok and pv[PV_ON] == 0.0:
+        for r in range(N_PREVIEW):
+            pv[PV_B + r] = ur[2 + r] - yp[r]
+    pv[PV_ON] = 1.0 if ok else 0.0
+
+
+@njit(cache=True)
+def preview_smooth(pv: np.ndarray, k_lag: np.ndarray, phi: np.ndarray, store: bool) -> None:
     """End a cycle: the lag entries corrected by the cycle's level innovations
     (k_lag (2·PV_LAG, ≥ 8) the design's lag rows, phi (8,) the injected innovations);
-    the oldest, once the lag is full, stored in the ring if it is at least
-    :data:`PV_SPACING_M` beyond the newest stored entry."""
+    with store (the observer has converged: a wrong start's road must not come back
+    to the rear axles later), the oldest, once the lag is full, stored in the ring if
+    it is at least :data:`PV_SPACING_M` beyond the newest stored entry."""
     if pv[PV_NLAG] <= 0.0:
         return
     for r in range(2 * PV_LAG):
@@ -135,7 +150,7 @@ def preview_smooth(pv: np.ndarray, k_lag: np.ndarray, phi: np.ndarray) -> None:
         for j in range(phi.shape[0]):
             dx += k_lag[r, j] * phi[j]
         pv[PV_LAGS + 3 * (r // 2) + 1 + r % 2] += dx
-    if pv[PV_NLAG] < PV_LAG:
+    if pv[PV_NLAG] < PV_LAG or not store:
         return
     old = PV_LAGS + 3 * (PV_LAG - 1)
     n = int(pv[PV_COUNT])

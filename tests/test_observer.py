@@ -17,8 +17,11 @@ from service.model import ltr, model_arrays
 from service.observer import (
     N_GRID,
     N_NA,
+    N_NA_PV,
     NA_BLOCK,
+    NA_COLS,
     NA_EPS,
+    NA_KNP,
     NA_S2,
     ObserverGains,
     SlidingModeObserver,
@@ -264,23 +267,26 @@ def test_noise_aware_cycle_matches_the_reference(vehicle):
     for k in range(24):
         block = k % N_GRID * NA_BLOCK
         g = obs.gain_table[block : block + NA_BLOCK]
-        sizes = ((0.01, 8), (0.1, 8), (0.01, 12), (0.5, 2))
+        sizes = ((0.01, 8), (0.1, 8), (0.01, 12), (0.5, 2), (0.002, 4))
         x = np.concatenate([rng.normal(0, s, n) for s, n in sizes])
         y = x[:8] + rng.normal(0, 0.003, 8)
         if k % 3 == 0:
             y[rng.integers(8)] = np.nan
+        yp = x[18:22] - x[30:] + rng.normal(0, 0.002, 4)  # the preview, or none
+        if k % 2 == 1:
+            yp[rng.integers(4)] = np.nan
         am0, am1 = rng.normal(0, 2, 2)
         x1, x2, ur, sr = x[:8].copy(), x[8:16].copy(), x[16:22].copy(), x[22:28].copy()
-        d = np.r_[np.zeros(6), x[28:]]
-        f, fn = np.zeros(8), np.zeros(6)
-        ms = na_cycle(x1, x2, ur, sr, d, y, am0, am1, 0.01, 2, g, w, sc, f, fn)
-        x_ref, fn_ref, ms_ref = na_cycle_reference(x, y, am0, am1, 0.01, 2, g, obs.m)
-        got = np.concatenate([x1, x2, ur, sr, d[6:]])
+        d, b = np.r_[np.zeros(6), x[28:30]], x[30:].copy()
+        f, fn, phi = np.zeros(8), np.zeros(6), np.zeros(8)
+        ms = na_cycle(x1, x2, ur, sr, d, b, y, yp, am0, am1, 0.01, 2, g, w, sc, f, fn, phi)
+        x_ref, fn_ref, ms_ref = na_cycle_reference(x, y, yp, am0, am1, 0.01, 2, g, obs.m)
+        got = np.concatenate([x1, x2, ur, sr, d[6:], b])
         np.testing.assert_allclose(got, x_ref, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(fn, fn_ref, rtol=1e-9, atol=1e-6)
-        assert ms == pytest.approx(ms_ref, rel=1e-9)
+        assert ms == pytest.approx(ms_ref, rel=1e-9, nan_ok=True)
         assert (d[:6] == 0).all()
-        outside += int((np.abs(y - x[:8]) > g[NA_EPS]).sum())
+        outside += int((np.abs(y - x[:8]) > g[NA_EPS, :8]).sum())
     assert outside > 0, "the sign injection was exercised"
 
 
@@ -300,13 +306,15 @@ def test_noise_aware_gains_come_from_the_sensor_figures_and_the_vehicle(vehicle)
     stiff, _ = noise_aware_design(model_arrays(replace(vehicle, axles=axles)), NOISE_AWARE, road)
     assert np.abs(stiff - k).max() > 0.01 * np.abs(k).max()
     # the table: one design per road input, their innovation variances rising with it
-    table = na_gain_table(m, NOISE_AWARE)
+    table = na_gain_table(m, NOISE_AWARE, np.repeat([0.0, 3.8, 11.0], 2))
     roads = road_inputs(NOISE_AWARE)
     assert roads[0] == pytest.approx(16e-6 * 8.0) and roads[-1] == pytest.approx(1024e-6 * 30.0)
     k3, sigma3 = noise_aware_design(m, NOISE_AWARE, float(roads[3]))
-    np.testing.assert_array_equal(table[3 * NA_BLOCK : 3 * NA_BLOCK + N_NA], k3)
-    np.testing.assert_allclose(table[3 * NA_BLOCK + NA_EPS], NOISE_AWARE.layer_sigmas * sigma3)
-    assert (np.diff(table[NA_S2]) > 0).all()
+    knp = 3 * NA_BLOCK + NA_KNP
+    np.testing.assert_array_equal(table[knp : knp + N_NA, :8], k3)
+    eps = table[3 * NA_BLOCK + NA_EPS, :8]
+    np.testing.assert_allclose(eps, NOISE_AWARE.layer_sigmas * sigma3)
+    assert (np.diff(table[NA_S2, :N_GRID]) > 0).all()
 
 
 def test_noise_aware_converges_in_finite_time_from_a_wrong_start(vehicle):
@@ -337,7 +345,7 @@ def test_the_sign_injection_reaches_the_layer_sooner(vehicle):
 
     def cycles_to_layer(gains: ObserverGains) -> int:
         obs = SlidingModeObserver(vehicle, gains)
-        eps = obs.gain_table[NA_EPS::NA_BLOCK][:N_GRID]
+        eps = obs.gain_table[NA_EPS::NA_BLOCK][:N_GRID, :8]
         q = np.zeros(8)
         for k in range(20):
             obs.step(Measurement(k * 0.01, q, 0.0), 0.01)
@@ -390,12 +398,19 @@ def test_the_design_follows_the_road(vehicle):
     phi = scipy.linalg.expm(_linear_model(obs.m, corner_frequency(NOISE_AWARE)) * 0.01)
     c = np.zeros((8, N_NA))
     c[:, :8] = np.eye(8)
+    phi_pv = scipy.linalg.block_diag(phi, np.eye(4))  # with the preview and its offsets
+    c_pv = np.zeros((NA_COLS, N_NA_PV))
+    c_pv[:8, :8] = np.eye(8)
+    c_pv[8:, 18:22] = np.eye(4)
+    c_pv[8:, N_NA:] = -np.eye(4)
     for k in range(N_GRID - 1):
         for a in (0.0, 0.5):
-            block = np.empty((NA_BLOCK, 8))
+            block = np.empty((NA_BLOCK, NA_COLS))
             s2 = table[NA_S2, k] ** (1 - a) * table[NA_S2, k + 1] ** a
             assert _interpolate_design(table, s2, block) == pytest.approx(k + a)
-            loop = (np.eye(N_NA) - block[:N_NA] @ c) @ phi
+            loop = (np.eye(N_NA) - block[NA_KNP : NA_KNP + N_NA, :8] @ c) @ phi
+            assert np.abs(np.linalg.eigvals(loop)).max() < 1.0
+            loop = (np.eye(N_NA_PV) - block[:N_NA_PV] @ c_pv) @ phi_pv
             assert np.abs(np.linalg.eigvals(loop)).max() < 1.0
 
 
@@ -414,7 +429,9 @@ def test_the_compiled_pipeline_runs_the_noise_aware_form(vehicle):
     fresh[300:320] = False
     t[600:] += 0.3
     dt = np.diff(t, prepend=t[0] - 0.01)
-    speed = np.full(len(ms), 22.0)
+    speed = np.array([m.speed for m in ms])
+    speed[400:405] = np.nan  # the preview's distances lost: it starts over
+    assert np.nanmin(speed) > 15.0
     pipe = RolloverPipeline(other, "smo")
     want = [
         pipe.step(Measurement(t[i], q[i], am[i], speed[i], bool(fresh[i])), dt[i]).estimate
