@@ -164,6 +164,7 @@ _GAIN_RULES: dict[str, Rule] = {
     "level_resolution_m": NONNEG,
     "outer_gain": NONNEG,
     "preview_track_m": NONNEG,
+    "design_cycle_s": Bounds(1e-4, 0.1),
 }
 """Rules of the ``[observer]`` keys (:func:`service.params.check_fields`); the gain
 triples, the noise figures and ``max_gap_s`` must be > 0."""
@@ -207,7 +208,9 @@ class ObserverGains:
     preview: the wheelbase preview of the rear groups' road (:mod:`service.preview`),
     preview_track_m: the RMS difference between the road under a rear wheel and the
     steer wheel's at the same distance [m] (track offsets, twin tyres, the distance
-    error), preview_offset_walk: the random walk of the offset between them [m/√s].
+    error), preview_offset_walk: the random walk of the offset between them [m/√s];
+    design_cycle_s: the sample period the designs are made for [s] (the bus's 10 ms;
+    the sensor-rate study sets its own).
 
     Both: converge_s, time after a reset before the estimate is reported valid
     [s]; max_gap_s: a cycle longer than this [s] restarts the observer from the
@@ -242,6 +245,7 @@ class ObserverGains:
     roll_walk: float = 0.02
     preview_track_m: float = 1.0e-3
     preview_offset_walk: float = 0.2e-3
+    design_cycle_s: float = NOMINAL_CYCLE_S
     preview: bool = True
     form: str = "model"
 
@@ -673,11 +677,11 @@ def na_gain_table(m: ModelArrays, gains: ObserverGains, x_m: np.ndarray) -> np.n
     (:data:`NA_ADAPT`) and the wheels' x_m (:data:`NA_X`)."""
     g = np.zeros((N_NA_ROWS, NA_COLS))
     for b, road in enumerate(road_inputs(gains)):
-        k, sigma = noise_aware_design(m, gains, float(road))
+        k, sigma = noise_aware_design(m, gains, float(road), gains.design_cycle_s)
         block = g[b * NA_BLOCK : (b + 1) * NA_BLOCK]
         block[NA_KNP : NA_KNP + N_NA, :N_DOF] = k
         if gains.preview:
-            k_lag, k_pv, _ = preview_design(m, gains, float(road))
+            k_lag, k_pv, _ = preview_design(m, gains, float(road), gains.design_cycle_s)
             block[:N_NA_PV] = k_pv
             block[NA_KLAG : NA_KLAG + 2 * PV_LAG, :N_DOF] = k_lag
         block[NA_EPS, :N_DOF] = gains.layer_sigmas * sigma

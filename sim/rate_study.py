@@ -50,7 +50,14 @@ MAX_DURATION_S = 60.0
 cap: an hour at 2 kHz would not fit in memory as measurements)."""
 
 
-def gains_for_rate(gains: ObserverGains, rate_hz: float) -> ObserverGains:
+IDEAL_NOISE = 1e-6
+"""The noise-aware design's σ of ideal measurements [m, rad]."""
+NOMINAL_ACCEL_SHARE = 0.1
+"""The noise-aware design's unmodelled accelerations on the nominal plant, as a share
+of the file's (a regularisation: nothing is unmodelled there)."""
+
+
+def gains_for_rate(gains: ObserverGains, rate_hz: float, refined: bool = True) -> ObserverGains:
     """The observer gains for ideal measurements every ``1/rate_hz`` s.
 
     The wheel rows' linear observer inside the boundary layer has natural frequency
@@ -62,7 +69,26 @@ def gains_for_rate(gains: ObserverGains, rate_hz: float) -> ObserverGains:
     with its τ = 4 ms a sub-step is τ/5 from 125 Hz (τ/4 at 100 Hz).
     The road model's bandwidth stays the file's. A sweep of k = 1, 2, 4, 8 at 100,
     250, 500 and 1 000 Hz on straight-iso-c and pothole had its minimum there.
+
+    The noise-aware form instead designs its gains for the sample period 1/rate_hz
+    and the ideal sensors (:data:`IDEAL_NOISE`: a micrometre, a microradian, no
+    quantisation, standing for the exact y = q its Riccati design cannot take) and,
+    on the nominal plant (not ``refined``: the observer's model is the plant's, so
+    nothing is unmodelled), a tenth of the file's unmodelled accelerations
+    (:data:`NOMINAL_ACCEL_SHARE`; with the file's, 3.6 % on straight-iso-c at 1 kHz,
+    with a tenth 1.2 %).
     """
+    if gains.noise_aware:
+        share = 1.0 if refined else NOMINAL_ACCEL_SHARE
+        return dataclasses.replace(
+            gains,
+            accel_noise=tuple(share * a for a in gains.accel_noise),
+            design_cycle_s=1.0 / rate_hz,
+            level_noise_m=IDEAL_NOISE,
+            heave_noise_m=IDEAL_NOISE,
+            roll_noise_rad=IDEAL_NOISE,
+            level_resolution_m=0.0,
+        )
     k = float(np.clip(rate_hz * SPEED_UP_PER_HZ, 1.0, MAX_SPEED_UP))
 
     def wheel(values: tuple[float, float, float], factor: float) -> tuple[float, float, float]:
@@ -117,7 +143,7 @@ def smo_fn_nrmse(
     plant; scored as ``eval`` scores (:func:`sim.sensed.fn_nrmse`)."""
     data = ideally_sensed(nominal, name, rate_hz, refined=refined, seed=seed)
     gains = ObserverGains.from_table(nominal.sections.get("observer", {}), nominal.source)
-    smo = SlidingModeObserver(nominal, gains_for_rate(gains, rate_hz))
+    smo = SlidingModeObserver(nominal, gains_for_rate(gains, rate_hz, refined))
     return fn_nrmse(run_estimator(smo, data, 1.0 / rate_hz), data, AFTER_S)
 
 

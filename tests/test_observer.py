@@ -157,6 +157,16 @@ def test_wheel_loads_meet_the_2_percent_goal_in_the_papers_setting(vehicle, name
     assert nrmse.max() <= 0.02
 
 
+def test_the_noise_aware_form_meets_the_2_percent_goal_in_the_papers_setting(vehicle):
+    """The same in the noise-aware form, its gains designed for the 1 ms sample period
+    and ideal sensors (gains_for_rate): straight-iso-c, the roughest of the four
+    (measured 1.21 %; with the bus's 10 ms designs it was 11.7 %)."""
+    nrmse = smo_fn_nrmse(
+        noise_aware_vehicle(vehicle), "straight-iso-c", 1000.0, refined=False, seed=1
+    )
+    assert nrmse.max() <= 0.02
+
+
 def test_ideal_measurements_carry_the_payload_level_offset(vehicle):
     """payload-offset on a flat road: with exact sensors whose zero is the nominal ride
     height, the SMO finds the heavier loads (through the level offset) almost exactly."""
