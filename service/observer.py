@@ -1090,7 +1090,8 @@ def na_step(
         st[V2, 2] += dt
         if preview:
             converged = st[V2, 2] > g[NA_ADAPT, 1]
-            preview_smooth(pv, block[NA_KLAG : NA_KLAG + 2 * PV_LAG], phi, converged)
+            lag = block[NA_KLAG : NA_KLAG + 2 * PV_LAG]
+            preview_smooth(pv, lag, phi, converged, fn, w[:, FC])
         if np.isfinite(ms) and st[V2, 2] > g[NA_ADAPT, 1]:
             st[V2, 0] += min(1.0, dt / g[NA_ADAPT, 0]) * (ms - st[V2, 0])
     else:

@@ -46,6 +46,8 @@ PV_SPACING_M = 0.05
 PV_MIN_SPEED_M_S = 1.0
 """Below this speed [m/s] no preview is used (the distance integral drifts, and there
 is no road to preview)."""
+PV_MIN_LOAD = 0.1
+"""Share of its static load below which a steer wheel's road is not previewed [-]."""
 PV_S, PV_V, PV_NLAG, PV_HEAD, PV_COUNT, PV_ON = range(6)
 PV_B = 6
 """First of the N_PREVIEW offsets b in pv."""
@@ -94,7 +96,8 @@ def preview_lookup(pv: np.ndarray, x_m: np.ndarray, yp: np.ndarray) -> bool:
     """The previewed road under wheels 2..5, the smoothed steer road at s − x_m,i of the
     same side, interpolated linearly in distance, into yp (4,) [m]; x_m (6,) the
     wheels' distance behind the steer axle [m]. False (yp all NaN) when the ring does
-    not cover every target or the speed is below :data:`PV_MIN_SPEED_M_S`."""
+    not cover every target, an entry used is unknown or the speed is below
+    :data:`PV_MIN_SPEED_M_S`."""
     for r in range(N_PREVIEW):
         yp[r] = np.nan
     n = int(pv[PV_COUNT])
@@ -120,6 +123,11 @@ def preview_lookup(pv: np.ndarray, x_m: np.ndarray, yp: np.ndarray) -> bool:
         j0 = PV_RING0 + 3 * ((head - n + 1 + lo) % PV_RING)
         j1 = PV_RING0 + 3 * ((head - n + 1 + hi) % PV_RING)
         yp[r] = (1.0 - a) * pv[j0 + side] + a * pv[j1 + side]
+    for r in range(N_PREVIEW):  # a side marked unknown (a lifted steer wheel): none
+        if not np.isfinite(yp[r]):
+            for rr in range(N_PREVIEW):
+                yp[rr] = np.nan
+            return False
     return True
 
 
@@ -137,12 +145,17 @@ def preview_offsets(pv: np.ndarray, ur: np.ndarray, yp: np.ndarray, ok: bool) ->
 
 
 @njit(cache=True)
-def preview_smooth(pv: np.ndarray, k_lag: np.ndarray, phi: np.ndarray, store: bool) -> None:
+def preview_smooth(
+    pv: np.ndarray, k_lag: np.ndarray, phi: np.ndarray, store: bool, fn: np.ndarray, fc: np.ndarray
+) -> None:
     """End a cycle: the lag entries corrected by the cycle's level innovations
     (k_lag (2·PV_LAG, ≥ 8) the design's lag rows, phi (8,) the injected innovations);
-    with store (the observer has converged: a wrong start's road must not come back
-    to the rear axles later), the oldest, once the lag is full, stored in the ring if
-    it is at least :data:`PV_SPACING_M` beyond the newest stored entry."""
+    a steer wheel whose load fn [N] is below :data:`PV_MIN_LOAD` of its static load fc
+    [N] (lifting: the road under it is not seen) marks its side's newest entry
+    unknown (NaN, no preview from it); with store (the observer has converged: a
+    wrong start's road must not come back to the rear axles later), the oldest, once
+    the lag is full, stored in the ring if it is at least :data:`PV_SPACING_M`
+    beyond the newest stored entry."""
     if pv[PV_NLAG] <= 0.0:
         return
     for r in range(2 * PV_LAG):
@@ -150,6 +163,9 @@ def preview_smooth(pv: np.ndarray, k_lag: np.ndarray, phi: np.ndarray, store: bo
         for j in range(phi.shape[0]):
             dx += k_lag[r, j] * phi[j]
         pv[PV_LAGS + 3 * (r // 2) + 1 + r % 2] += dx
+    for side in range(2):
+        if not fn[side] >= PV_MIN_LOAD * fc[side]:
+            pv[PV_LAGS + 1 + side] = np.nan
     if pv[PV_NLAG] < PV_LAG or not store:
         return
     old = PV_LAGS + 3 * (PV_LAG - 1)

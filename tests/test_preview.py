@@ -67,11 +67,13 @@ def test_the_preview_design_trusts_the_smoothed_steer_road(vehicle):
     assert np.abs(loose[18:22, 8:]).max() < np.abs(k_pv[18:22, 8:]).max()
 
 
-def _fill(pv: np.ndarray, speeds: np.ndarray, road: np.ndarray) -> None:
-    """Drive the store over cycles of 10 ms at these speeds with this steer road (n, 2)."""
+def _fill(pv: np.ndarray, speeds: np.ndarray, road: np.ndarray, load: float = 1.0) -> None:
+    """Drive the store over cycles of 10 ms at these speeds with this steer road (n, 2)
+    and the steer wheels at this share of their static load."""
+    fn = np.full(6, load)
     for v, u in zip(speeds, road, strict=True):
         preview_advance(pv, np.r_[u, np.zeros(4)], v, 0.01)
-        preview_smooth(pv, np.zeros((2 * PV_LAG, 8)), np.zeros(8), True)
+        preview_smooth(pv, np.zeros((2 * PV_LAG, 8)), np.zeros(8), True, fn, np.ones(6))
 
 
 def test_the_ring_gives_the_steer_road_at_the_rear_axles_distance():
@@ -104,6 +106,19 @@ def test_no_preview_before_the_rear_axles_reach_stored_road_or_without_speed():
     assert preview_lookup(pv, X_M, yp)
     _fill(pv, np.full(5, 0.5), np.zeros((5, 2)))  # crawling: the distance drifts
     assert not preview_lookup(pv, X_M, yp)
+
+
+def test_no_preview_of_the_road_under_a_lifted_steer_wheel():
+    """A steer wheel below a tenth of its static load does not see the road: the rear
+    axles get no preview where it was (and again once they are past it)."""
+    pv = preview_state()
+    yp = np.empty(4)
+    _fill(pv, np.full(60, 20.0), np.zeros((60, 2)))
+    _fill(pv, np.full(5, 20.0), np.zeros((5, 2)), load=0.05)  # 1 m lifted
+    _fill(pv, np.full(17, 20.0), np.zeros((17, 2)))  # the drive axle over that metre
+    assert not preview_lookup(pv, X_M, yp) and np.isnan(yp).all()
+    _fill(pv, np.full(60, 20.0), np.zeros((60, 2)))  # both axles past it
+    assert preview_lookup(pv, X_M, yp)
 
 
 def test_standstill_keeps_the_ring():
