@@ -207,8 +207,8 @@ class ObserverGains:
     accelerations (a payload, a roll moment the nominal model does not know);
     preview: the wheelbase preview of the rear groups' road (:mod:`service.preview`),
     preview_track_m: the RMS difference between the road under a rear wheel and the
-    steer wheel's at the same distance [m] (track offsets, twin tyres, the distance
-    error), preview_offset_walk: the random walk of the offset between them [m/√s];
+    steer wheel's at the same distance [m] (track offsets, twin tyres; not a
+    speed-scale error), preview_offset_walk: the random walk of the offset between them [m/√s];
     design_cycle_s: the sample period the designs are made for [s] (the bus's 10 ms;
     the sensor-rate study sets its own).
 

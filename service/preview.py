@@ -12,8 +12,9 @@ estimated from L more cycles of levels, about a third of the filtered error), in
 ring indexed by the distance travelled (∫ speed dt), and uses it as a measurement of
 the rear road states: p_i = û_steer(s − x_m,i), with the steady-state noise of the
 smoother plus ``preview_track_m`` (what differs between the tracks: twin tyres,
-lateral offset, the distance error), through an offset state per rear wheel (a slow
-random walk) that takes up what the level sensors' zero offsets make differ.
+lateral offset; not a speed-scale error, which grows with x_m), through an offset
+state per rear wheel (a slow random walk) that takes up what the level sensors' zero
+offsets make differ.
 
 This module holds the preview state and its per-cycle kernels; the design is the
 observer's (:func:`service.observer.noise_aware_designs`).
