@@ -165,6 +165,7 @@ _GAIN_RULES: dict[str, Rule] = {
     "outer_gain": NONNEG,
     "preview_track_m": NONNEG,
     "design_cycle_s": Bounds(1e-4, 0.1),
+    "start_sigma_factor": Bounds(1.0, 1e3),
 }
 """Rules of the ``[observer]`` keys (:func:`service.params.check_fields`); the gain
 triples, the noise figures and ``max_gap_s`` must be > 0."""
@@ -210,7 +211,10 @@ class ObserverGains:
     steer wheel's at the same distance [m] (track offsets, twin tyres; not a
     speed-scale error), preview_offset_walk: the random walk of the offset between them [m/√s];
     design_cycle_s: the sample period the designs are made for [s] (the bus's 10 ms;
-    the sensor-rate study sets its own).
+    the sensor-rate study sets its own); start_sigma_factor: the uncertainty of a
+    start (or restart) from the measurement, in σ of the steady state [-]: the first
+    N_START cycles use the Kalman filter's own transient gains from it
+    (:func:`start_gains`).
 
     Both: converge_s, time after a reset before the estimate is reported valid
     [s]; max_gap_s: a cycle longer than this [s] restarts the observer from the
@@ -246,6 +250,7 @@ class ObserverGains:
     preview_track_m: float = 1.0e-3
     preview_offset_walk: float = 0.2e-3
     design_cycle_s: float = NOMINAL_CYCLE_S
+    start_sigma_factor: float = 10.0
     preview: bool = True
     form: str = "model"
 
@@ -482,7 +487,12 @@ NA_S2, NA_ADAPT, NA_X = N_GRID * NA_BLOCK, N_GRID * NA_BLOCK + 1, N_GRID * NA_BL
 """Rows of the gain table after the designs: the innovation variance of the steer
 levels per design (N_GRID,) [m²]; adapt_s, converge_s [s] and the preview switch (1/0)
 in its first three entries; each wheel's distance behind the steer axle x_m (6,) [m]."""
-N_NA_ROWS = N_GRID * NA_BLOCK + 3
+N_START = 50
+"""Cycles of the start-up gains (the Kalman filter's own transient from an uncertain
+start, :func:`start_gains`), at most converge_s."""
+NA_START = N_GRID * NA_BLOCK + 3
+"""First row of the start-up gains: N_START blocks of N_NA rows (8 columns)."""
+N_NA_ROWS = NA_START + N_START * N_NA
 _N0 = 0.1
 """ISO 8608's reference spatial frequency n0 [cycle/m]."""
 _STEER = slice(0, 2)
@@ -660,6 +670,26 @@ def preview_design(
     return k1[N_NA:], k2, sigma_p
 
 
+def start_gains(
+    m: ModelArrays, gains: ObserverGains, road_input: float, dt: float = NOMINAL_CYCLE_S
+) -> np.ndarray:
+    """The gains K_k (N_START, 30, 8) of the first cycles after a start, for one road
+    input: the time-varying Kalman filter of :func:`noise_aware_design`'s model from
+    an a priori covariance start_sigma_factor² × the steady state's (a state known
+    only as well as a measurement and a guess of the rates), P_k+1 = Φ(P_k −
+    K_k·C·P_k)Φᵀ + Q; they fall to the steady-state gain as P_k does, so a wrong start
+    converges at the transient's rate instead of the steady filter's."""
+    phi, qd, c, r = _design_model(m, gains, road_input, dt)
+    p = gains.start_sigma_factor**2 * filter_riccati(phi, c, qd, r)
+    out = np.empty((N_START, N_NA, N_DOF))
+    for k in range(N_START):
+        s = c @ p @ c.T + r
+        out[k] = p @ c.T @ np.linalg.inv(s)
+        p = phi @ (p - out[k] @ c @ p) @ phi.T + qd
+        p = (p + p.T) / 2
+    return out
+
+
 def wheel_offsets(vehicle: Vehicle) -> np.ndarray:
     """Each wheel's distance behind the steer axle x_m (6,) [m] (the road delay)."""
     return np.array([ax.x_m for ax in vehicle.axles for _ in (0, 1)], float)
@@ -674,7 +704,8 @@ def na_gain_table(m: ModelArrays, gains: ObserverGains, x_m: np.ndarray) -> np.n
     amplitudes ρ = outer_gain·ε, ω_c [rad/s] (:data:`NA_EPS`, :data:`NA_RHO`,
     :data:`NA_WC` within the block); then the innovation variance of the steer levels
     per design (:data:`NA_S2`), adapt_s, converge_s and the preview switch
-    (:data:`NA_ADAPT`) and the wheels' x_m (:data:`NA_X`)."""
+    (:data:`NA_ADAPT`), the wheels' x_m (:data:`NA_X`) and the start-up gains of the
+    middle design, the one of the first cycles (:data:`NA_START`)."""
     g = np.zeros((N_NA_ROWS, NA_COLS))
     for b, road in enumerate(road_inputs(gains)):
         k, sigma = noise_aware_design(m, gains, float(road), gains.design_cycle_s)
@@ -692,6 +723,9 @@ def na_gain_table(m: ModelArrays, gains: ObserverGains, x_m: np.ndarray) -> np.n
     g[NA_ADAPT, 1] = gains.converge_s
     g[NA_ADAPT, 2] = 1.0 if gains.preview else 0.0
     g[NA_X, :N_WHEELS] = x_m
+    middle = float(road_inputs(gains)[N_GRID // 2])  # the design of the first cycles
+    start = start_gains(m, gains, middle, gains.design_cycle_s)
+    g[NA_START:, :N_DOF] = start.reshape(N_START * N_NA, N_DOF)
     return g
 
 
@@ -1030,8 +1064,9 @@ def na_step(
     table of :func:`na_gain_table`, and no road_bw; st's rows are x̂1 = q̂, x̂2 = q̂̇, the
     road slopes (row S1, first six entries), row V2: the mean square steer level
     innovation [m²] (entry 0; 0: not yet), the position of the design in use on the
-    grid (entry 1), the time since the start [s] (entry 2) and the unknown heave and
-    roll accelerations (entries 6, 7), the measurement held, û_r.
+    grid (entry 1), the time since the start [s] (entry 2), the cycles since the
+    start (entry 3) and the unknown heave and roll accelerations (entries 6, 7), the
+    measurement held, û_r.
 
     Runs :func:`na_cycle` (0 sub-steps skips it: not started yet) with the design
     that the innovation mean square selects (:func:`_interpolate_design`: the gains
@@ -1041,9 +1076,11 @@ def na_step(
     smoother it then corrects (:func:`preview_smooth`; the ring is written from
     converge_s after the start on); then updates the mean
     square with this cycle's steer level innovations inside the layer (first-order
-    filter of adapt_s), once converge_s has passed since the start: what the settling
-    of a wrong start leaves in the innovations is not the road's, and a run started
-    wrong then adapts as one started right. Writes out (39,): q̂̇, the accelerations,
+    filter of adapt_s), once converge_s has passed since the start (until then the
+    middle design, its 30-state gain for the first N_START cycles the start-up
+    transient of :func:`start_gains`): what the settling of a wrong start leaves in
+    the innovations is not the road's, and a run started wrong then adapts as one
+    started right. Writes out (39,): q̂̇, the accelerations,
     F̂n, û_r, LTR per group, the measured q in force. Returns the vehicle LTR [-] and
     whether y and am were complete.
     """
@@ -1061,6 +1098,11 @@ def na_step(
             st[V2, 0] = g[NA_S2, N_GRID // 2]
         block = np.empty((NA_BLOCK, NA_COLS))
         st[V2, 1] = _interpolate_design(g, st[V2, 0], block)
+        cycle = int(st[V2, 3])
+        if cycle < N_START and st[V2, 2] < g[NA_ADAPT, 1]:  # the start-up transient
+            row = NA_START + cycle * N_NA
+            block[NA_KNP : NA_KNP + N_NA, :N_DOF] = g[row : row + N_NA, :N_DOF]
+        st[V2, 3] = cycle + 1
         yp = np.full(N_PREVIEW, np.nan)
         phi = np.empty(N_DOF)
         preview = g[NA_ADAPT, 2] > 0.0

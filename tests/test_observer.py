@@ -18,6 +18,7 @@ from service.observer import (
     N_GRID,
     N_NA,
     N_NA_PV,
+    N_START,
     NA_BLOCK,
     NA_COLS,
     NA_EPS,
@@ -35,8 +36,10 @@ from service.observer import (
     road_inputs,
     smo_cycle,
     smo_cycle_reference,
+    start_gains,
 )
 from service.pipeline import RolloverPipeline
+from sim.evaluation import CONVERGED_FRACTION, WRONG_START
 from sim.rate_study import gains_for_rate, smo_fn_nrmse
 from sim.sensed import fn_nrmse, ltr_rmse, run_estimator, simulate
 from sim.sensors import SensorSpec
@@ -467,3 +470,36 @@ def test_form_validation():
     with pytest.raises(ConfigError, match=r"observer\.level_noise_m' must be > 0"):
         ObserverGains.from_table({"level_noise_m": 0.0})
     assert ObserverGains(form="noise-aware").substeps_for(0.02) == 4
+
+
+def test_the_start_up_gains_are_the_kalman_transient(vehicle):
+    """From an uncertain start the gains start higher and fall to the steady-state
+    gain of the same design: the motion and road rows within the N_START cycles, the
+    unknown heave and roll accelerations (random walks) on their way down."""
+    m = model_arrays(vehicle)
+    road = float(road_inputs(NOISE_AWARE)[N_GRID // 2])
+    k_ss, _ = noise_aware_design(m, NOISE_AWARE, road)
+    k = start_gains(m, NOISE_AWARE, road)
+    assert k.shape == (N_START, N_NA, 8)
+    assert (np.diag(k[0][:8]) > np.diag(k_ss[:8])).all()
+    np.testing.assert_allclose(k[-1][:28], k_ss[:28], atol=0.01 * np.abs(k_ss).max())
+    d_rows = [k[i][[28, 29], [6, 7]] for i in (N_START // 2, N_START - 1)]
+    assert (d_rows[0] > d_rows[1]).all() and (d_rows[1] > k_ss[[28, 29], [6, 7]]).all()
+
+
+@pytest.mark.parametrize(("factor", "fast"), [(10.0, True), (1.0, False)])
+def test_a_wrong_start_converges_as_fast_as_the_model_form(vehicle, factor, fast):
+    """eval's criterion (loads within 1 % of Fc of a run started right, from eval's
+    wrong start): the start-up gains bring the noise-aware form there within the model
+    form's 0.10 s (measured 0.08 s); with the steady-state gain from the first cycle
+    (start_sigma_factor = 1) it takes longer (0.15 s)."""
+    data = simulate("lane-change", seed=1, duration_s=3.0)
+    gains = replace(NOISE_AWARE, start_sigma_factor=factor)
+    right = run_estimator(SlidingModeObserver(vehicle, gains), data)
+    obs = SlidingModeObserver(vehicle, gains)
+    obs.reset(np.concatenate([data.measurements[0].q, np.zeros(8)]) + WRONG_START)
+    wrong = run_estimator(obs, data)
+    off = (np.abs(wrong.fn - right.fn) > CONVERGED_FRACTION * data.fc).any(axis=1)
+    t = data.truth.t
+    settled = t[np.nonzero(off)[0][-1] + 1] - t[0]
+    assert (settled <= 0.10) == fast, settled
