@@ -56,6 +56,8 @@ SPEED_SIGNAL: tuple[str, str] = ("CCVS1", "WheelBasedVehicleSpeed")
 """(message, signal) of the vehicle speed [km/h]."""
 KMH_PER_MS = 3.6
 """km/h per m/s."""
+SPEED_INPUT = INPUT_MESSAGES.index(SPEED_SIGNAL[0])
+"""Position of the speed's message in :data:`INPUT_MESSAGES` (and ``inputs_fresh``)."""
 
 
 def measurement(parser: FrameParser, t: float, needs: Iterable[str] = MOTION_INPUTS) -> Measurement:

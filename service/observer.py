@@ -104,6 +104,7 @@ from numba import njit
 
 from service.errors import ConfigError, EstimationError
 from service.estimator import MOTION_INPUTS, NOMINAL_CYCLE_S, Estimate, Measurement
+from service.inputs import SPEED_INPUT
 from service.model import (
     FC,
     GEO,
@@ -1250,7 +1251,7 @@ class SlidingModeObserver:
                 m.q,
                 self._am,
                 am,
-                m.speed,
+                m.speed if m.inputs_fresh[SPEED_INPUT] else math.nan,  # held when stale
                 dt,
                 n_sub,
                 self.gain_table,

@@ -324,16 +324,21 @@ def _damaged_candump(src: Path, dst: Path, seed: int = 11) -> None:
     dst.write_text("\n".join(out) + "\n")
 
 
-@pytest.mark.parametrize("name", [".mcap", "damaged", "j-turn"])
+@pytest.mark.parametrize("name", [".mcap", "damaged", "j-turn", "damaged, noise-aware"])
 def test_the_compiled_chain_gives_what_the_service_objects_give(
     name: str, drive: dict, vehicle: Vehicle, tmp_path: Path
 ) -> None:
     """analyze's compiled chain against the live service's Python objects: every summary
     figure and every per-cycle column the same, on a clean drive, on one with bus
-    trouble, and through a lift-off with every warning level."""
-    if name == "damaged":
+    trouble, through a lift-off with every warning level, and with the noise-aware
+    observer (its wheelbase preview reads the speed, none while CCVS1 is stale)."""
+    if name.startswith("damaged"):
         path = tmp_path / "damaged.log"
         _damaged_candump(drive[".log"], path)
+        if name.endswith("noise-aware"):
+            sections = {**vehicle.sections}
+            sections["observer"] = {**sections["observer"], "form": "noise-aware"}
+            vehicle = dataclasses.replace(vehicle, sections=sections)
     elif name == "j-turn":
         path = tmp_path / "j.mcap"
         write_drive(get_scenario("j-turn").build(2, 8.0), vehicle, path)
@@ -351,7 +356,7 @@ def test_the_compiled_chain_gives_what_the_service_objects_give(
         else:
             np.testing.assert_array_equal(a, b, err_msg=f.name)
     s = fast.summary
-    if name == "damaged":
+    if name.startswith("damaged"):
         assert s["bad_frames"] > 0
     if name == "j-turn":
         assert s["max_level"] == 3

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from service.inputs import SPEED_INPUT
 from service.model import model_arrays
 from service.observer import (
     N_NA,
@@ -133,10 +134,19 @@ def test_standstill_keeps_the_ring():
     assert PV_SPACING_M * PV_RING > 11.0 * 4  # the ring covers the longest axle offset
 
 
-def test_without_a_speed_the_observer_is_the_one_without_preview(vehicle):
-    """No speed signal: bit for bit the estimate of preview = false."""
+@pytest.mark.parametrize("how", ["no speed", "stale CCVS1"])
+def test_without_a_speed_the_observer_is_the_one_without_preview(vehicle, how):
+    """No speed signal, or one the parser holds from a CCVS1 that timed out: bit for
+    bit the estimate of preview = false (and the preview does work on this drive)."""
     data = simulate("pothole", seed=1, duration_s=6.0)
-    ms = [replace(m, speed=float("nan")) for m in data.measurements]
+    stale = tuple(k != SPEED_INPUT for k in range(5))
+    if how == "no speed":
+        ms = [replace(m, speed=float("nan")) for m in data.measurements]
+    else:
+        ms = [replace(m, inputs_fresh=stale) for m in data.measurements]
+    off = run_estimator(SlidingModeObserver(vehicle, NO_PREVIEW), data)
+    with_speed = run_estimator(SlidingModeObserver(vehicle, NOISE_AWARE), data)
+    assert not np.array_equal(with_speed.fn, off.fn)
     data = replace(data, measurements=ms)
     off = run_estimator(SlidingModeObserver(vehicle, NO_PREVIEW), data)
     on = run_estimator(SlidingModeObserver(vehicle, NOISE_AWARE), data)

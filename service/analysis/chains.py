@@ -31,6 +31,7 @@ from service.analysis.fast_pipeline import FastPipeline, PipelineArrays
 from service.analysis.readers import FrameSource
 from service.can.parser import ParserStats
 from service.cycle import Cycle
+from service.inputs import SPEED_INPUT
 from service.params import Vehicle
 from service.pipeline import CycleResult
 from service.replay import Replay
@@ -183,7 +184,9 @@ class CompiledChain:
         yield self._run(self._cycles.finish())
 
     def _run(self, c: CycleArrays) -> ChainBlock:
-        return ChainBlock(c, self._pipeline.run(c.t, c.q, c.ay_meas, c.speed, c.fresh, c.dt))
+        # the observer's speed: none where its message is stale (the parser holds it)
+        speed = np.where(c.inputs_fresh[:, SPEED_INPUT], c.speed, np.nan)
+        return ChainBlock(c, self._pipeline.run(c.t, c.q, c.ay_meas, speed, c.fresh, c.dt))
 
     @property
     def stats(self) -> ParserStats:

@@ -214,7 +214,8 @@ class FastPipeline:
     ) -> PipelineArrays:
         """One block of n cycles: t (n,) [s]; q (n, 8) [m, m, rad] (NaN: missing);
         ay_meas (n,) the IMU's lateral specific force [m/s²]; speed (n,) [m/s] (the
-        noise-aware form's wheelbase preview reads it); fresh (n,) bool; dt (n,) [s].
+        noise-aware form's wheelbase preview reads it; NaN: none, or stale); fresh (n,)
+        bool; dt (n,) [s].
 
         Raises :class:`EstimationError` for arrays of the wrong shape; an estimator
         divergence is counted, reset and logged (rate-limited) as the pipeline does.
