@@ -145,8 +145,8 @@ from service.preview import (
     PV_LAG,
     preview_advance,
     preview_lookup,
-    preview_offsets,
     preview_smooth,
+    preview_starts,
     preview_state,
 )
 
@@ -771,6 +771,7 @@ def na_cycle(
     b: np.ndarray,
     y: np.ndarray,
     yp: np.ndarray,
+    start: bool,
     am0: float,
     am1: float,
     dt: float,
@@ -862,6 +863,8 @@ def na_cycle(
     n_rows, n_cols, row0 = N_NA, N_DOF, NA_KNP
     if use_pv:
         for r in range(N_PREVIEW):  # both corrections from the predicted state
+            if start:
+                b[r] = ur[2 + r] - yp[r]
             inn[N_DOF + r] = yp[r] - (ur[2 + r] - b[r])
         n_rows, n_cols, row0 = N_NA_PV, NA_COLS, 0
     for r in range(n_rows):
@@ -888,6 +891,7 @@ def na_cycle_reference(
     x: np.ndarray,
     y: np.ndarray,
     yp: np.ndarray,
+    start: bool,
     am0: float,
     am1: float,
     dt: float,
@@ -896,8 +900,9 @@ def na_cycle_reference(
     m: ModelArrays,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """:func:`na_cycle` with numpy vectors, on the stacked state x = [q̂, q̂̇, û_r, u̇_r,
-    d_z, d_θ, b] (34,) and the preview yp (4,), which it returns updated with the wheel
-    loads F̂n (6,) [N] and the mean square steer level innovation [m²]: the
+    d_z, d_θ, b] (34,), the preview yp (4,) and whether it starts, which it returns
+    updated with the wheel loads F̂n (6,) [N] and the mean square steer level
+    innovation [m²]: the
     accelerations from :func:`service.model.accelerations_reference` (the M(θ) solve)
     plus M(θ)-consistent body accelerations, RK4 written out."""
     ts = dt / n_sub
@@ -933,7 +938,9 @@ def na_cycle_reference(
     phi = np.where(np.abs(e) <= eps, e, e + rho * np.sign(e))
     phi = np.where(np.isfinite(y), phi, 0.0)
     if np.isfinite(yp).all():
-        xs = xs + g[:N_NA_PV] @ np.r_[phi, yp - (u[2:] - b)]
+        if start:
+            xs[N_NA:] = u[2:] - yp
+        xs = xs + g[:N_NA_PV] @ np.r_[phi, yp - (u[2:] - xs[N_NA:])]
     else:
         xs[:N_NA] += g[NA_KNP : NA_KNP + N_NA, :N_DOF] @ phi
     inside = np.isfinite(y[_STEER]) & (np.abs(e[_STEER]) <= eps[_STEER])
@@ -1107,9 +1114,10 @@ def na_step(
         yp = np.full(N_PREVIEW, np.nan)
         phi = np.empty(N_DOF)
         preview = g[NA_ADAPT, 2] > 0.0
+        start = False
         if preview:
             preview_advance(pv, st[UR], speed, dt)
-            preview_offsets(pv, st[UR], yp, preview_lookup(pv, g[NA_X], yp))
+            start = preview_starts(pv, preview_lookup(pv, g[NA_X], yp))
         ms = na_cycle(
             st[X1],
             st[X2],
@@ -1119,6 +1127,7 @@ def na_step(
             pv[PV_B : PV_B + N_PREVIEW],
             y,
             yp,
+            start,
             am_prev,
             am_use,
             dt,

@@ -133,16 +133,15 @@ def preview_lookup(pv: np.ndarray, x_m: np.ndarray, yp: np.ndarray) -> bool:
 
 
 @njit(cache=True)
-def preview_offsets(pv: np.ndarray, ur: np.ndarray, yp: np.ndarray, ok: bool) -> None:
-    """When the preview starts (ok, after a cycle without one), the offsets b are the
-    differences between the rear road states û_r[2..5] and the previewed road yp (4,)
-    [m] at that moment (the level sensors' zeros, a payload: what differs at low
-    frequency), so the preview adds only the road the rear levels have not seen yet;
-    they then follow their slow random walk."""
-    if ok and pv[PV_ON] == 0.0:
-        for r in range(N_PREVIEW):
-            pv[PV_B + r] = ur[2 + r] - yp[r]
+def preview_starts(pv: np.ndarray, ok: bool) -> bool:
+    """Whether the preview starts this cycle (ok: there is one, after a cycle without);
+    then the observer sets the offsets b to the differences between its predicted rear
+    road states and the previewed road (the level sensors' zeros, a payload: what
+    differs at low frequency), so that the preview adds only the road the rear levels
+    have not seen yet; they then follow their slow random walk."""
+    start = ok and pv[PV_ON] == 0.0
     pv[PV_ON] = 1.0 if ok else 0.0
+    return start
 
 
 @njit(cache=True)

@@ -292,8 +292,9 @@ def test_noise_aware_cycle_matches_the_reference(vehicle):
         x1, x2, ur, sr = x[:8].copy(), x[8:16].copy(), x[16:22].copy(), x[22:28].copy()
         d, b = np.r_[np.zeros(6), x[28:30]], x[30:].copy()
         f, fn, phi = np.zeros(8), np.zeros(6), np.zeros(8)
-        ms = na_cycle(x1, x2, ur, sr, d, b, y, yp, am0, am1, 0.01, 2, g, w, sc, f, fn, phi)
-        x_ref, fn_ref, ms_ref = na_cycle_reference(x, y, yp, am0, am1, 0.01, 2, g, obs.m)
+        start = k % 4 == 1
+        ms = na_cycle(x1, x2, ur, sr, d, b, y, yp, start, am0, am1, 0.01, 2, g, w, sc, f, fn, phi)
+        x_ref, fn_ref, ms_ref = na_cycle_reference(x, y, yp, start, am0, am1, 0.01, 2, g, obs.m)
         got = np.concatenate([x1, x2, ur, sr, d[6:], b])
         np.testing.assert_allclose(got, x_ref, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(fn, fn_ref, rtol=1e-9, atol=1e-6)
