@@ -7,6 +7,7 @@ hold on a noisy machine.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -30,6 +31,7 @@ from service.estimator import (
     Measurement,
     make_estimator,
 )
+from service.observer import ObserverGains, SlidingModeObserver
 from service.params import load_vehicle
 from service.pipeline import RolloverPipeline
 from service.topics import TOPICS
@@ -111,13 +113,17 @@ def _pass_us(estimator: Estimator, data: list[Measurement]) -> float:
 def bench_estimators(quick: bool = False) -> dict[str, float]:
     """observer_step_us, ukf_step_us, naive_step_us: one 10 ms cycle each on the same
     sensed lane change, same run: the median of interleaved passes (after a warm-up
-    pass that compiles), so that a busy spell hits every estimator alike; ttr_update_us
-    and pipeline_us: the TTR stage and the whole chain behind the SMO (also after a
-    warm-up pass)."""
+    pass that compiles), so that a busy spell hits every estimator alike, and
+    observer_noise_aware_step_us, the observer's other form (wheelbase preview
+    included: the speeds are the drive's); ttr_update_us and pipeline_us: the TTR stage
+    and the whole chain behind the SMO (also after a warm-up pass)."""
     vehicle = load_vehicle()
     data = simulate("lane-change", 1, 10.0 if quick else 20.0, vehicle=vehicle).measurements
     repeat = 3 if quick else 5
     estimators = {name: make_estimator(name, vehicle) for name in ESTIMATORS}
+    other = ObserverGains.from_table(vehicle.sections.get("observer", {}), vehicle.source)
+    noise_aware = dataclasses.replace(other, form="noise-aware")
+    estimators["observer_noise_aware"] = SlidingModeObserver(vehicle, noise_aware)
     for est in estimators.values():
         _pass_us(est, data[:50])  # warm-up: compiles
     passes: dict[str, list[float]] = {name: [] for name in estimators}
