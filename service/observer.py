@@ -237,7 +237,7 @@ class ObserverGains:
     heave_noise_m: float = 0.5e-3
     roll_noise_rad: float = 3.4907e-4
     level_resolution_m: float = 0.05e-3
-    accel_noise: tuple[float, float, float] = (1.0, 0.3, 0.1)
+    accel_noise: tuple[float, float, float] = (2.0, 0.3, 0.1)
     road_gd0_min_m3: float = 16e-6
     road_gd0_max_m3: float = 1024e-6
     speed_min_m_s: float = 8.0
