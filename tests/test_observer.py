@@ -47,6 +47,14 @@ from sim.sensors import SensorSpec
 NOISELESS = SensorSpec.noiseless()
 
 
+@pytest.fixture(scope="module")
+def vehicle(vehicle):
+    """The default vehicle with MODEL.md's form of the observer whatever the file's
+    default: this module names the form it tests (the noise-aware one below)."""
+    sections = {**vehicle.sections, "observer": {**vehicle.sections["observer"], "form": "model"}}
+    return replace(vehicle, sections=sections)
+
+
 @pytest.mark.parametrize("road_bw", [0.0, 2.0])
 def test_compiled_cycle_matches_the_reference(vehicle, road_bw):
     """With the road model and without it (the paper's f without tyre terms)."""
