@@ -229,10 +229,12 @@ def evaluate(
     *,
     seed: int = 1,
     quick: bool = False,
+    vehicle: Vehicle | None = None,
 ) -> list[Score]:
     """Every scenario × every estimator (default: all of both), with the floor on
-    the rough-road scenarios."""
-    vehicle = load_vehicle()
+    the rough-road scenarios; vehicle: the parameter file in force, the estimators'
+    and the plant's (default: the packaged one)."""
+    vehicle = vehicle or load_vehicle()
     rows = []
     for name in scenarios or SCENARIOS:
         duration = _duration(name, quick)
@@ -253,11 +255,15 @@ def _duration(name: str, quick: bool) -> float | None:
 
 
 def floor_studies(
-    scenarios: Iterable[str] | None = None, *, seed: int = 1, quick: bool = False
+    scenarios: Iterable[str] | None = None,
+    *,
+    seed: int = 1,
+    quick: bool = False,
+    vehicle: Vehicle | None = None,
 ) -> list[dict[str, Any]]:
     """:func:`sim.floor.floor_study` (FIR lengths, regressor sets) on each of the
     rough-road scenarios among ``scenarios`` (default: all of them)."""
-    vehicle = load_vehicle()
+    vehicle = vehicle or load_vehicle()
     rows = []
     for name in scenarios or FLOOR_SCENARIOS:
         if name not in FLOOR_SCENARIOS:
@@ -305,9 +311,13 @@ def robustness(
     *,
     seed: int = 1,
     quick: bool = False,
+    vehicle: Vehicle | None = None,
 ) -> list[dict[str, Any]]:
-    """The mismatch table: each case × scenario × estimator, plant at the true values."""
-    true = load_vehicle()
+    """The mismatch table: each case × scenario × estimator, plant at the true values
+    (``vehicle``, default the packaged one); per row the worst-wheel Fn NRMSE, the LTR
+    RMSE and the worst axle group's rollover-band error while |LTR| ≥ 0.5 (None where
+    the run never gets there)."""
+    true = vehicle or load_vehicle()
     rows = []
     for case, scales in MISMATCHES.items():
         wrong = mismatched(true, **scales)
@@ -323,6 +333,7 @@ def robustness(
                         "estimator": est,
                         "fn_nrmse_max": s.fn_nrmse_max,
                         "ltr_rmse": s.ltr_rmse,
+                        "ltr_band_axle_rmse_high_max": _worst(s.ltr_band_axle_rmse_high),
                     }
                 )
     return rows

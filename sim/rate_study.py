@@ -163,9 +163,11 @@ def sensor_rate_study(
     rates_hz: Iterable[float] = (100.0, 250.0, 500.0, 1000.0),
     *,
     seed: int = 1,
+    vehicle: Vehicle | None = None,
 ) -> list[dict[str, Any]]:
-    """Every scenario × rate × plant (refined, nominal): the SMO's worst-wheel Fn NRMSE."""
-    vehicle = load_vehicle()
+    """Every scenario × rate × plant (refined, nominal): the SMO's worst-wheel Fn NRMSE
+    (the observer of ``vehicle``, default the packaged one)."""
+    vehicle = vehicle or load_vehicle()
     rows = []
     for name in scenarios:
         for rate in rates_hz:

@@ -144,6 +144,7 @@ def test_config_file_supplies_options_and_cli_wins(tmp_path):
         ("eval", "--seed", "x"),
         ("eval", "--sensor-rates", "300"),
         ("eval", "--sensor-rates", "100,-5"),
+        ("eval", "--vehicle", "missing.toml"),
     ],
 )
 def test_bad_values_exit_2_with_one_line(args, tmp_path):

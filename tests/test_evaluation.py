@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -149,6 +150,34 @@ def test_eval_cli_json_contract():
         timeout=60,
     )
     assert bad.returncode == 2 and "unknown estimator 'kalman'" in bad.stderr
+
+
+def test_eval_runs_the_vehicle_file_it_is_given(tmp_path):
+    """``--vehicle``: the parameter file in force, its observer form included (the
+    noise-aware form on crossfall: 2.2 % against the model form's 3.8 %), for the
+    suite and for the mismatch table, whose rows carry the rollover-band figure."""
+    text = (Path(__file__).parents[1] / "service" / "vehicle.toml").read_text()
+    assert 'form = "model"' in text
+    aware = tmp_path / "aware.toml"
+    aware.write_text(text.replace('form = "model"', 'form = "noise-aware"'))
+
+    def worst(*extra: str) -> tuple[float, list]:
+        args = ["eval", "--scenarios", "crossfall", "--estimators", "smo", "--quick", "--json"]
+        r = subprocess.run(
+            [sys.executable, "-m", "service.cli", *args, *extra],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert r.returncode == 0, r.stderr
+        out = json.loads(r.stdout)
+        return out["scenarios"][0]["fn_nrmse_max"], out["robustness"]
+
+    model, _ = worst("--no-robustness")
+    noise_aware, robust = worst("--vehicle", str(aware))
+    assert noise_aware < 0.7 * model, (noise_aware, model)
+    assert len(robust) == 30 and all("ltr_band_axle_rmse_high_max" in r for r in robust)
+    assert any(r["ltr_band_axle_rmse_high_max"] is not None for r in robust)
 
 
 def test_a_dropped_frame_does_not_flicker_the_warning(vehicle, j_turn):

@@ -7,6 +7,7 @@ from typing import Any
 
 from service.errors import ConfigError
 from service.estimator import ESTIMATORS
+from service.params import load_vehicle
 
 from . import options
 
@@ -50,6 +51,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also fit the floor with other FIR lengths and regressor sets"
         " (the rough-road scenarios among --scenarios)",
     )
+    p.add_argument(
+        "--vehicle",
+        help="vehicle TOML file, with its [observer] form (default: the packaged 40 t vehicle)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -68,18 +73,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     estimators = _names(args.estimators, list(ESTIMATORS), "estimator")
     if args.sensor_rates is not None:
         check_rates(args.sensor_rates)
-    rows = evaluate(scenarios, estimators, seed=args.seed, quick=args.quick)
+    vehicle = load_vehicle(args.vehicle)
+    common = {"seed": args.seed, "vehicle": vehicle}
+    rows = evaluate(scenarios, estimators, quick=args.quick, **common)
     robust = (
         []
         if args.no_robustness
-        else robustness(estimators=estimators or ("smo",), seed=args.seed, quick=args.quick)
+        else robustness(estimators=estimators or ("smo",), quick=args.quick, **common)
     )
     study = (
         []
         if args.sensor_rates is None
-        else sensor_rate_study(scenarios or STUDY_SCENARIOS, args.sensor_rates, seed=args.seed)
+        else sensor_rate_study(scenarios or STUDY_SCENARIOS, args.sensor_rates, **common)
     )
-    floors = floor_studies(scenarios, seed=args.seed, quick=args.quick) if args.floor_study else []
+    floors = floor_studies(scenarios, quick=args.quick, **common) if args.floor_study else []
     out = {
         "scenarios": [r.to_json() for r in rows],
         "summary": summary(rows),
@@ -93,12 +100,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if robust:
             print(
                 f"\n{'mismatch':12s} {'scenario':20s} {'est':6s} {'Fn NRMSE max':>12s} "
-                f"{'LTR RMSE':>9s}"
+                f"{'LTR RMSE':>9s} {'band |LTR|>=.5':>14s}"
             )
             for r in robust:
+                high = r["ltr_band_axle_rmse_high_max"]
                 print(
                     f"{r['case']:12s} {r['name']:20s} {r['estimator']:6s} "
-                    f"{100 * r['fn_nrmse_max']:11.2f}% {r['ltr_rmse']:9.4f}"
+                    f"{100 * r['fn_nrmse_max']:11.2f}% {r['ltr_rmse']:9.4f} "
+                    f"{'-' if high is None else f'{high:.4f}':>14s}"
                 )
         if floors:
             print(f"\n{'floor study':20s} {'taps':>4s} {'regressors':26s} {'Fn NRMSE max':>12s}")
