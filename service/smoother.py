@@ -36,6 +36,27 @@ goes straight into the estimated tyre force (the wheel's Newton equation), about
 nothing to 0.01 % of Fc). With ``plant_dampers = false`` one pass over the
 nominal model.
 
+**Wheelbase preview** (``[smoother] preview``, on by default). The drive and
+trailer wheels run in the steer wheels' tracks: the road under wheel i at distance
+s is the steer road of its side at s − x_m,i (``x_m`` of the vehicle file, 3.8 and
+11 m). After the passes above, a last pass over 28 states (the 24 and an offset b
+per rear wheel) takes, as four more measurements, p_i = û_steer(s − x_m,i) =
+u_i − b_i + v: û_steer the previous pass's smoothed steer road, s = ∫ speed dt on
+the 10 ms grid, v white of σ_p² = the smoothed steer road's steady-state variance
+(the RTS covariance at the bin's speed; σ_p 1.2–1.8 mm over the bins, track term included) +
+``preview_track_m``² (1 mm, the observer's figure: track offsets, twin tyres); b a
+random walk of ``preview_offset_walk`` (0.2 mm/√s) that takes up the level
+sensors' zero offsets, started at the median of the first 3 s of the previous
+pass's u_i − p_i. No preview where the speed is NaN or negative (the distance
+restarts after it), below ``preview_min_speed_m_s``, where s − x_m was not driven
+since (inside the rows given: the smoother's windows get none across their edges),
+or where the steer wheel carries under 10 % of its static load. A segment without
+any preview keeps the passes above unchanged, so a drive without speed smooths
+exactly as with ``preview = false``. It lowers the rear wheels' error on the class
+B scenarios by 0.15–0.2 points of Fc, on ``straight-iso-c`` by 0.05 (the preview's
+σ_p is above the rear road states' own error there, ~0.9 mm); the steer wheels
+are unchanged.
+
 **Gains.** Steady-state: for each of ``speed_bins`` speeds (geometric from
 ``min_speed_m_s`` to ``max_speed_m_s``) the discrete algebraic Riccati equation
 gives the predicted covariance P, the Kalman gain K and the RTS gain
@@ -59,10 +80,12 @@ the loads are within 1 % of Fc after a few cycles.
 
 **Accuracy** (worst wheel, CAN.md sensor noise, seed 1, 20 s; README): about
 3.3 % of Fc on ``straight-iso-c`` (9.7 % live), 2.2–2.3 % on the class B
-scenarios. What limits it: the road content that the wheels see between samples
-and the 0.2 mm level noise; a linear estimator fitted on the truth of other
-seeds with 30 samples of lag on each side reaches the same 2.2 % on
-``lane-change``.
+scenarios without the preview; with it 3.23 % and 1.9–2.04 % (lane-change: drive
+2.25 → 2.04, trailer 1.87 → 1.68, steer 1.96; the worst wheel stays a drive wheel,
+the steer wheels, which no preview reaches, at 1.96). What limits it: the road
+content that the wheels see between samples and the 0.2 mm level noise; a linear
+estimator fitted on the truth of other seeds with 30 samples of lag on each side
+reaches the same 2.2 % on ``lane-change`` (without preview).
 
 service/ never imports sim/.
 """
@@ -102,6 +125,7 @@ from service.model import (
     ltr,
     model_arrays,
 )
+from service.observer import filter_riccati, wheel_offsets
 from service.params import N_WHEELS, POSITIVE, Vehicle, config_number
 
 log = logging.getLogger(__name__)
@@ -114,6 +138,14 @@ ID = IU + N_WHEELS
 """Index of d_z (d_θ follows)."""
 N_IN = 1 + N_WHEELS
 """Known inputs: the IMU's specific force a_m [m/s²], the damper forces δ_i [N]."""
+N_PREVIEW = 4
+"""Preview measurements: the road of the drive and trailer wheels (2..5)."""
+PV_MIN_LOAD = 0.1
+"""Share of its static load below which a steer wheel's road is not previewed [-]."""
+N_XP = N_X + N_PREVIEW
+"""States of the preview pass: the 24, then an offset b per previewed wheel."""
+N_YP = N_DOF + N_PREVIEW
+"""Measurements of the preview pass: q (8), then the previews (4)."""
 ISO_N0 = 0.1
 """Reference spatial frequency of ISO 8608 [cycle/m]."""
 MESSAGE_GROUPS = ((0, 4), (4, 6), (6, 8))
@@ -135,6 +167,10 @@ SMOOTHER_DEFAULTS: dict[str, float | bool] = {
     "speed_bins": 12,
     "max_gap_s": 0.5,
     "plant_dampers": True,
+    "preview": True,
+    "preview_track_m": 1.0e-3,
+    "preview_offset_walk": 0.2e-3,
+    "preview_min_speed_m_s": 1.0,
 }
 """The ``[smoother]`` keys and their defaults.
 
@@ -146,10 +182,14 @@ the random walks d_z [N/√s] and d_θ [N·m/√s]; road_gd0_m3: design road Gd(
 gain table's speeds, fallback_speed_m_s while the speed is unknown [m/s];
 speed_bins: speeds in the table [-]; max_gap_s: a longer cycle starts a new
 segment [s]; plant_dampers: take the damper asymmetry of ``[plant]
-rebound_ratio`` into the second pass (TOML boolean).
+rebound_ratio`` into the second pass (TOML boolean); preview: the wheelbase
+preview pass (TOML boolean); preview_track_m: RMS difference between the road
+under a rear wheel and the steer wheel's at the same distance [m] (the observer's
+figure); preview_offset_walk: random walk of the preview offsets [m/√s];
+preview_min_speed_m_s: no preview below this speed [m/s].
 """
 _INT_KEYS = ("speed_bins",)
-_BOOL_KEYS = ("plant_dampers",)
+_BOOL_KEYS = ("plant_dampers", "preview")
 
 
 def smoother_config(vehicle: Vehicle) -> dict[str, Any]:
@@ -296,6 +336,25 @@ def discretise_input(a: np.ndarray, b: np.ndarray, dt: float) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class PreviewDesign:
+    """The steady-state gains of the preview pass (:data:`N_XP` states, :data:`N_YP`
+    measurements) per speed bin of the design.
+
+    phi (28, 28), bd (28, 7): one cycle; c (12, 28): the eight measured coordinates,
+    then the previews u_i − b_i of the wheels 2..5; k (nb, 28, 12), g (nb, 28, 28):
+    Kalman and RTS gains; sigma (nb,): the preview noise σ_p [m] (the smoothed steer
+    road's steady-state σ at the bin's speed, with ``preview_track_m``).
+    """
+
+    phi: np.ndarray
+    bd: np.ndarray
+    c: np.ndarray
+    k: np.ndarray
+    g: np.ndarray
+    sigma: np.ndarray
+
+
+@dataclass(frozen=True)
 class SmootherDesign:
     """The steady-state gains of the smoother for one vehicle and configuration.
 
@@ -316,6 +375,7 @@ class SmootherDesign:
     dft: np.ndarray
     arrays: ModelArrays
     config: dict[str, Any]
+    preview: PreviewDesign | None = None
 
     def bin_of(self, speed: np.ndarray) -> np.ndarray:
         """Index of the table speed nearest (in log) to each speed [m/s] (NaN: fallback)."""
@@ -335,9 +395,9 @@ DESIGN_CACHE_SIZE = 8
 def design(vehicle: Vehicle) -> SmootherDesign:
     """Solve the steady-state filter and smoother gains for ``vehicle`` (its ``[smoother]``).
 
-    About 0.6 s (12 Riccati equations): a design is kept for the process, keyed by
-    the digest of everything it is solved from (model matrices, noise, speeds), so
-    the drives of a fleet, and the blocks of one drive, share it.
+    About 0.6 s (12 Riccati equations, 12 more for the preview): a design is kept for
+    the process, keyed by the digest of everything it is solved from (model matrices,
+    noise, speeds), so the drives of a fleet, and the blocks of one drive, share it.
     """
     cfg = smoother_config(vehicle)
     m = model_arrays(vehicle)
@@ -380,13 +440,71 @@ def design(vehicle: Vehicle) -> SmootherDesign:
         ps.append(p)
         qds.append(qd)
     assert phi is not None
+    pv = None
+    if cfg["preview"]:
+        pv = _preview_design(phi, bd, ks, gs, ps, qds, r, speeds, cfg)
     result = SmootherDesign(
-        phi, bd, speeds, np.array(ks), np.array(gs), np.array(ps), r, np.array(qds), dft, m, cfg
+        phi, bd, speeds, np.array(ks), np.array(gs), np.array(ps), r, np.array(qds), dft, m, cfg, pv
     )
     if len(_DESIGNS) >= DESIGN_CACHE_SIZE:
         _DESIGNS.pop(next(iter(_DESIGNS)))
     _DESIGNS[key] = result
     return result
+
+
+def _preview_design(
+    phi: np.ndarray,
+    bd: np.ndarray,
+    ks: list[np.ndarray],
+    gs: list[np.ndarray],
+    ps: list[np.ndarray],
+    qds: list[np.ndarray],
+    r: np.ndarray,
+    speeds: np.ndarray,
+    cfg: Mapping[str, Any],
+) -> PreviewDesign:
+    """The preview pass's gains (:class:`PreviewDesign`) from the plain design's.
+
+    σ_p² per bin: the steady-state smoothed variance of the steer road states (the
+    RTS covariance, P_s = P_f + G·(P_s − P)·Gᵀ, a Lyapunov equation), mean of left
+    and right, plus ``preview_track_m``². The offsets b (4) are random walks of
+    ``preview_offset_walk``. Riccati by structured doubling (the observer's
+    :func:`~service.observer.filter_riccati`: scipy's QZ refuses some such pencils).
+    """
+    c1 = np.zeros((N_DOF, N_X))
+    c1[:, :N_DOF] = np.eye(N_DOF)
+    c2 = np.zeros((N_YP, N_XP))
+    c2[:N_DOF, :N_DOF] = np.eye(N_DOF)
+    for j in range(N_PREVIEW):
+        c2[N_DOF + j, IU + 2 + j] = 1.0
+        c2[N_DOF + j, N_X + j] = -1.0
+    phi2 = np.eye(N_XP)
+    phi2[:N_X, :N_X] = phi
+    bd2 = np.zeros((N_XP, bd.shape[1]))
+    bd2[:N_X] = bd
+    k2s, g2s, sig = [], [], []
+    walk = cfg["preview_offset_walk"] ** 2 * NOMINAL_CYCLE_S
+    for v, k, g, p, qd in zip(speeds, ks, gs, ps, qds, strict=True):
+        pf = (np.eye(N_X) - k @ c1) @ p
+        psm = sla.solve_discrete_lyapunov(g, pf - g @ p @ g.T)
+        var = 0.5 * (psm[IU, IU] + psm[IU + 1, IU + 1])
+        sigma = math.sqrt(max(var, 0.0) + cfg["preview_track_m"] ** 2)
+        q2 = np.zeros((N_XP, N_XP))
+        q2[:N_X, :N_X] = qd
+        q2[N_X:, N_X:] = walk * np.eye(N_PREVIEW)
+        r2 = np.zeros((N_YP, N_YP))
+        r2[:N_DOF, :N_DOF] = r
+        r2[N_DOF:, N_DOF:] = sigma**2 * np.eye(N_PREVIEW)
+        try:
+            p2 = filter_riccati(phi2, c2, q2, r2)
+        except ConfigError as exc:
+            raise EstimationError(f"smoother: no preview gain at {v:.1f} m/s ({exc})") from exc
+        k2 = np.linalg.solve(c2 @ p2 @ c2.T + r2, c2 @ p2).T
+        pf2 = (np.eye(N_XP) - k2 @ c2) @ p2
+        k2s.append(k2)
+        g2s.append(np.linalg.solve(p2, phi2 @ pf2).T)
+        sig.append(sigma)
+    return PreviewDesign(phi2, bd2, c2, np.array(k2s), np.array(g2s), np.array(sig))
 
 
 @njit(cache=True)
@@ -461,6 +579,49 @@ def backward_pass(
             for c in range(n_x):
                 acc += gg[r, c] * d[c]
             xf[t, r] += acc
+
+
+@njit(cache=True)
+def forward_pass_c(
+    y: np.ndarray,
+    inputs: np.ndarray,
+    bins: np.ndarray,
+    phi: np.ndarray,
+    bd: np.ndarray,
+    k: np.ndarray,
+    c: np.ndarray,
+    x0: np.ndarray,
+    xf: np.ndarray,
+) -> None:
+    """:func:`forward_pass` with a general measurement map c (ny, nx): innovation
+    y − c·x, NaN entries not used (the preview pass)."""
+    n_x = x0.shape[0]
+    x = x0.copy()
+    xp = np.empty(n_x)
+    innov = np.empty(y.shape[1])
+    for t in range(y.shape[0]):
+        if t > 0:
+            for r in range(n_x):
+                acc = 0.0
+                for cc in range(n_x):
+                    acc += phi[r, cc] * x[cc]
+                for cc in range(inputs.shape[1]):
+                    acc += bd[r, cc] * inputs[t, cc]
+                xp[r] = acc
+            x[:] = xp
+        kk = k[bins[t]]
+        for j in range(y.shape[1]):
+            e = y[t, j]
+            for cc in range(n_x):
+                if c[j, cc] != 0.0:
+                    e -= c[j, cc] * x[cc]
+            innov[j] = e if e == e else 0.0  # NaN: not used
+        for r in range(n_x):
+            acc = 0.0
+            for j in range(y.shape[1]):
+                acc += kk[r, j] * innov[j]
+            x[r] += acc
+        xf[t] = x
 
 
 # ---------------------------------------------------------------------- the pass
@@ -606,14 +767,74 @@ class Smoother:
         inputs[1:, 0] = 0.5 * (amg[1:] + amg[:-1])
         x0 = _initial_state(yg, des.arrays)
         xf = np.empty((n_grid, N_X))
-        passes = 2 if des.config["plant_dampers"] and self.vehicle.plant.rebound_ratio != 1 else 1
-        for p in range(passes):
+        dampers = des.config["plant_dampers"] and self.vehicle.plant.rebound_ratio != 1
+        for p in range(2 if dampers else 1):
             if p:
-                dmp = damper_forces(xf[:, N_DOF : N_DOF + N_WHEELS], self.vehicle)
-                inputs[1:, 1:] = 0.5 * (dmp[1:] + dmp[:-1])
+                self._damper_inputs(xf, inputs)
             forward_pass(yg, inputs, bins, des.phi, des.bd, des.k, x0, xf)
             backward_pass(xf, inputs, bins, des.phi, des.bd, des.g)
+        pv = des.preview
+        yp = None
+        if pv is not None:
+            yp = self._previews(xf, np.interp(np.arange(n_grid), pos, speed), amg)
+        if pv is not None and yp is not None and np.isfinite(yp).any():
+            if dampers:
+                self._damper_inputs(xf, inputs)
+            x0p = np.zeros(N_XP)
+            x0p[:N_X] = x0
+            x0p[N_X:] = _initial_offsets(xf[:, IU + 2 : ID], yp)
+            xp = np.empty((n_grid, N_XP))
+            forward_pass_c(np.hstack((yg, yp)), inputs, bins, pv.phi, pv.bd, pv.k, pv.c, x0p, xp)
+            backward_pass(xp, inputs, bins, pv.phi, pv.bd, pv.g)
+            xf = xp[:, :N_X]
         return xf[pos], am_f
+
+    def _damper_inputs(self, xs: np.ndarray, inputs: np.ndarray) -> None:
+        """The damper forces of the smoothed q̇ of xs (m, ≥ 24) into inputs[:, 1:]."""
+        dmp = damper_forces(xs[:, N_DOF : N_DOF + N_WHEELS], self.vehicle)
+        inputs[1:, 1:] = 0.5 * (dmp[1:] + dmp[:-1])
+
+    def _previews(self, xs: np.ndarray, speed: np.ndarray, am: np.ndarray) -> np.ndarray:
+        """The previews (m, 4) [m] of the wheels 2..5 on the 10 ms grid: the smoothed
+        steer road of xs (m, 24) on the same side at distance s − x_m, s = ∫ speed dt
+        (speed (m,) [m/s], NaN where unknown; am (m,) the a_m held [m/s²]). NaN where
+        there is none: the speed unknown or negative (the distance restarts after it),
+        below ``preview_min_speed_m_s``, s − x_m not yet driven in this stretch of known
+        speed, or the steer wheel below PV_MIN_LOAD of its static load there."""
+        des = self.design
+        w = des.arrays.wheel
+        n = len(xs)
+        out = np.full((n, N_PREVIEW), np.nan)
+        th = xs[:, 7]
+        ay = (am - self.vehicle.g * np.sin(th)) / np.cos(th)
+        f_steer = w[:2, FC] + w[:2, S] * w[:2, GEO] * ay[:, None] + xs @ des.dft[:2].T
+        road = np.where(f_steer >= PV_MIN_LOAD * w[:2, FC], xs[:, IU : IU + 2], np.nan)
+        x_m = wheel_offsets(self.vehicle)
+        known = np.isfinite(speed) & (speed >= 0.0)
+        edges = np.flatnonzero(np.diff(np.concatenate(([0], known.astype(np.int8), [0]))))
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            v = speed[a:b]
+            dist = np.concatenate(([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * NOMINAL_CYCLE_S)))
+            fast = v >= des.config["preview_min_speed_m_s"]
+            for j in range(N_PREVIEW):
+                i = 2 + j
+                target = dist - x_m[i]
+                use = fast & (target >= 0.0)
+                if use.any():
+                    out[a:b][use, j] = np.interp(target[use], dist, road[a:b, i % 2])
+        return out
+
+
+def _initial_offsets(rear: np.ndarray, yp: np.ndarray, rows: int = 300) -> np.ndarray:
+    """Start of the offsets b (4,) [m]: the median over the first ``rows`` previews of
+    each wheel of the first pass's rear road (m, 4) minus its preview (m, 4) (0 without
+    any)."""
+    b = np.zeros(N_PREVIEW)
+    for j in range(N_PREVIEW):
+        ok = np.flatnonzero(np.isfinite(yp[:, j]))[:rows]
+        if len(ok):
+            b[j] = float(np.median(rear[ok, j] - yp[ok, j]))
+    return b
 
 
 def _hold(x: np.ndarray, default: float) -> np.ndarray:
@@ -631,8 +852,12 @@ def _hold(x: np.ndarray, default: float) -> np.ndarray:
 
 
 __all__ = [
+    "N_PREVIEW",
     "N_X",
+    "N_XP",
+    "N_YP",
     "SMOOTHER_DEFAULTS",
+    "PreviewDesign",
     "SmoothedSeries",
     "Smoother",
     "SmootherDesign",
@@ -643,6 +868,7 @@ __all__ = [
     "discretise_input",
     "discretise_noise",
     "forward_pass",
+    "forward_pass_c",
     "process_noise",
     "smooth",
     "smoother_config",

@@ -7,6 +7,12 @@ when this file was written: straight-iso-c 3.28 % (live SMO 9.6 %), lane-change
 and ≤ 2 % on class B (not met by 0.03–0.26 points: asserted as a strict xfail,
 so the day it is met the test says so); the regression bounds sit ~5 % above
 the measured figures.
+
+Wheelbase preview (same runs, per wheel steer L/R, drive L/R, trailer L/R, %):
+straight-iso-c 2.84 2.88 3.23 3.27 2.67 2.76 without, 2.82 2.87 3.18 3.23 2.62 2.72
+with; lane-change 1.96 1.93 2.25 2.25 1.81 1.87 without, 1.96 1.93 2.04 2.04 1.61
+1.68 with. The class B goal stays missed: worst wheel 2.04 % (drive), the steer
+wheels at 1.96 %.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from service.smoother import (
     continuous_model,
     design,
     forward_pass,
+    forward_pass_c,
     smooth,
     smoother_config,
     usable_q,
@@ -148,7 +155,9 @@ def test_class_c_goal(runs: dict[str, EstimationData], smoother: Smoother) -> No
     )
 
 
-@pytest.mark.xfail(strict=True, reason="measured 2.26 % on lane-change: the 2 % goal is not met")
+@pytest.mark.xfail(
+    strict=True, reason="measured 2.04 % on lane-change (drive wheels): the 2 % goal is not met"
+)
 def test_class_b_goal(runs: dict[str, EstimationData], smoother: Smoother) -> None:
     data = runs["lane-change"]
     assert fn_nrmse(smoother.smooth(data.measurements, data.dts), data).max() <= GOAL["lane-change"]
@@ -163,6 +172,82 @@ def test_damper_asymmetry_pass_is_worth_it(
     one = fn_nrmse(nominal.smooth(data.measurements, data.dts), data).max()
     two = fn_nrmse(smoother.smooth(data.measurements, data.dts), data).max()
     assert two < one - 0.005
+
+
+# ---------------------------------------------------------------------- wheelbase preview
+PREVIEW_GAIN = {"straight-iso-c": 0.0002, "lane-change": 0.0015}
+"""Least drop of each rear wheel's NRMSE with the preview [-] (measured 0.04–0.05 and
+0.19–0.21 points)."""
+
+
+@pytest.mark.parametrize("name", list(BOUND))
+def test_preview_lowers_the_rear_wheels_error(
+    name: str, runs: dict[str, EstimationData], vehicle: Vehicle, smoother: Smoother
+) -> None:
+    data = runs[name]
+    without = Smoother(_with_section(vehicle, {"preview": False}))
+    before = fn_nrmse(without.smooth(data.measurements, data.dts), data)
+    after = fn_nrmse(smoother.smooth(data.measurements, data.dts), data)
+    assert np.all(after[2:] <= before[2:] - PREVIEW_GAIN[name])
+    np.testing.assert_allclose(after[:2], before[:2], rtol=0.01)
+
+
+def test_without_speed_the_preview_changes_nothing(
+    runs: dict[str, EstimationData], vehicle: Vehicle, smoother: Smoother
+) -> None:
+    data = runs["lane-change"]
+    ms = data.measurements
+    cols = (
+        np.array([m.q for m in ms], float),
+        np.array([m.ay_meas for m in ms], float),
+        np.full(len(ms), np.nan),
+        np.array([m.fresh for m in ms], bool),
+        np.asarray(data.dts or [0.01] * len(ms), float),
+    )
+    without = Smoother(_with_section(vehicle, {"preview": False}))
+    a, b = smoother.smooth_arrays(*cols), without.smooth_arrays(*cols)
+    np.testing.assert_array_equal(a.fn, b.fn)
+    np.testing.assert_array_equal(a.u, b.u)
+
+
+def test_previews_are_the_steer_road_a_wheelbase_back(vehicle: Vehicle, smoother: Smoother) -> None:
+    """On a made-up state the previews are the steer road at s − x_m, and NaN before
+    x_m is driven, below 1 m/s and after an unknown speed until x_m is driven again."""
+    n = 400
+    xs = np.zeros((n, N_X))
+    xs[:, IU] = np.arange(n) * 1e-5  # left steer road: 10 µm per row
+    xs[:, IU + 1] = -np.arange(n) * 1e-5
+    speed = np.full(n, 20.0)  # 0.2 m a row: drive 19 rows, trailer 55 rows back
+    speed[200] = np.nan
+    speed[350:] = 0.5
+    p = smoother._previews(xs, speed, np.zeros(n))
+    x_m = [ax.x_m for ax in vehicle.axles]
+    lag = [x_m[1] / 0.2, x_m[1] / 0.2, x_m[2] / 0.2, x_m[2] / 0.2]
+    for j in range(4):
+        lo = int(lag[j])  # the row at exactly x_m is NaN or not by rounding
+        assert np.isnan(p[:lo, j]).all() and np.isfinite(p[lo + 1 : 200, j]).all()
+        rows = np.arange(lo + 1, 200)
+        sign = 1.0 if j % 2 == 0 else -1.0
+        np.testing.assert_allclose(p[rows, j], sign * (rows - lag[j]) * 1e-5, atol=1e-12)
+        assert np.isnan(p[200 : 201 + lo, j]).all()
+        assert np.isfinite(p[202 + lo : 350, j]).all()
+        assert np.isnan(p[350:, j]).all()
+
+
+def test_general_forward_pass_is_the_plain_one(smoother: Smoother) -> None:
+    des = smoother.design
+    rng = np.random.default_rng(4)
+    m = 50
+    y = rng.normal(0, 1e-3, (m, N_DOF))
+    y[5, 2] = np.nan
+    inputs = rng.normal(0, 1.0, (m, 7))
+    bins = np.full(m, 3, np.int64)
+    c = np.zeros((N_DOF, N_X))
+    c[:, :N_DOF] = np.eye(N_DOF)
+    a, b = np.empty((m, N_X)), np.empty((m, N_X))
+    forward_pass(y, inputs, bins, des.phi, des.bd, des.k, np.zeros(N_X), a)
+    forward_pass_c(y, inputs, bins, des.phi, des.bd, des.k, c, np.zeros(N_X), b)
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
 
 
 # ---------------------------------------------------------------------- missing data
@@ -227,6 +312,8 @@ def test_config_defaults_and_validation(vehicle: Vehicle) -> None:
         ({"level_noise_m": -1.0}, "must be > 0"),
         ({"speed_bins": 2.5}, "integer"),
         ({"plant_dampers": 1}, "true or false"),
+        ({"preview": "yes"}, "true or false"),
+        ({"preview_track_m": -1e-3}, "must be > 0"),
         ({"min_speed_m_s": 30.0}, "fallback_speed_m_s"),
         ({"max_gap_s": 0.001}, "max_gap_s"),
     ]
