@@ -43,8 +43,8 @@ s is the steer road of its side at s − x_m,i (``x_m`` of the vehicle file, 3.8
 per rear wheel) takes, as four more measurements, p_i = û_steer(s − x_m,i) =
 u_i − b_i + v: û_steer the previous pass's smoothed steer road, s = ∫ speed dt on
 the 10 ms grid, v white of σ_p² = the smoothed steer road's steady-state variance
-(the RTS covariance at the bin's speed; σ_p 1.2–1.8 mm over the bins, track term included) +
-``preview_track_m``² (1 mm, the observer's figure: track offsets, twin tyres); b a
+(the RTS covariance at the bin's speed) + ``preview_track_m``² (1 mm, the
+observer's figure: track offsets, twin tyres), σ_p 1.2–1.8 mm over the bins; b a
 random walk of ``preview_offset_walk`` (0.2 mm/√s) that takes up the level
 sensors' zero offsets, started at the median of the first 3 s of the previous
 pass's u_i − p_i. No preview where the speed is NaN or negative (the distance
