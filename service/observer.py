@@ -214,8 +214,8 @@ class ObserverGains:
     design_cycle_s: the sample period the designs are made for [s] (the bus's 10 ms;
     the sensor-rate study sets its own); start_sigma_factor: the uncertainty of a
     start (or restart) from the measurement, in σ of the steady state [-]: the first
-    N_START cycles use the Kalman filter's own transient gains from it
-    (:func:`start_gains`).
+    N_START cycles, within converge_s, use the Kalman filter's own transient gains
+    from it (:func:`start_gains`).
 
     Both: converge_s, time after a reset before the estimate is reported valid
     [s]; max_gap_s: a cycle longer than this [s] restarts the observer from the
@@ -1202,9 +1202,9 @@ class SlidingModeObserver:
     @property
     def v2(self) -> np.ndarray:
         """Model form: the equivalent output injection of step 2 (8,) [m/s², rad/s²].
-        Noise-aware form: the level innovation mean square [m²], the design in use,
-        the time since the start [s] and, in entries 6 and 7, the unknown heave and
-        roll accelerations (:func:`na_step`)."""
+        Noise-aware form: the steer level innovation mean square [m²], the design in
+        use, the time since the start [s], the cycles since the start and, in entries
+        6 and 7, the unknown heave and roll accelerations (:func:`na_step`)."""
         return self._st[V2]
 
     def _wheel_heights(self, q: np.ndarray) -> np.ndarray:

@@ -20,8 +20,8 @@ This module holds the preview state and its per-cycle kernels; the design is the
 observer's (:func:`service.observer.noise_aware_designs`).
 
 The preview state pv (:data:`PV_SIZE`,) float64: distance s [m], the last speed
-[m/s], lag entries filled, ring head and count, whether the last cycle had a preview
-(1/0), the four offsets b [m] (drive L/R,
+[m/s], lag entries filled, ring head and count, whether the offsets were set since
+the store was last emptied (1/0), the four offsets b [m] (drive L/R,
 trailer L/R), then :data:`PV_LAG` lag entries (s, û_L, û_R) (newest first) and
 :data:`PV_RING` ring entries (s, û_L, û_R) [m], written at least
 :data:`PV_SPACING_M` apart so the ring covers ≥ 51 m at any speed.
@@ -72,6 +72,7 @@ def preview_advance(pv: np.ndarray, ur: np.ndarray, speed: float, dt: float) -> 
         pv[PV_V] = math.nan
         pv[PV_NLAG] = 0.0
         pv[PV_COUNT] = 0.0
+        pv[PV_ON] = 0.0  # the offsets start again with the next preview
         return
     for j in range(PV_LAG - 1, 0, -1):
         for c in range(3):
@@ -134,13 +135,15 @@ def preview_lookup(pv: np.ndarray, x_m: np.ndarray, yp: np.ndarray) -> bool:
 
 @njit(cache=True)
 def preview_starts(pv: np.ndarray, ok: bool) -> bool:
-    """Whether the preview starts this cycle (ok: there is one, after a cycle without);
-    then the observer sets the offsets b to the differences between its predicted rear
-    road states and the previewed road (the level sensors' zeros, a payload: what
-    differs at low frequency), so that the preview adds only the road the rear levels
-    have not seen yet; they then follow their slow random walk."""
+    """Whether the preview starts this cycle (ok: there is one, for the first time since
+    the store was last emptied; a pause, such as the road under a lifted steer wheel,
+    keeps the offsets); then the observer sets the offsets b to the differences
+    between its predicted rear road states and the previewed road (the level sensors'
+    zeros, a payload: what differs at low frequency), so that the preview adds only the
+    road the rear levels have not seen yet; they then follow their slow random walk."""
     start = ok and pv[PV_ON] == 0.0
-    pv[PV_ON] = 1.0 if ok else 0.0
+    if ok:
+        pv[PV_ON] = 1.0
     return start
 
 

@@ -324,7 +324,24 @@ def _damaged_candump(src: Path, dst: Path, seed: int = 11) -> None:
     dst.write_text("\n".join(out) + "\n")
 
 
-@pytest.mark.parametrize("name", [".mcap", "damaged", "j-turn", "damaged, noise-aware"])
+def _without_ccvs1(src: Path, dst: Path, after_s: float, for_s: float) -> None:
+    """A copy of a candump log without its CCVS1 frames (the speed) for for_s [s] from
+    after_s [s] into the log: the parser holds the last speed, stale."""
+    lines = src.read_text().splitlines()
+    t0 = float(lines[0][1 : lines[0].index(")")])
+    out = []
+    for line in lines:
+        stamp = float(line[1 : line.index(")")]) - t0
+        can_id = int(line.split()[2].split("#")[0], 16)
+        if (can_id & 0x03FFFF00) == 0x00FEF100 and after_s <= stamp < after_s + for_s:
+            continue
+        out.append(line)
+    dst.write_text("\n".join(out) + "\n")
+
+
+@pytest.mark.parametrize(
+    "name", [".mcap", "damaged", "j-turn", "damaged, noise-aware", "no CCVS1, noise-aware"]
+)
 def test_the_compiled_chain_gives_what_the_service_objects_give(
     name: str, drive: dict, vehicle: Vehicle, tmp_path: Path
 ) -> None:
@@ -335,15 +352,18 @@ def test_the_compiled_chain_gives_what_the_service_objects_give(
     if name.startswith("damaged"):
         path = tmp_path / "damaged.log"
         _damaged_candump(drive[".log"], path)
-        if name.endswith("noise-aware"):
-            sections = {**vehicle.sections}
-            sections["observer"] = {**sections["observer"], "form": "noise-aware"}
-            vehicle = dataclasses.replace(vehicle, sections=sections)
+    elif name.startswith("no CCVS1"):  # the preview must stop in both chains
+        path = tmp_path / "no-ccvs1.log"
+        _without_ccvs1(drive[".log"], path, 6.0, 1.5)
     elif name == "j-turn":
         path = tmp_path / "j.mcap"
         write_drive(get_scenario("j-turn").build(2, 8.0), vehicle, path)
     else:
         path = drive[name]
+    if name.endswith("noise-aware"):
+        sections = {**vehicle.sections}
+        sections["observer"] = {**sections["observer"], "form": "noise-aware"}
+        vehicle = dataclasses.replace(vehicle, sections=sections)
     fast = analyze_drive(path, vehicle=vehicle)
     slow = analyze_drive(path, vehicle=vehicle, compiled=False)
     assert set(fast.summary["chain_us_per_cycle"]) == {"parse", "pipeline"}

@@ -11,7 +11,7 @@ import pytest
 from service.estimator import ESTIMATORS, make_estimator
 from service.pipeline import RolloverPipeline
 from service.warning import WarningLevel
-from sim.evaluation import AFTER_S, _convergence, mismatched, score
+from sim.evaluation import AFTER_S, _convergence, mismatched, robustness, score
 from sim.sensed import run_estimator, simulate
 
 
@@ -178,6 +178,14 @@ def test_eval_runs_the_vehicle_file_it_is_given(tmp_path):
     assert noise_aware < 0.7 * model, (noise_aware, model)
     assert len(robust) == 30 and all("ltr_band_axle_rmse_high_max" in r for r in robust)
     assert any(r["ltr_band_axle_rmse_high_max"] is not None for r in robust)
+    # the mismatch table's true vehicle is the file's too: its rows are not the default's
+    default = robustness(scenarios=("lane-change",), quick=True)
+    aware_rows = [r for r in robust if r["name"] == "lane-change"]
+    assert [r["case"] for r in aware_rows] == [r["case"] for r in default]
+    better = [
+        a["fn_nrmse_max"] < d["fn_nrmse_max"] for a, d in zip(aware_rows, default, strict=True)
+    ]
+    assert sum(better) >= 8, better  # (the model form diverges on "Ms -20%": NaN)
 
 
 def test_a_dropped_frame_does_not_flicker_the_warning(vehicle, j_turn):

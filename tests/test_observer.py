@@ -24,6 +24,7 @@ from service.observer import (
     NA_EPS,
     NA_KNP,
     NA_S2,
+    NA_START,
     ObserverGains,
     SlidingModeObserver,
     _interpolate_design,
@@ -300,7 +301,7 @@ def test_noise_aware_cycle_matches_the_reference(vehicle):
         x1, x2, ur, sr = x[:8].copy(), x[8:16].copy(), x[16:22].copy(), x[22:28].copy()
         d, b = np.r_[np.zeros(6), x[28:30]], x[30:].copy()
         f, fn, phi = np.zeros(8), np.zeros(6), np.zeros(8)
-        start = k % 4 == 1
+        start = k % 4 == 2  # with a complete preview (odd k have a NaN in it)
         ms = na_cycle(x1, x2, ur, sr, d, b, y, yp, start, am0, am1, 0.01, 2, g, w, sc, f, fn, phi)
         x_ref, fn_ref, ms_ref = na_cycle_reference(x, y, yp, start, am0, am1, 0.01, 2, g, obs.m)
         got = np.concatenate([x1, x2, ur, sr, d[6:], b])
@@ -490,6 +491,11 @@ def test_the_start_up_gains_are_the_kalman_transient(vehicle):
     k_ss, _ = noise_aware_design(m, NOISE_AWARE, road)
     k = start_gains(m, NOISE_AWARE, road)
     assert k.shape == (N_START, N_NA, 8)
+    table = SlidingModeObserver(vehicle, NOISE_AWARE).gain_table  # where na_step reads them
+    for c in (0, 7, N_START - 1):
+        np.testing.assert_array_equal(
+            table[NA_START + c * N_NA : NA_START + (c + 1) * N_NA, :8], k[c]
+        )
     assert (np.diag(k[0][:8]) > np.diag(k_ss[:8])).all()
     np.testing.assert_allclose(k[-1][:28], k_ss[:28], atol=0.01 * np.abs(k_ss).max())
     d_rows = [k[i][[28, 29], [6, 7]] for i in (N_START // 2, N_START - 1)]
