@@ -10,6 +10,10 @@ Every scenario × every estimator, with sensor noise on, against the plant's tru
   10 mrad off; velocities 0.1 m/s, 0.05 m/s, 0.02 rad/s off), the time after which
   the wheel loads stay within 1 % of Fc of a run started right (so the noise floor
   does not count as convergence error);
+* ``lead_time_oracle_s``, ``lead_time_oracle_band_s``: the lead time of a perfect
+  estimate under the Warning level's LTR threshold, the true LTR itself and in the
+  rollover band (:func:`sim.metrics.oracle_leads`): what ``lead_time_s`` is to be read
+  against;
 * ``lead_time_s``: the first Warning (level ≥ 2) before the first |LTR_true| ≥ 0.99
   (positive = early; None when the run never reaches 0.99 or never warns);
 * ``false_alarms``: Warnings entered in a run whose |LTR_true| never exceeds 0.6;
@@ -53,9 +57,9 @@ from service.estimator import ESTIMATORS
 from service.model import ltr
 from service.params import Vehicle, load_vehicle
 from service.pipeline import RolloverPipeline
-from service.warning import WarningLevel
+from service.warning import WarningConfig, WarningLevel
 from sim.floor import FLOOR_SCENARIOS, floor_nrmse, floor_study, training_runs
-from sim.metrics import fn_nrmse_output, fn_rel_sigma, ltr_band
+from sim.metrics import fn_nrmse_output, fn_rel_sigma, ltr_band, oracle_leads
 from sim.scenarios import SCENARIOS
 from sim.sensed import EstimationData, fn_nrmse, ltr_axle_rmse, ltr_rmse, simulate
 
@@ -103,6 +107,8 @@ class Score:
     fn_floor: list[float] | None = None
     fn_floor_max: float | None = None
     floor_ratio: float | None = None
+    lead_time_oracle_s: float | None = None
+    lead_time_oracle_band_s: float | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
@@ -180,6 +186,9 @@ def score(
     lifted = np.nonzero(mag_true >= LIFT_LTR)[0]
     if len(lifted) and warned.any():
         lead = float(truth.t[lifted[0]] - run.t[np.argmax(warned)])
+    oracle, oracle_band = oracle_leads(
+        data, WarningConfig.from_vehicle(vehicle).warning_ltr, LIFT_LTR
+    )
     entered = int(np.count_nonzero(warned[1:] & ~warned[:-1]) + int(warned[0]))
     false_run = max_true <= FALSE_ALARM_LTR
     conv = None
@@ -215,6 +224,8 @@ def score(
         fn_floor=None if floor is None else [float(x) for x in floor],
         fn_floor_max=None if floor is None else float(floor.max()),
         floor_ratio=None if floor is None else float(nrmse.max() / floor.max()),
+        lead_time_oracle_s=oracle,
+        lead_time_oracle_band_s=oracle_band,
     )
 
 

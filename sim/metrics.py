@@ -13,7 +13,11 @@ truth (:class:`sim.sensed.EstimationData`), over the cycles after ``after_s``:
 * :func:`ltr_band`: LTR in the rollover band: truth and estimate through the same
   causal low-pass (:func:`band_filter`, Butterworth, 2 Hz, 2nd order), then the
   RMS error of the vehicle LTR, of each axle group's, and of each axle group's
-  while the filtered true |LTR| ≥ :data:`BAND_HIGH_LTR` (None when never).
+  while the filtered true |LTR| ≥ :data:`BAND_HIGH_LTR` (None when never);
+* :func:`oracle_leads`: the lead time a perfect estimate would have under the same
+  LTR threshold — the true LTR itself, and the true LTR in the rollover band — the
+  yardstick for an estimator's ``lead_time_s`` (a noisier estimate crosses a slowly
+  rising threshold earlier than the truth does).
 
 Cycles where the truth has no value (a group airborne has no LTR; the output
 time past the run's end) are left out of the figure they would enter.
@@ -127,3 +131,26 @@ def ltr_band(est: LoadSeries, data: EstimationData, after_s: float = 1.0) -> Ltr
         [float(x) for x in axles],
         [None if math.isnan(x) else float(x) for x in high],
     )
+
+
+def oracle_leads(
+    data: EstimationData, threshold: float, lift_ltr: float
+) -> tuple[float | None, float | None]:
+    """The time [s] from the first cycle at which the true max |LTR| of the axle groups
+    reaches ``threshold`` (the Warning level's LTR threshold) to the first at which it
+    reaches ``lift_ltr`` (the lift-off), for the true LTR and for the true LTR through
+    :func:`band_filter` (negative when the filtered truth gets there only after the
+    lift-off, as on a j-turn's fast rise); None where the run has no lift-off or the
+    series never crosses."""
+    true_axles, _ = ltr(data.truth.fn)
+    t = data.truth.t
+    leads: list[float | None] = []
+    for series in (true_axles, band_filter(true_axles)):
+        mag = np.nanmax(np.abs(series), axis=1) if len(series) else np.zeros(0)
+        lifted = np.nonzero(np.nanmax(np.abs(true_axles), axis=1) >= lift_ltr)[0]
+        crossed = np.nonzero(mag >= threshold)[0]
+        if not len(lifted) or not len(crossed):
+            leads.append(None)
+        else:
+            leads.append(float(t[lifted[0]] - t[crossed[0]]))
+    return leads[0], leads[1]

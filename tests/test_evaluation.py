@@ -231,3 +231,19 @@ def test_an_estimator_failure_is_reported_invalid_and_recovered(vehicle, j_turn)
     assert not out[49].estimate.valid and np.isnan(out[49].estimate.fn).all()
     assert out[49].warning.sensor_fault and pipe.divergences == 1
     assert out[-1].estimate.valid
+
+
+def test_the_oracle_lead_is_a_perfect_estimate_under_the_same_threshold(vehicle, j_turn):
+    """The lead a perfect estimate would have: the true LTR's crossing of the Warning
+    threshold before the lift-off, raw and in the rollover band (the band lags the raw
+    truth, so its lead is shorter: on the j-turn's fast rise it comes after the
+    lift-off); at the lift-off threshold itself it is zero; a run without a lift-off
+    has none (measured: ramp-turn seed 1 8.37 s raw, 7.92 s band; j-turn 0.12 s raw)."""
+    from sim.metrics import oracle_leads
+
+    raw, band = oracle_leads(j_turn, 0.7, 0.99)
+    assert raw is not None and band is not None and band < 0 < raw < 1.0
+    assert oracle_leads(j_turn, 0.99, 0.99)[0] == 0.0
+    assert oracle_leads(simulate("lane-change", seed=1, duration_s=5.0), 0.7, 0.99) == (None, None)
+    row = score(vehicle, "naive", j_turn, convergence=False)
+    assert (row.lead_time_oracle_s, row.lead_time_oracle_band_s) == (raw, band)

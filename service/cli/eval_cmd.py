@@ -129,14 +129,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def _print_rows(rows: list[Any]) -> None:
     print(
         f"{'scenario':20s} {'est':6s} {'Fn NRMSE max':>12s} {'LTR RMSE':>9s} "
-        f"{'conv s':>7s} {'lead s':>7s} {'false':>5s} {'max|LTR|':>8s} {'us/step':>8s}"
+        f"{'conv s':>7s} {'lead s':>7s} {'oracle s':>13s} {'false':>5s} {'max|LTR|':>8s} "
+        f"{'us/step':>8s}"
     )
     for r in rows:
         conv = "-" if r.convergence_s is None else f"{r.convergence_s:.2f}"
         lead = "-" if r.lead_time_s is None else f"{r.lead_time_s:.2f}"
+        # a perfect estimate's lead: raw / in the rollover band
+        oracle = "/".join(
+            "-" if x is None else f"{x:.2f}"
+            for x in (r.lead_time_oracle_s, r.lead_time_oracle_band_s)
+        )
         print(
             f"{r.name:20s} {r.estimator:6s} {100 * r.fn_nrmse_max:11.2f}% "
-            f"{r.ltr_rmse:9.4f} {conv:>7s} {lead:>7s} {r.false_alarms:5d} "
+            f"{r.ltr_rmse:9.4f} {conv:>7s} {lead:>7s} {oracle:>13s} {r.false_alarms:5d} "
             f"{r.max_abs_ltr_true:8.3f} {r.step_us:8.1f}"
         )
 
