@@ -167,6 +167,7 @@ _GAIN_RULES: dict[str, Rule] = {
     "preview_track_m": NONNEG,
     "design_cycle_s": Bounds(1e-4, 0.1),
     "start_sigma_factor": Bounds(1.0, 1e3),
+    "weigh_s": NONNEG,
 }
 """Rules of the ``[observer]`` keys (:func:`service.params.check_fields`); the gain
 triples, the noise figures and ``max_gap_s`` must be > 0."""
@@ -215,7 +216,9 @@ class ObserverGains:
     the sensor-rate study sets its own); start_sigma_factor: the uncertainty of a
     start (or restart) from the measurement, in σ of the steady state [-]: the first
     N_START cycles, within converge_s, use the Kalman filter's own transient gains
-    from it (:func:`start_gains`).
+    from it (:func:`start_gains`); weigh_s: the time constant of the onboard weighing
+    that scales the roll-centre load transfer by the sprung mass the levels show [s]
+    (0: the file's mass; :func:`weighing_table`).
 
     Both: converge_s, time after a reset before the estimate is reported valid
     [s]; max_gap_s: a cycle longer than this [s] restarts the observer from the
@@ -252,6 +255,7 @@ class ObserverGains:
     preview_offset_walk: float = 0.2e-3
     design_cycle_s: float = NOMINAL_CYCLE_S
     start_sigma_factor: float = 10.0
+    weigh_s: float = 10.0
     preview: bool = True
     form: str = "model"
 
@@ -491,7 +495,13 @@ in its first three entries; each wheel's distance behind the steer axle x_m (6,)
 N_START = 50
 """Cycles of the start-up gains (the Kalman filter's own transient from an uncertain
 start, :func:`start_gains`), at most converge_s."""
-NA_START = N_GRID * NA_BLOCK + 3
+NA_W = N_GRID * NA_BLOCK + 3
+"""Row of the onboard weighing (:func:`weighed_geometry`): per wheel the sprung part of
+the roll-centre transfer coefficient Ms_j·h_rc/T_j [kg] (columns 0..5), the sprung
+mass change per metre of the axle group's mean level, −2·ks_j/g [kg/m] (columns
+6..11); the sprung mass Ms_j [kg] in NA_W + 1 (columns 0..5) and, in its column 6,
+1/weigh_s [1/s] (0: no weighing)."""
+NA_START = N_GRID * NA_BLOCK + 5
 """First row of the start-up gains: N_START blocks of N_NA rows (8 columns)."""
 N_NA_ROWS = NA_START + N_START * N_NA
 _N0 = 0.1
@@ -696,7 +706,31 @@ def wheel_offsets(vehicle: Vehicle) -> np.ndarray:
     return np.array([ax.x_m for ax in vehicle.axles for _ in (0, 1)], float)
 
 
-def na_gain_table(m: ModelArrays, gains: ObserverGains, x_m: np.ndarray) -> np.ndarray:
+def weighing_table(vehicle: Vehicle, gains: ObserverGains) -> np.ndarray:
+    """The onboard weighing's rows (2, 12) of the gain table (:data:`NA_W`).
+
+    The level sensors read the suspension relative to the parameter file's ride height,
+    so an axle group's static mean level δ_j [m] is a sprung mass change ΔMs_j =
+    −2·ks_j·δ_j/g (the air-suspension weighing of trucks). The load transferred through
+    the roll centre, (Ms_j·h_rc + mu_j·r_w)/T_j·a_y, is the one part of the lateral
+    load transfer no sensor sees (the springs' part shows in the levels): with the
+    sprung mass 20 % off it is 20 % off, about 0.044 of the trailer's LTR at 3.5 m/s²
+    (the mismatch table's Ms −20 % row). So its sprung part is scaled by
+    (Ms_j + ΔMs_j)/Ms_j. Rows: per wheel Ms_j·h_rc/T_j [kg], −2·ks_j/g [kg/m]; then
+    per wheel Ms_j [kg] and 1/weigh_s [1/s] (0: off)."""
+    t = np.zeros((2, NA_COLS))
+    for j, ax in enumerate(vehicle.axles):
+        for i in (2 * j, 2 * j + 1):
+            t[0, i] = ax.sprung_kg * vehicle.h_rc / ax.track_m
+            t[0, N_WHEELS + i] = -2.0 * ax.ks / vehicle.g
+            t[1, i] = ax.sprung_kg
+    t[1, N_WHEELS] = 1.0 / gains.weigh_s if gains.weigh_s > 0 else 0.0
+    return t
+
+
+def na_gain_table(
+    m: ModelArrays, gains: ObserverGains, x_m: np.ndarray, weighing: np.ndarray | None = None
+) -> np.ndarray:
     """The packed gain table (N_NA_ROWS, 12) of :func:`na_step` for wheels x_m (6,) [m]
     behind the steer axle (:func:`wheel_offsets`): per design of
     :func:`road_inputs` a block of :data:`NA_BLOCK` rows, K with the preview (rows
@@ -705,8 +739,9 @@ def na_gain_table(m: ModelArrays, gains: ObserverGains, x_m: np.ndarray) -> np.n
     amplitudes ρ = outer_gain·ε, ω_c [rad/s] (:data:`NA_EPS`, :data:`NA_RHO`,
     :data:`NA_WC` within the block); then the innovation variance of the steer levels
     per design (:data:`NA_S2`), adapt_s, converge_s and the preview switch
-    (:data:`NA_ADAPT`), the wheels' x_m (:data:`NA_X`) and the start-up gains of the
-    middle design, the one of the first cycles (:data:`NA_START`)."""
+    (:data:`NA_ADAPT`), the wheels' x_m (:data:`NA_X`), the weighing rows
+    (:func:`weighing_table`, zero: none) and the start-up gains of the middle design,
+    the one of the first cycles (:data:`NA_START`)."""
     g = np.zeros((N_NA_ROWS, NA_COLS))
     for b, road in enumerate(road_inputs(gains)):
         k, sigma = noise_aware_design(m, gains, float(road), gains.design_cycle_s)
@@ -724,6 +759,8 @@ def na_gain_table(m: ModelArrays, gains: ObserverGains, x_m: np.ndarray) -> np.n
     g[NA_ADAPT, 1] = gains.converge_s
     g[NA_ADAPT, 2] = 1.0 if gains.preview else 0.0
     g[NA_X, :N_WHEELS] = x_m
+    if weighing is not None:
+        g[NA_W : NA_W + 2] = weighing
     middle = float(road_inputs(gains)[N_GRID // 2])  # the design of the first cycles
     start = start_gains(m, gains, middle, gains.design_cycle_s)
     g[NA_START:, :N_DOF] = start.reshape(N_START * N_NA, N_DOF)
@@ -951,7 +988,11 @@ def na_cycle_reference(
 
 
 # Rows of the packed observer state and slices of the packed outputs.
-X1, X2, S1, V2, YP, UR = range(6)
+X1, X2, S1, V2, YP, UR, WM = range(7)
+N_ST = 7
+"""Rows of the packed observer state (the last, WM, only the noise-aware form's: the
+slow mean level of each axle group, entries 0..2 [m], and in entry 3 whether it has
+started)."""
 _QD, _QDD, _FN, _U, _LTR, _Q = (
     slice(0, 8),
     slice(8, 16),
@@ -979,7 +1020,7 @@ def smo_step(
 ) -> tuple[float, bool]:
     """The whole cycle in one compiled call.
 
-    st (6, 8): rows x̂1, x̂2, s1, v2, the previous measurement and the road states
+    st (N_ST, 8): rows x̂1, x̂2, s1, v2, the previous measurement and the road states
     û_r (first six entries); road_bw [rad/s]; y (8,): this
     cycle's measurement, a missing (non-finite) entry held at its last value;
     am_prev, am: lateral specific force [m/s²] at the start and end of the cycle (a
@@ -1053,6 +1094,30 @@ def _interpolate_design(g: np.ndarray, ms: float, block: np.ndarray) -> float:
 
 
 @njit(cache=True)
+def _weighed_geometry(st: np.ndarray, g: np.ndarray, w: np.ndarray, dt: float) -> np.ndarray:
+    """The onboard weighing of :func:`weighing_table` for a cycle of dt [s]: each axle
+    group's mean level (of the held measurement, st row YP) through a first-order
+    filter of weigh_s (started at the first cycle's; state in st row WM), and the
+    wheel table w with its roll-centre coefficient scaled by the sprung mass that level
+    shows, the ratio held within 0.5 … 2 (w itself when the weighing is off)."""
+    rate = g[NA_W + 1, N_WHEELS]
+    if rate <= 0.0:
+        return w
+    a = 1.0 if st[WM, 3] == 0.0 else min(1.0, dt * rate)
+    for j in range(3):
+        level = 0.5 * (st[YP, 2 * j] + st[YP, 2 * j + 1])
+        st[WM, j] += a * (level - st[WM, j])
+    st[WM, 3] = 1.0
+    out = w.copy()
+    for i in range(N_WHEELS):
+        ms = g[NA_W + 1, i]
+        ratio = (ms + g[NA_W, N_WHEELS + i] * st[WM, i // 2]) / ms
+        ratio = min(2.0, max(0.5, ratio))
+        out[i, GEO] = w[i, GEO] + (ratio - 1.0) * g[NA_W, i]
+    return out
+
+
+@njit(cache=True)
 def na_step(
     st: np.ndarray,
     pv: np.ndarray,
@@ -1102,6 +1167,7 @@ def na_step(
     am_use = am if np.isfinite(am) else am_prev
     fn = out[_FN]
     if n_sub > 0:
+        w = _weighed_geometry(st, g, w, dt)
         if st[V2, 0] <= 0.0:  # first cycle: the middle design
             st[V2, 0] = g[NA_S2, N_GRID // 2]
         block = np.empty((NA_BLOCK, NA_COLS))
@@ -1160,7 +1226,7 @@ def na_step(
 
 @njit(cache=True)
 def sane(st: np.ndarray, bounds: np.ndarray) -> bool:
-    """Every entry of the packed state st (6, 8) finite and |x̂1|, |y| within bounds (8,)."""
+    """Every entry of the packed state st (N_ST, 8) finite and |x̂1|, |y| within bounds (8,)."""
     for r in range(st.shape[0]):
         for j in range(N_DOF):
             x = st[r, j]
@@ -1183,7 +1249,7 @@ class SlidingModeObserver:
         self.gains = gains
         self.m = model_arrays(vehicle)
         self.gain_table = (  # smo_step's g (6, 8) or na_step's (N_NA_ROWS, 12)
-            na_gain_table(self.m, gains, wheel_offsets(vehicle))
+            na_gain_table(self.m, gains, wheel_offsets(vehicle), weighing_table(vehicle, gains))
             if gains.noise_aware
             else np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
         )
@@ -1213,7 +1279,7 @@ class SlidingModeObserver:
 
     def reset(self, x0: np.ndarray | None = None) -> None:
         """Start over; x0 = [q̂, q̂̇] (16,) or None: initialised from the first measurement."""
-        self._st = np.zeros((6, N_DOF))
+        self._st = np.zeros((N_ST, N_DOF))
         self._pv = preview_state()
         self._started = x0 is not None
         self._am = 0.0

@@ -13,11 +13,12 @@ import scipy.linalg
 from service.analysis.fast_pipeline import FastPipeline
 from service.errors import ConfigError, EstimationError
 from service.estimator import Measurement, make_estimator
-from service.model import ltr, model_arrays
+from service.model import GEO, ltr, model_arrays
 from service.observer import (
     N_GRID,
     N_NA,
     N_NA_PV,
+    N_ST,
     N_START,
     NA_BLOCK,
     NA_COLS,
@@ -25,10 +26,12 @@ from service.observer import (
     NA_KNP,
     NA_S2,
     NA_START,
+    YP,
     ObserverGains,
     SlidingModeObserver,
     _interpolate_design,
     _linear_model,
+    _weighed_geometry,
     corner_frequency,
     na_cycle,
     na_cycle_reference,
@@ -40,7 +43,8 @@ from service.observer import (
     start_gains,
 )
 from service.pipeline import RolloverPipeline
-from sim.evaluation import CONVERGED_FRACTION, WRONG_START
+from sim.evaluation import CONVERGED_FRACTION, WRONG_START, mismatched
+from sim.metrics import ltr_band
 from sim.rate_study import gains_for_rate, smo_fn_nrmse
 from sim.sensed import fn_nrmse, ltr_rmse, run_estimator, simulate
 from sim.sensors import SensorSpec
@@ -518,3 +522,43 @@ def test_a_wrong_start_converges_as_fast_as_the_model_form(vehicle, factor, fast
     t = data.truth.t
     settled = t[np.nonzero(off)[0][-1] + 1] - t[0]
     assert (settled <= 0.10) == fast, settled
+
+
+def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
+    """A trailer group 2 cm low on both sides carries 2·ks·0.02/g more sprung mass: its
+    roll-centre coefficient grows by that share of its sprung part, the other groups
+    keep theirs; the ratio is held within 0.5 … 2; with weigh_s = 0 nothing changes."""
+    obs = SlidingModeObserver(vehicle, NOISE_AWARE)
+    g, w = obs.gain_table, obs.m.wheel
+    st = np.zeros((N_ST, 8))
+    st[YP, 4:6] = -0.02
+    out = _weighed_geometry(st, g, w, 0.01)
+    ax = vehicle.axles[2]
+    extra = 2 * ax.ks * 0.02 / vehicle.g
+    want = w[4, GEO] + extra * vehicle.h_rc / ax.track_m
+    assert out[4, GEO] == pytest.approx(want) and out[5, GEO] == pytest.approx(want)
+    np.testing.assert_array_equal(out[:4], w[:4])
+    np.testing.assert_array_equal(np.delete(out, GEO, axis=1), np.delete(w, GEO, axis=1))
+    st[:] = 0.0
+    st[YP, 4:6] = -1.0  # a metre low: absurd, held at twice the sprung mass
+    out = _weighed_geometry(st, g, w, 0.01)
+    assert out[4, GEO] == pytest.approx(w[4, GEO] + ax.sprung_kg * vehicle.h_rc / ax.track_m)
+    off = SlidingModeObserver(vehicle, replace(NOISE_AWARE, weigh_s=0.0)).gain_table
+    assert _weighed_geometry(st, off, w, 0.01) is w
+
+
+def test_the_weighing_keeps_the_rollover_band_under_a_wrong_mass(vehicle):
+    """The mismatch table's Ms −20 % on double-lane-change (the observer's file 20 %
+    light, the levels zeroed at its ride height): with the weighing the worst axle
+    group's band error while |LTR| ≥ 0.5 is within the issue's 0.05 (measured 0.040),
+    without it not (0.073)."""
+    true = noise_aware_vehicle(vehicle)
+    wrong = mismatched(true, sprung=0.8)
+    data = simulate("double-lane-change", seed=1, vehicle=true, estimator_vehicle=wrong)
+    gains = ObserverGains.from_table(wrong.sections["observer"])
+
+    def worst(g: ObserverGains) -> float:
+        band = ltr_band(run_estimator(SlidingModeObserver(wrong, g), data), data)
+        return max(x for x in band.axle_rmse_high if x is not None)
+
+    assert worst(gains) < 0.045 and worst(replace(gains, weigh_s=0.0)) > 0.06

@@ -28,7 +28,7 @@ from service.analysis import fast_pipeline_kernel as k
 from service.errors import EstimationError
 from service.estimator import NOMINAL_CYCLE_S
 from service.model import N_DOF
-from service.observer import N_OUT, Q_BOUNDS, SlidingModeObserver
+from service.observer import N_OUT, N_ST, Q_BOUNDS, SlidingModeObserver
 from service.params import N_GROUPS, N_WHEELS, Vehicle
 from service.pipeline import ERROR_LOG_EVERY_S, MISSING_CYCLES
 from service.preview import preview_state
@@ -166,7 +166,7 @@ class FastPipeline:
             self._tcfg[k.T_HORIZON] = warning_horizon_s(ttr.config, warning.config)
         self._wcfg = _warning_settings(warning.config)
         # the state as the reference objects start
-        self._st = np.zeros((6, N_DOF))
+        self._st = np.zeros((N_ST, N_DOF))
         self._pv = preview_state()
         self._ist = np.zeros(k.N_ISTATE, np.int64)
         self._fst = np.empty(k.N_FSTATE)

@@ -421,7 +421,7 @@ def run_block(
     """RolloverPipeline("smo").step for each of n cycles, state carried in place.
 
     Inputs (n,): t [s], ay_meas [m/s²], speed [m/s], fresh, dt [s]; q (n, 8) [m, m,
-    rad]. State: st (6, 8) the observer's packed state, pv its preview state
+    rad]. State: st (N_ST, 8) the observer's packed state, pv its preview state
     (:mod:`service.preview`), ist (N_ISTATE,), fst (N_FSTATE,), the TTR's
     trend filter trend_x (3, 2), trend_p (3, 2, 2) and a_y filter ay_x (1, 2),
     ay_p (1, 2, 2). Settings: g the observer's gain table (its form's), w_obs, sc_obs its
