@@ -496,11 +496,11 @@ N_START = 50
 """Cycles of the start-up gains (the Kalman filter's own transient from an uncertain
 start, :func:`start_gains`), at most converge_s."""
 NA_W = N_GRID * NA_BLOCK + 3
-"""Row of the onboard weighing (:func:`weighed_geometry`): per wheel the sprung part of
-the roll-centre transfer coefficient Ms_j·h_rc/T_j [kg] (columns 0..5), the sprung
-mass change per metre of the axle group's mean level, −2·ks_j/g [kg/m] (columns
-6..11); the sprung mass Ms_j [kg] in NA_W + 1 (columns 0..5) and, in its column 6,
-1/weigh_s [1/s] (0: no weighing)."""
+"""Row of the onboard weighing (:func:`weighing_table`, :func:`_weighed_geometry`): per
+wheel the sprung part of the roll-centre transfer coefficient Ms_j·h_rc/T_j [kg]
+(columns 0..5), the sprung mass change per metre of the axle group's mean level,
+−2·ks_j/g [kg/m] (columns 6..11); the sprung mass Ms_j [kg] in NA_W + 1 (columns
+0..5) and, in its column 6, 1/weigh_s [1/s] (0: no weighing)."""
 NA_START = N_GRID * NA_BLOCK + 5
 """First row of the start-up gains: N_START blocks of N_NA rows (8 columns)."""
 N_NA_ROWS = NA_START + N_START * N_NA
@@ -1139,7 +1139,9 @@ def na_step(
     innovation [m²] (entry 0; 0: not yet), the position of the design in use on the
     grid (entry 1), the time since the start [s] (entry 2), the cycles since the
     start (entry 3) and the unknown heave and roll accelerations (entries 6, 7), the
-    measurement held, û_r.
+    measurement held, û_r, and row WM the weighing's mean levels (the wheel table w
+    goes to the cycle with its roll-centre coefficient weighed:
+    :func:`_weighed_geometry`).
 
     Runs :func:`na_cycle` (0 sub-steps skips it: not started yet) with the design
     that the innovation mean square selects (:func:`_interpolate_design`: the gains

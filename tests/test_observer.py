@@ -26,6 +26,7 @@ from service.observer import (
     NA_KNP,
     NA_S2,
     NA_START,
+    WM,
     YP,
     ObserverGains,
     SlidingModeObserver,
@@ -539,6 +540,10 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     assert out[4, GEO] == pytest.approx(want) and out[5, GEO] == pytest.approx(want)
     np.testing.assert_array_equal(out[:4], w[:4])
     np.testing.assert_array_equal(np.delete(out, GEO, axis=1), np.delete(w, GEO, axis=1))
+    assert st[WM, 3] == 1.0 and st[WM, 2] == pytest.approx(-0.02)  # started at the level
+    st[YP, 4:6] = 0.0  # then a first-order filter of weigh_s: one 10 ms step of 1/1000
+    _weighed_geometry(st, g, w, 0.01)
+    assert st[WM, 2] == pytest.approx(-0.02 * (1 - 0.01 / NOISE_AWARE.weigh_s))
     st[:] = 0.0
     st[YP, 4:6] = -1.0  # a metre low: absurd, held at twice the sprung mass
     out = _weighed_geometry(st, g, w, 0.01)
