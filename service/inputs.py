@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from typing import Any
 
 import numpy as np
 
@@ -58,6 +59,16 @@ KMH_PER_MS = 3.6
 """km/h per m/s."""
 SPEED_INPUT = INPUT_MESSAGES.index(SPEED_SIGNAL[0])
 """Position of the speed's message in :data:`INPUT_MESSAGES` (and ``inputs_fresh``)."""
+
+
+def fresh_speed(speed: Any, inputs_fresh: Any) -> Any:
+    """The speed [m/s] where its message is valid, NaN where it is stale (the parser
+    holds the last value): a cycle's (inputs_fresh (5,)) or a block's (speed (n,),
+    inputs_fresh (n, 5)); what the wheelbase preview integrates. A cycle's stays a
+    float without numpy's machinery (the real-time loop)."""
+    if isinstance(speed, float):
+        return speed if inputs_fresh[SPEED_INPUT] else math.nan
+    return np.where(np.asarray(inputs_fresh, bool)[:, SPEED_INPUT], speed, np.nan)
 
 
 def measurement(parser: FrameParser, t: float, needs: Iterable[str] = MOTION_INPUTS) -> Measurement:

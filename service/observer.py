@@ -104,7 +104,7 @@ from numba import njit
 
 from service.errors import ConfigError, EstimationError
 from service.estimator import MOTION_INPUTS, NOMINAL_CYCLE_S, Estimate, Measurement
-from service.inputs import SPEED_INPUT
+from service.inputs import fresh_speed
 from service.model import (
     FC,
     GEO,
@@ -1328,7 +1328,7 @@ class SlidingModeObserver:
                 m.q,
                 self._am,
                 am,
-                m.speed if m.inputs_fresh[SPEED_INPUT] else math.nan,  # held when stale
+                fresh_speed(m.speed, m.inputs_fresh),
                 dt,
                 n_sub,
                 self.gain_table,

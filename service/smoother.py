@@ -507,6 +507,31 @@ def _preview_design(
     return PreviewDesign(phi2, bd2, c2, np.array(k2s), np.array(g2s), np.array(sig))
 
 
+@njit(cache=True, inline="always")
+def _propagate(
+    x: np.ndarray, phi: np.ndarray, bd: np.ndarray, u: np.ndarray, out: np.ndarray
+) -> None:
+    """out = Φ·x + B_d·u: one cycle of the discrete model (x (24,), u the cycle's known
+    inputs)."""
+    for r in range(x.shape[0]):
+        acc = 0.0
+        for c in range(x.shape[0]):
+            acc += phi[r, c] * x[c]
+        for c in range(u.shape[0]):
+            acc += bd[r, c] * u[c]
+        out[r] = acc
+
+
+@njit(cache=True, inline="always")
+def _correct(x: np.ndarray, kk: np.ndarray, innov: np.ndarray) -> None:
+    """x += K·innov in place (the steady-state update)."""
+    for r in range(x.shape[0]):
+        acc = 0.0
+        for j in range(innov.shape[0]):
+            acc += kk[r, j] * innov[j]
+        x[r] += acc
+
+
 @njit(cache=True)
 def forward_pass(
     y: np.ndarray,
@@ -524,29 +549,17 @@ def forward_pass(
     the known inputs over the cycle that ends at row k (row 0 unused); bins (m,):
     gain index of each row; x0 (24,): the state before the first update.
     """
-    n_x = x0.shape[0]
     x = x0.copy()
-    xp = np.empty(n_x)
+    xp = np.empty(x0.shape[0])
     innov = np.empty(y.shape[1])
     for t in range(y.shape[0]):
         if t > 0:
-            for r in range(n_x):
-                acc = 0.0
-                for c in range(n_x):
-                    acc += phi[r, c] * x[c]
-                for c in range(inputs.shape[1]):
-                    acc += bd[r, c] * inputs[t, c]
-                xp[r] = acc
+            _propagate(x, phi, bd, inputs[t], xp)
             x[:] = xp
-        kk = k[bins[t]]
         for j in range(y.shape[1]):
             e = y[t, j] - x[j]
             innov[j] = e if e == e else 0.0  # NaN: not used
-        for r in range(n_x):
-            acc = 0.0
-            for j in range(y.shape[1]):
-                acc += kk[r, j] * innov[j]
-            x[r] += acc
+        _correct(x, k[bins[t]], innov)
         xf[t] = x
 
 
@@ -563,22 +576,12 @@ def backward_pass(
 
     x_s[k] = x_f[k] + G·(x_s[k+1] − Φ·x_f[k] − B_d·inputs[k+1]); the gain of row k's bin.
     """
-    n_x = xf.shape[1]
-    d = np.empty(n_x)
+    d = np.empty(xf.shape[1])
     for t in range(xf.shape[0] - 2, -1, -1):
-        for r in range(n_x):
-            acc = 0.0
-            for c in range(n_x):
-                acc += phi[r, c] * xf[t, c]
-            for c in range(inputs.shape[1]):
-                acc += bd[r, c] * inputs[t + 1, c]
-            d[r] = xf[t + 1, r] - acc
-        gg = g[bins[t]]
-        for r in range(n_x):
-            acc = 0.0
-            for c in range(n_x):
-                acc += gg[r, c] * d[c]
-            xf[t, r] += acc
+        _propagate(xf[t], phi, bd, inputs[t + 1], d)
+        for r in range(xf.shape[1]):
+            d[r] = xf[t + 1, r] - d[r]
+        _correct(xf[t], g[bins[t]], d)
 
 
 @njit(cache=True)
@@ -601,26 +604,15 @@ def forward_pass_c(
     innov = np.empty(y.shape[1])
     for t in range(y.shape[0]):
         if t > 0:
-            for r in range(n_x):
-                acc = 0.0
-                for cc in range(n_x):
-                    acc += phi[r, cc] * x[cc]
-                for cc in range(inputs.shape[1]):
-                    acc += bd[r, cc] * inputs[t, cc]
-                xp[r] = acc
+            _propagate(x, phi, bd, inputs[t], xp)
             x[:] = xp
-        kk = k[bins[t]]
         for j in range(y.shape[1]):
             e = y[t, j]
             for cc in range(n_x):
                 if c[j, cc] != 0.0:
                     e -= c[j, cc] * x[cc]
             innov[j] = e if e == e else 0.0  # NaN: not used
-        for r in range(n_x):
-            acc = 0.0
-            for j in range(y.shape[1]):
-                acc += kk[r, j] * innov[j]
-            x[r] += acc
+        _correct(x, k[bins[t]], innov)
         xf[t] = x
 
 

@@ -19,7 +19,7 @@ from service.analysis.fast_pipeline import FastPipeline, PipelineArrays, warning
 from service.analysis.readers import FrameSource
 from service.errors import EstimationError
 from service.estimator import Measurement
-from service.inputs import SPEED_INPUT
+from service.inputs import fresh_speed
 from service.observer import ObserverGains
 from service.pipeline import MISSING_CYCLES, CycleResult, RolloverPipeline
 from service.replay import Replay
@@ -82,7 +82,7 @@ def drives(vehicle, tmp_path_factory) -> dict[str, tuple[Cycles, list[CycleResul
             np.array([m.q for m in ms]),
             np.array([m.ay_meas for m in ms]),
             # as analyze's chain hands it over: none while CCVS1 is stale
-            np.array([m.speed if m.inputs_fresh[SPEED_INPUT] else math.nan for m in ms]),
+            np.array([fresh_speed(m.speed, m.inputs_fresh) for m in ms]),
             np.array([m.fresh for m in ms]),
             np.array([c.dt for c, _ in pairs]),
         )

@@ -31,7 +31,7 @@ from service.analysis.fast_pipeline import FastPipeline, PipelineArrays
 from service.analysis.readers import FrameSource
 from service.can.parser import ParserStats
 from service.cycle import Cycle
-from service.inputs import SPEED_INPUT
+from service.inputs import fresh_speed
 from service.params import Vehicle
 from service.pipeline import CycleResult
 from service.replay import Replay
@@ -184,8 +184,7 @@ class CompiledChain:
         yield self._run(self._cycles.finish())
 
     def _run(self, c: CycleArrays) -> ChainBlock:
-        # the observer's speed: none where its message is stale (the parser holds it)
-        speed = np.where(c.inputs_fresh[:, SPEED_INPUT], c.speed, np.nan)
+        speed = fresh_speed(c.speed, c.inputs_fresh)  # the observer's
         return ChainBlock(c, self._pipeline.run(c.t, c.q, c.ay_meas, speed, c.fresh, c.dt))
 
     @property
