@@ -110,6 +110,7 @@ from service.model import (
     GEO,
     ITH,
     IZ,
+    KS,
     KT,
     MSHR,
     MU,
@@ -149,6 +150,7 @@ from service.preview import (
     preview_starts,
     preview_state,
 )
+from service.stiffness import SID_SIZE, spring_scale, stiffness_table, stiffness_update
 
 Q_BOUNDS = np.array([1.0] * N_WHEELS + [1.0, math.pi / 2])
 """|q̂| or a held |q| beyond these (8,) [m, m, rad] is no vehicle: the observer
@@ -168,6 +170,7 @@ _GAIN_RULES: dict[str, Rule] = {
     "design_cycle_s": Bounds(1e-4, 0.1),
     "start_sigma_factor": Bounds(1.0, 1e3),
     "weigh_s": NONNEG,
+    "stiffness_s": NONNEG,
 }
 """Rules of the ``[observer]`` keys (:func:`service.params.check_fields`); the gain
 triples, the noise figures and ``max_gap_s`` must be > 0."""
@@ -218,7 +221,9 @@ class ObserverGains:
     N_START cycles, within converge_s, use the Kalman filter's own transient gains
     from it (:func:`start_gains`); weigh_s: the time constant of the onboard weighing
     that scales the roll-centre load transfer by the sprung mass the levels show [s]
-    (0: the file's mass; :func:`weighing_table`).
+    (0: the file's mass; :func:`weighing_table`); stiffness_s: the time constant of
+    the onboard identification of the spring rate from the body's heave [s] (0: the
+    file's rates; :mod:`service.stiffness`).
 
     Both: converge_s, time after a reset before the estimate is reported valid
     [s]; max_gap_s: a cycle longer than this [s] restarts the observer from the
@@ -256,6 +261,7 @@ class ObserverGains:
     design_cycle_s: float = NOMINAL_CYCLE_S
     start_sigma_factor: float = 10.0
     weigh_s: float = 10.0
+    stiffness_s: float = 30.0
     preview: bool = True
     form: str = "model"
 
@@ -496,12 +502,14 @@ N_START = 50
 """Cycles of the start-up gains (the Kalman filter's own transient from an uncertain
 start, :func:`start_gains`), at most converge_s."""
 NA_W = N_GRID * NA_BLOCK + 3
-"""Row of the onboard weighing (:func:`weighing_table`, :func:`_weighed_geometry`): per
+"""Row of the onboard weighing (:func:`weighing_table`, :func:`_onboard_table`): per
 wheel the sprung part of the roll-centre transfer coefficient Ms_j·h_rc/T_j [kg]
 (columns 0..5), the sprung mass change per metre of the axle group's mean level,
 −2·ks_j/g [kg/m] (columns 6..11); the sprung mass Ms_j [kg] in NA_W + 1 (columns
 0..5) and, in its column 6, 1/weigh_s [1/s] (0: no weighing)."""
-NA_START = N_GRID * NA_BLOCK + 5
+NA_KS = N_GRID * NA_BLOCK + 5
+"""Rows of the spring rate's identification (:func:`service.stiffness.stiffness_table`)."""
+NA_START = N_GRID * NA_BLOCK + 7
 """First row of the start-up gains: N_START blocks of N_NA rows (8 columns)."""
 N_NA_ROWS = NA_START + N_START * N_NA
 _N0 = 0.1
@@ -729,7 +737,11 @@ def weighing_table(vehicle: Vehicle, gains: ObserverGains) -> np.ndarray:
 
 
 def na_gain_table(
-    m: ModelArrays, gains: ObserverGains, x_m: np.ndarray, weighing: np.ndarray | None = None
+    m: ModelArrays,
+    gains: ObserverGains,
+    x_m: np.ndarray,
+    weighing: np.ndarray | None = None,
+    stiffness: np.ndarray | None = None,
 ) -> np.ndarray:
     """The packed gain table (N_NA_ROWS, 12) of :func:`na_step` for wheels x_m (6,) [m]
     behind the steer axle (:func:`wheel_offsets`): per design of
@@ -740,8 +752,10 @@ def na_gain_table(
     :data:`NA_WC` within the block); then the innovation variance of the steer levels
     per design (:data:`NA_S2`), adapt_s, converge_s and the preview switch
     (:data:`NA_ADAPT`), the wheels' x_m (:data:`NA_X`), the weighing rows
-    (:func:`weighing_table`, zero: none) and the start-up gains of the middle design,
-    the one of the first cycles (:data:`NA_START`)."""
+    (:func:`weighing_table`, zero: none), the spring rate's identification
+    (:func:`service.stiffness.stiffness_table`, :data:`NA_KS`, zero: none) and the
+    start-up gains of the middle design, the one of the first cycles
+    (:data:`NA_START`)."""
     g = np.zeros((N_NA_ROWS, NA_COLS))
     for b, road in enumerate(road_inputs(gains)):
         k, sigma = noise_aware_design(m, gains, float(road), gains.design_cycle_s)
@@ -761,6 +775,8 @@ def na_gain_table(
     g[NA_X, :N_WHEELS] = x_m
     if weighing is not None:
         g[NA_W : NA_W + 2] = weighing
+    if stiffness is not None:
+        g[NA_KS : NA_KS + 2] = stiffness
     middle = float(road_inputs(gains)[N_GRID // 2])  # the design of the first cycles
     start = start_gains(m, gains, middle, gains.design_cycle_s)
     g[NA_START:, :N_DOF] = start.reshape(N_START * N_NA, N_DOF)
@@ -988,11 +1004,11 @@ def na_cycle_reference(
 
 
 # Rows of the packed observer state and slices of the packed outputs.
-X1, X2, S1, V2, YP, UR, WM = range(7)
-N_ST = 7
-"""Rows of the packed observer state (the last, WM, only the noise-aware form's: the
-slow mean level of each axle group, entries 0..2 [m], and in entry 3 whether it has
-started)."""
+X1, X2, S1, V2, YP, UR, WM, SID = range(8)
+N_ST = SID + -(-SID_SIZE // N_DOF)
+"""Rows of the packed observer state (the last ones only the noise-aware form's: WM
+the slow mean level of each axle group, entries 0..2 [m], and in entry 3 whether it
+has started; from SID on the spring rate's identifier, :mod:`service.stiffness`)."""
 _QD, _QDD, _FN, _U, _LTR, _Q = (
     slice(0, 8),
     slice(8, 16),
@@ -1094,24 +1110,51 @@ def _interpolate_design(g: np.ndarray, ms: float, block: np.ndarray) -> float:
 
 
 @njit(cache=True)
-def _weighed_geometry(st: np.ndarray, g: np.ndarray, w: np.ndarray, dt: float) -> np.ndarray:
-    """The onboard weighing of :func:`weighing_table` for a cycle of dt [s]: each axle
-    group's mean level (of the held measurement, st row YP) through a first-order
-    filter of weigh_s (started at the first cycle's; state in st row WM), and the
-    wheel table w with its roll-centre coefficient scaled by the sprung mass that level
-    shows, the ratio held within 0.5 … 2 (w itself when the weighing is off)."""
+def _weighed_mass(st: np.ndarray, g: np.ndarray, c: float) -> float:
+    """The sprung mass the onboard weighing shows [kg] (:func:`weighing_table`; the
+    file's when it is off), with the spring rates scaled by c [-]."""
+    ms = 0.0
+    for i in range(N_WHEELS):
+        ms += 0.5 * (g[NA_W + 1, i] + c * g[NA_W, N_WHEELS + i] * st[WM, i // 2])
+    return ms
+
+
+@njit(cache=True)
+def _onboard_table(
+    st: np.ndarray, g: np.ndarray, w: np.ndarray, y: np.ndarray, dt: float, speed: float
+) -> np.ndarray:
+    """The wheel table w as the onboard identification sees it, for a cycle of dt [s]
+    with the raw measurement y (8,) and the speed [m/s]: the spring rates scaled by
+    the identified c (:func:`service.stiffness.stiffness_update`, state in st's rows
+    from SID, the weighed sprung mass in its regression), and the weighing of
+    :func:`weighing_table`: each axle group's mean level (of the held measurement, st
+    row YP) through a first-order filter of weigh_s (started at the first cycle's;
+    state in st row WM), the roll-centre coefficient scaled by the sprung mass that
+    level shows (a mass change of c·ks per metre), the ratio held within 0.5 … 2 (w
+    itself when both are off)."""
+    sid = np.empty(SID_SIZE)
+    for k in range(SID_SIZE):
+        sid[k] = st[SID + k // N_DOF, k % N_DOF]
+    ms = _weighed_mass(st, g, spring_scale(sid))
+    c = stiffness_update(sid, g[NA_KS : NA_KS + 2], y, dt, speed, ms)
+    for k in range(SID_SIZE):
+        st[SID + k // N_DOF, k % N_DOF] = sid[k]
     rate = g[NA_W + 1, N_WHEELS]
-    if rate <= 0.0:
+    if rate <= 0.0 and c == 1.0:
         return w
+    out = w.copy()
+    for i in range(N_WHEELS):
+        out[i, KS] = c * w[i, KS]
+    if rate <= 0.0:
+        return out
     a = 1.0 if st[WM, 3] == 0.0 else min(1.0, dt * rate)
     for j in range(3):
         level = 0.5 * (st[YP, 2 * j] + st[YP, 2 * j + 1])
         st[WM, j] += a * (level - st[WM, j])
     st[WM, 3] = 1.0
-    out = w.copy()
     for i in range(N_WHEELS):
-        ms = g[NA_W + 1, i]
-        ratio = (ms + g[NA_W, N_WHEELS + i] * st[WM, i // 2]) / ms
+        ms_j = g[NA_W + 1, i]
+        ratio = (ms_j + c * g[NA_W, N_WHEELS + i] * st[WM, i // 2]) / ms_j
         ratio = min(2.0, max(0.5, ratio))
         out[i, GEO] = w[i, GEO] + (ratio - 1.0) * g[NA_W, i]
     return out
@@ -1139,9 +1182,9 @@ def na_step(
     innovation [m²] (entry 0; 0: not yet), the position of the design in use on the
     grid (entry 1), the time since the start [s] (entry 2), the cycles since the
     start (entry 3) and the unknown heave and roll accelerations (entries 6, 7), the
-    measurement held, û_r, and row WM the weighing's mean levels (the wheel table w
-    goes to the cycle with its roll-centre coefficient weighed:
-    :func:`_weighed_geometry`).
+    measurement held, û_r, row WM the weighing's mean levels and the rows from SID the
+    spring rate's identifier (the wheel table w goes to the cycle with its spring
+    rates identified and its roll-centre coefficient weighed: :func:`_onboard_table`).
 
     Runs :func:`na_cycle` (0 sub-steps skips it: not started yet) with the design
     that the innovation mean square selects (:func:`_interpolate_design`: the gains
@@ -1169,7 +1212,7 @@ def na_step(
     am_use = am if np.isfinite(am) else am_prev
     fn = out[_FN]
     if n_sub > 0:
-        w = _weighed_geometry(st, g, w, dt)
+        w = _onboard_table(st, g, w, y, dt, speed)
         if st[V2, 0] <= 0.0:  # first cycle: the middle design
             st[V2, 0] = g[NA_S2, N_GRID // 2]
         block = np.empty((NA_BLOCK, NA_COLS))
@@ -1251,7 +1294,13 @@ class SlidingModeObserver:
         self.gains = gains
         self.m = model_arrays(vehicle)
         self.gain_table = (  # smo_step's g (6, 8) or na_step's (N_NA_ROWS, 12)
-            na_gain_table(self.m, gains, wheel_offsets(vehicle), weighing_table(vehicle, gains))
+            na_gain_table(
+                self.m,
+                gains,
+                wheel_offsets(vehicle),
+                weighing_table(vehicle, gains),
+                stiffness_table(vehicle, gains.stiffness_s, gains.design_cycle_s, NA_COLS),
+            )
             if gains.noise_aware
             else np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
         )
@@ -1274,6 +1323,13 @@ class SlidingModeObserver:
         use, the time since the start [s], the cycles since the start and, in entries
         6 and 7, the unknown heave and roll accelerations (:func:`na_step`)."""
         return self._st[V2]
+
+    @property
+    def spring_scale(self) -> float:
+        """Noise-aware form: the identified scale on the file's spring rates [-]
+        (:mod:`service.stiffness`; 1 until identified and in the model form)."""
+        sid = self._st[SID:].ravel()[:SID_SIZE]
+        return float(spring_scale(sid))
 
     def _wheel_heights(self, q: np.ndarray) -> np.ndarray:
         """z_w,i = z + y_i·sin θ − q_i (6,) [m] (MODEL.md §1)."""

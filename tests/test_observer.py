@@ -4,6 +4,7 @@ noise-aware form: its kernel vs its reference, its design from the sensor figure
 its convergence and accuracy, the compiled pipeline running it."""
 
 import itertools
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -32,7 +33,7 @@ from service.observer import (
     SlidingModeObserver,
     _interpolate_design,
     _linear_model,
-    _weighed_geometry,
+    _onboard_table,
     corner_frequency,
     na_cycle,
     na_cycle_reference,
@@ -525,6 +526,10 @@ def test_a_wrong_start_converges_as_fast_as_the_model_form(vehicle, factor, fast
     assert (settled <= 0.10) == fast, settled
 
 
+NO_Y = np.full(8, np.nan)
+"""No measurement this cycle (the spring rate's identification holds)."""
+
+
 def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     """A trailer group 2 cm low on both sides carries 2·ks·0.02/g more sprung mass: its
     roll-centre coefficient grows by that share of its sprung part, the other groups
@@ -533,7 +538,7 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     g, w = obs.gain_table, obs.m.wheel
     st = np.zeros((N_ST, 8))
     st[YP, 4:6] = -0.02
-    out = _weighed_geometry(st, g, w, 0.01)
+    out = _onboard_table(st, g, w, NO_Y, 0.01, math.nan)
     ax = vehicle.axles[2]
     extra = 2 * ax.ks * 0.02 / vehicle.g
     want = w[4, GEO] + extra * vehicle.h_rc / ax.track_m
@@ -542,14 +547,14 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     np.testing.assert_array_equal(np.delete(out, GEO, axis=1), np.delete(w, GEO, axis=1))
     assert st[WM, 3] == 1.0 and st[WM, 2] == pytest.approx(-0.02)  # started at the level
     st[YP, 4:6] = 0.0  # then a first-order filter of weigh_s: one 10 ms step of 1/1000
-    _weighed_geometry(st, g, w, 0.01)
+    _onboard_table(st, g, w, NO_Y, 0.01, math.nan)
     assert st[WM, 2] == pytest.approx(-0.02 * (1 - 0.01 / NOISE_AWARE.weigh_s))
     st[:] = 0.0
     st[YP, 4:6] = -1.0  # a metre low: absurd, held at twice the sprung mass
-    out = _weighed_geometry(st, g, w, 0.01)
+    out = _onboard_table(st, g, w, NO_Y, 0.01, math.nan)
     assert out[4, GEO] == pytest.approx(w[4, GEO] + ax.sprung_kg * vehicle.h_rc / ax.track_m)
     off = SlidingModeObserver(vehicle, replace(NOISE_AWARE, weigh_s=0.0)).gain_table
-    assert _weighed_geometry(st, off, w, 0.01) is w
+    assert _onboard_table(st, off, w, NO_Y, 0.01, math.nan) is w
 
 
 def test_the_weighing_keeps_the_rollover_band_under_a_wrong_mass(vehicle):
