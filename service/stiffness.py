@@ -46,7 +46,7 @@ HIGHPASS_HZ = 0.2
 """Corner of its first-order high-pass [Hz]."""
 PRIOR_ACCEL = 0.1
 """The prior's reference body bounce [m/s² RMS] ..."""
-PRIOR_S = 1.0
+PRIOR_S = 0.25
 """... and its worth, in seconds of that bounce [s]."""
 MIN_SPEED_M_S = 1.0
 """No identification below this speed [m/s]."""
