@@ -223,7 +223,8 @@ class ObserverGains:
     that scales the roll-centre load transfer by the sprung mass the levels show [s]
     (0: the file's mass; :func:`weighing_table`); stiffness_s: the time constant of
     the onboard identification of the spring rate from the body's heave [s] (0: the
-    file's rates; :mod:`service.stiffness`).
+    file's rates; off without the weighing, whose mass it needs;
+    :mod:`service.stiffness`).
 
     Both: converge_s, time after a reset before the estimate is reported valid
     [s]; max_gap_s: a cycle longer than this [s] restarts the observer from the
@@ -286,6 +287,11 @@ class ObserverGains:
     def noise_aware(self) -> bool:
         """The noise-aware form is configured."""
         return self.form == "noise-aware"
+
+    @property
+    def level_var_m2(self) -> float:
+        """Variance of a level reading: white noise and quantisation (step²/12) [m²]."""
+        return self.level_noise_m**2 + self.level_resolution_m**2 / 12
 
     @property
     def cycle_substeps(self) -> int:
@@ -575,8 +581,7 @@ def _design_model(
     qd = phi @ vl[:N_NA, N_NA:]
     c = np.zeros((N_DOF, N_NA))
     c[:, :N_DOF] = np.eye(N_DOF)
-    level_var = gains.level_noise_m**2 + gains.level_resolution_m**2 / 12
-    r = np.diag([level_var] * N_WHEELS + [gains.heave_noise_m**2, gains.roll_noise_rad**2])
+    r = np.diag([gains.level_var_m2] * N_WHEELS + [gains.heave_noise_m**2, gains.roll_noise_rad**2])
     return phi, (qd + qd.T) / 2, c, r
 
 
@@ -1121,32 +1126,38 @@ def _weighed_mass(st: np.ndarray, g: np.ndarray, c: float) -> float:
 
 @njit(cache=True)
 def _onboard_table(
-    st: np.ndarray, g: np.ndarray, w: np.ndarray, y: np.ndarray, dt: float, speed: float
+    st: np.ndarray,
+    g: np.ndarray,
+    w: np.ndarray,
+    y: np.ndarray,
+    am: float,
+    dt: float,
+    speed: float,
 ) -> np.ndarray:
-    """The wheel table w as the onboard identification sees it, for a cycle of dt [s]
-    with the raw measurement y (8,) and the speed [m/s]: the spring rates scaled by
-    the identified c (:func:`service.stiffness.stiffness_update`, state in st's rows
-    from SID, the weighed sprung mass in its regression), and the weighing of
+    """The wheel table w as the onboard weighing sees it, for a cycle of dt [s] with
+    the raw measurement y (8,), the lateral specific force am [m/s²] and the speed
+    [m/s]: the spring rates scaled by the
+    identified c (:func:`service.stiffness.stiffness_update`, state in st's rows from
+    SID, the weighed sprung mass in its regression), and the weighing of
     :func:`weighing_table`: each axle group's mean level (of the held measurement, st
     row YP) through a first-order filter of weigh_s (started at the first cycle's;
     state in st row WM), the roll-centre coefficient scaled by the sprung mass that
-    level shows (a mass change of c·ks per metre), the ratio held within 0.5 … 2 (w
-    itself when both are off)."""
+    level shows (a mass change of c·(−2·ks/g) per metre), the ratio held within
+    0.5 … 2. w itself when the weighing is off (the identification is then off too:
+    it needs the mass)."""
+    rate = g[NA_W + 1, N_WHEELS]
+    if rate <= 0.0:
+        return w
     sid = np.empty(SID_SIZE)
     for k in range(SID_SIZE):
         sid[k] = st[SID + k // N_DOF, k % N_DOF]
     ms = _weighed_mass(st, g, spring_scale(sid))
-    c = stiffness_update(sid, g[NA_KS : NA_KS + 2], y, dt, speed, ms)
+    c = stiffness_update(sid, g[NA_KS : NA_KS + 2], y, st[WM, :3], am, dt, speed, ms)
     for k in range(SID_SIZE):
         st[SID + k // N_DOF, k % N_DOF] = sid[k]
-    rate = g[NA_W + 1, N_WHEELS]
-    if rate <= 0.0 and c == 1.0:
-        return w
     out = w.copy()
     for i in range(N_WHEELS):
         out[i, KS] = c * w[i, KS]
-    if rate <= 0.0:
-        return out
     a = 1.0 if st[WM, 3] == 0.0 else min(1.0, dt * rate)
     for j in range(3):
         level = 0.5 * (st[YP, 2 * j] + st[YP, 2 * j + 1])
@@ -1212,7 +1223,7 @@ def na_step(
     am_use = am if np.isfinite(am) else am_prev
     fn = out[_FN]
     if n_sub > 0:
-        w = _onboard_table(st, g, w, y, dt, speed)
+        w = _onboard_table(st, g, w, y, am_use, dt, speed)
         if st[V2, 0] <= 0.0:  # first cycle: the middle design
             st[V2, 0] = g[NA_S2, N_GRID // 2]
         block = np.empty((NA_BLOCK, NA_COLS))
@@ -1299,7 +1310,14 @@ class SlidingModeObserver:
                 gains,
                 wheel_offsets(vehicle),
                 weighing_table(vehicle, gains),
-                stiffness_table(vehicle, gains.stiffness_s, gains.design_cycle_s, NA_COLS),
+                stiffness_table(
+                    vehicle,
+                    gains.stiffness_s if gains.weigh_s > 0 else 0.0,
+                    gains.design_cycle_s,
+                    gains.level_var_m2,
+                    gains.heave_noise_m**2,
+                    NA_COLS,
+                ),
             )
             if gains.noise_aware
             else np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])

@@ -15,19 +15,29 @@ a linear regression in measured signals only: the heave z and the six levels q.
 :func:`stiffness_update` forms both sides each cycle (z̈ a centred second difference,
 q̇ a centred first difference, so both are one cycle old), passes the three signals
 through the same 2 Hz low-pass (body bounce, not the sensors' noise) and 0.2 Hz
-high-pass (no level bias or payload offset), started at rest (the spring sum at its
-first value, the derivatives at zero: no step), and keeps the exponentially weighted
-least-squares sums of stiffness_s. The estimate is the regularised solution with the
-prior c = d = 1 worth
-:data:`PRIOR_S` of a body bounce of :data:`PRIOR_ACCEL` (so weak excitation — a
-smooth road, the first seconds — leaves the file's rate), held within 0.5 … 2.
+high-pass (no level bias or payload offset), started with the spring sum's filters at
+rest on its first value and the derivatives' at zero (the first second difference of
+a noisy heave is no value to rest on); the high-pass forgets the spring sum's start
+within :data:`WARM_CYCLES`, after which the exponentially weighted least-squares
+sums of stiffness_s are kept. The estimate is the regularised solution with the
+prior c = d = 1, weighed by the heave sensor's noise (:func:`stiffness_table`: weak
+excitation — a smooth road, the first seconds — leaves the file's rate), held within
+0.5 … 2.
 Only d's regressor is there to keep the damper's part out of c; d is not used.
 
-The chain restarts (filters and differences, not the sums) after a cycle without a
-level or the heave, or one that is not the designed period (± 25 %); it does not run
-below :data:`MIN_SPEED_M_S` or without a speed (at a standstill the levels carry only
-their noise, which would pull c towards zero). The plant's progressive springs cancel
-left against right in the sum and add about 0.3 % at a road's amplitudes.
+A missing reading is filled for up to :data:`MAX_FILL` cycles in a row (a level
+held, the heave extrapolated); the chain restarts (filters and differences, not the
+sums) after more or after a cycle that is not the designed period (± 25 %). The
+sums do not take a cycle (the chain runs on) in a turn (:data:`LATERAL_LIMIT`), with
+a level beyond :data:`LINEAR_RANGE_M` of its group's mean, below
+:data:`MIN_SPEED_M_S` or without a speed (at a standstill the levels carry only their
+noise, which would pull c towards zero). Nothing runs without the onboard weighing
+(the regression's mass: with the file's, a mass 20 % off reads as springs 20 % off).
+Not modelled: progressive springs (their cubic term adds about 1 % at a class C
+road's 10 mm; heave stiffens as the body rolls, hence the lateral limit) and
+asymmetric dampers (their |q̇| part lines up with q over a few seconds: c ≈ 0.85 in
+the first 1.5 s of a lane-change with the right file, before the prior; ≈ 1.0 after
+10 s); one scale for all axles.
 """
 
 from __future__ import annotations
@@ -36,7 +46,7 @@ import math
 
 import numpy as np
 from numba import njit
-from scipy.signal import butter
+from scipy.signal import butter, lfilter
 
 from service.params import N_WHEELS, Vehicle
 
@@ -44,48 +54,94 @@ LOWPASS_HZ = 2.0
 """Corner of the regression's low-pass (2nd-order Butterworth) [Hz]."""
 HIGHPASS_HZ = 0.2
 """Corner of its first-order high-pass [Hz]."""
-PRIOR_ACCEL = 0.1
-"""The prior's reference body bounce [m/s² RMS] ..."""
-PRIOR_S = 0.25
-"""... and its worth, in seconds of that bounce [s]."""
+PRIOR_SIGMA = 0.1
+"""The prior: the file's spring rates are right to this fraction (one σ) [-]."""
 MIN_SPEED_M_S = 1.0
 """No identification below this speed [m/s]."""
-WARM_CYCLES = 100
-"""Cycles of a (re)started chain before it adds to the sums (the filters settle)."""
+LATERAL_LIMIT = 1.5
+"""No identification while the lateral specific force exceeds this [m/s²]: in a turn
+the body rolls on progressive springs, whose cubic term does not cancel left against
+right (heave stiffens as the body rolls; the scale rose to 1.08 through the
+ramp-turn and 1.2 at the j-turn's lift-off without this)."""
+LINEAR_RANGE_M = 0.05
+"""Nor while a level is further than this from its axle group's mean [m]: the stops
+(not in the file) are near (the default vehicle's bump gaps: 70–80 mm)."""
+WARM_CYCLES = 400
+"""Cycles of a (re)started chain before it adds to the sums: the high-pass (τ 0.8 s)
+has forgotten the spring sum's start to 1 % (with 100, 29 % of it was left: 1.12 for
+1.25 after 3 s on an exact law)."""
+MAX_FILL = 2
+"""Cycles in a row with a reading missing that are filled (a level held, the heave
+extrapolated) before the chain restarts: CAN.md's random frame losses would
+otherwise restart it every few dozen cycles."""
 SCALE_LIMITS = (0.5, 2.0)
 """The spring scale is held within these [-]."""
 
 # Entries of the identifier's state (SID_SIZE,): cycles since the chain started, the
-# two previous heaves [m], the two previous damper sums Σ cs·q [N·s/m·m] and the
+# two previous heaves [m], the two previous damper sums Σ cs·q [N] (times 1 s) and the
 # previous spring sum Σ ks·q [N], the low-pass (2 each) and high-pass (input, output)
-# states of the three signals, the sums S11, S12, S22, B1, B2, and c − 1.
+# states of the three signals, the sums S11, S12, S22, B1, B2 [N²], c − 1, the cycles
+# filled in a row and the levels last used (6,) [m].
 N_RUN, Z1, Z2, C1, C2, K1 = range(6)
-LP0, HP0, SUMS, DC = 6, 12, 18, 23
-SID_SIZE = 24
+LP0, HP0, SUMS, DC, FILLED, QH = 6, 12, 18, 23, 24, 25
+SID_SIZE = QH + N_WHEELS
 # Entries of the identifier's table: row 0 the low-pass b0, b1, b2, a1, a2, the
-# high-pass coefficient, 1/stiffness_s [1/s] (0: off), the prior's weight W0 [N²] and
-# the designed period [s]; row 1 ks_i [N/m] (0..5) and cs_i [N·s/m] (6..11).
-T_B, T_A, T_HP, T_RATE, T_W0, T_DT = 0, 3, 5, 6, 7, 8
+# high-pass coefficient, 1/stiffness_s [1/s] (0: off), the prior's weight W0 [N²], the
+# designed period [s] and the level noise's part of the sums S11, S12, S22 [N², N²,
+# N²]; row 1 ks_i [N/m] (0..5) and cs_i [N·s/m] (6..11).
+T_B, T_A, T_HP, T_RATE, T_W0, T_DT, T_NOISE = 0, 3, 5, 6, 7, 8, 9
+_IMPULSE_S = 30.0
+"""Length of the filters' impulse responses summed for the noise's part [s]."""
 
 
-def stiffness_table(vehicle: Vehicle, stiffness_s: float, cycle_s: float, cols: int) -> np.ndarray:
+def stiffness_table(
+    vehicle: Vehicle,
+    stiffness_s: float,
+    cycle_s: float,
+    level_var_m2: float,
+    heave_var_m2: float,
+    cols: int,
+) -> np.ndarray:
     """The identifier's rows (2, cols ≥ 12) for the file's vehicle, the time constant
-    stiffness_s [s] (0: off) and the sample period cycle_s [s]."""
+    stiffness_s [s] (0: off), the sample period cycle_s [s] and the variances of a
+    level reading (white noise and quantisation) and of the heave's [m²].
+
+    The noise in the levels is in both regressors, so its part of their sums would
+    pull the scale towards zero where the road excites little (errors in variables:
+    c ≈ 0.8 before a j-turn's smooth road); its expected part, from the filters'
+    impulse responses, is taken off (bias-compensated least squares). The heave's
+    noise, through the second difference and the filters, is the regression's error
+    σ_r; the prior's weight is σ_r²/(n·PRIOR_SIGMA²), n = 4·LOWPASS_HZ·stiffness_s
+    the independent samples in the sums' memory (2·stiffness_s long, at the band's
+    Nyquist rate), so that the estimate leaves the file's
+    rate only as far as the data are sure (on a smooth road ±9 % without it)."""
     t = np.zeros((2, cols))
     b, a = butter(2, LOWPASS_HZ, fs=1.0 / cycle_s)
     t[0, T_B : T_B + 3] = b
     t[0, T_A : T_A + 2] = a[1:]
     tau_h = 1.0 / (2.0 * math.pi * HIGHPASS_HZ)
-    t[0, T_HP] = tau_h / (tau_h + cycle_s)
-    if stiffness_s > 0:
-        t[0, T_RATE] = 1.0 / stiffness_s
-        ms = sum(ax.sprung_kg for ax in vehicle.axles)
-        t[0, T_W0] = (PRIOR_ACCEL * ms) ** 2 * PRIOR_S / stiffness_s
+    alpha = tau_h / (tau_h + cycle_s)
+    t[0, T_HP] = alpha
     t[0, T_DT] = cycle_s
     for j, ax in enumerate(vehicle.axles):
         for i in (2 * j, 2 * j + 1):
             t[1, i] = ax.ks
             t[1, N_WHEELS + i] = ax.cs
+    impulse = np.zeros(round(_IMPULSE_S / cycle_s))
+    impulse[0] = 1.0
+    h = lfilter([alpha, -alpha], [1.0, -alpha], lfilter(b, a, impulse))
+    hk = np.concatenate([[0.0], h[:-1]])  # the spring sum enters a cycle late
+    hc = (h - np.concatenate([[0.0, 0.0], h[:-2]])) / (2.0 * cycle_s)
+    ks, cs = t[1, :N_WHEELS], t[1, N_WHEELS : 2 * N_WHEELS]
+    t[0, T_NOISE] = level_var_m2 * ks @ ks * hk @ hk
+    t[0, T_NOISE + 1] = level_var_m2 * ks @ cs * hk @ hc
+    t[0, T_NOISE + 2] = level_var_m2 * cs @ cs * hc @ hc
+    if stiffness_s > 0:
+        t[0, T_RATE] = 1.0 / stiffness_s
+        ms = sum(ax.sprung_kg for ax in vehicle.axles)
+        hz = (h - 2.0 * hk + np.concatenate([[0.0, 0.0], h[:-2]])) / cycle_s**2
+        sigma_r2 = heave_var_m2 * ms**2 * hz @ hz
+        t[0, T_W0] = sigma_r2 / (4.0 * LOWPASS_HZ * stiffness_s * PRIOR_SIGMA**2)
     return t
 
 
@@ -118,27 +174,48 @@ def spring_scale(sid: np.ndarray) -> float:
 
 @njit(cache=True)
 def stiffness_update(
-    sid: np.ndarray, tab: np.ndarray, y: np.ndarray, dt: float, speed: float, ms: float
+    sid: np.ndarray,
+    tab: np.ndarray,
+    y: np.ndarray,
+    ref: np.ndarray,
+    am: float,
+    dt: float,
+    speed: float,
+    ms: float,
 ) -> float:
     """One cycle of dt [s] with the measurement y (8,) [m, m, rad] (raw: NaN where
-    missing), the vehicle speed [m/s] and the sprung mass ms [kg] (weighed); state sid
+    missing), each axle group's mean level ref (3,) [m], the lateral specific force am
+    [m/s²], the vehicle speed [m/s] and the sprung mass ms [kg] (weighed); state sid
     (SID_SIZE,) updated in place; returns the spring scale c [-]."""
     if tab[0, T_RATE] <= 0.0:
         return 1.0
     period = tab[0, T_DT]
-    ok = math.isfinite(speed) and speed >= MIN_SPEED_M_S and abs(dt - period) <= 0.25 * period
-    for j in range(N_WHEELS + 1):
-        if not math.isfinite(y[j]):
-            ok = False
-    if not ok:
+    n = sid[N_RUN]
+    chain = abs(dt - period) <= 0.25 * period
+    use = math.isfinite(speed) and speed >= MIN_SPEED_M_S and abs(am) <= LATERAL_LIMIT
+    missing = False
+    q = np.empty(N_WHEELS)
+    for j in range(N_WHEELS):
+        q[j] = y[j] if math.isfinite(y[j]) else sid[QH + j]
+        missing = missing or not math.isfinite(y[j])
+        if abs(q[j] - ref[j // 2]) > LINEAR_RANGE_M:
+            use = False
+    z = y[N_WHEELS]
+    if not math.isfinite(z):
+        missing = True
+        z = 2.0 * sid[Z1] - sid[Z2]
+    if missing and (n < 2 or sid[FILLED] >= MAX_FILL):
+        chain = False
+    if not chain:
         sid[N_RUN] = 0.0
+        sid[FILLED] = 0.0
         return spring_scale(sid)
+    sid[FILLED] = sid[FILLED] + 1.0 if missing else 0.0
     pk, pc = 0.0, 0.0
     for i in range(N_WHEELS):
-        pk += tab[1, i] * y[i]
-        pc += tab[1, N_WHEELS + i] * y[i]
-    z = y[N_WHEELS]
-    n = sid[N_RUN]
+        pk += tab[1, i] * q[i]
+        pc += tab[1, N_WHEELS + i] * q[i]
+        sid[QH + i] = q[i]
     if n >= 2:
         rz = ms * (z - 2.0 * sid[Z1] + sid[Z2]) / (period * period)
         rk = -sid[K1]
@@ -150,7 +227,7 @@ def stiffness_update(
         fz = _filter(sid, 0, tab, rz)
         fk = _filter(sid, 1, tab, rk)
         fc = _filter(sid, 2, tab, rc)
-        if n >= WARM_CYCLES:
+        if use and n >= WARM_CYCLES:
             a = min(1.0, dt * tab[0, T_RATE])
             s = SUMS
             sid[s] += a * (fk * fk - sid[s])
@@ -158,8 +235,10 @@ def stiffness_update(
             sid[s + 2] += a * (fc * fc - sid[s + 2])
             sid[s + 3] += a * (fk * fz - sid[s + 3])
             sid[s + 4] += a * (fc * fz - sid[s + 4])
-            w0 = tab[0, T_W0]
-            a11, a12, a22 = sid[s] + w0, sid[s + 1], sid[s + 2] + w0
+            w0, nz = tab[0, T_W0], T_NOISE
+            a11 = max(sid[s] - tab[0, nz], 0.0) + w0
+            a22 = max(sid[s + 2] - tab[0, nz + 2], 0.0) + w0
+            a12 = sid[s + 1] - tab[0, nz + 1]
             r1, r2 = sid[s + 3] + w0, sid[s + 4] + w0
             c = (r1 * a22 - a12 * r2) / (a11 * a22 - a12 * a12)
             sid[DC] = min(SCALE_LIMITS[1], max(SCALE_LIMITS[0], c)) - 1.0

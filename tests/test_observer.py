@@ -538,7 +538,7 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     g, w = obs.gain_table, obs.m.wheel
     st = np.zeros((N_ST, 8))
     st[YP, 4:6] = -0.02
-    out = _onboard_table(st, g, w, NO_Y, 0.01, math.nan)
+    out = _onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
     ax = vehicle.axles[2]
     extra = 2 * ax.ks * 0.02 / vehicle.g
     want = w[4, GEO] + extra * vehicle.h_rc / ax.track_m
@@ -547,14 +547,14 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     np.testing.assert_array_equal(np.delete(out, GEO, axis=1), np.delete(w, GEO, axis=1))
     assert st[WM, 3] == 1.0 and st[WM, 2] == pytest.approx(-0.02)  # started at the level
     st[YP, 4:6] = 0.0  # then a first-order filter of weigh_s: one 10 ms step of 1/1000
-    _onboard_table(st, g, w, NO_Y, 0.01, math.nan)
+    _onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
     assert st[WM, 2] == pytest.approx(-0.02 * (1 - 0.01 / NOISE_AWARE.weigh_s))
     st[:] = 0.0
     st[YP, 4:6] = -1.0  # a metre low: absurd, held at twice the sprung mass
-    out = _onboard_table(st, g, w, NO_Y, 0.01, math.nan)
+    out = _onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
     assert out[4, GEO] == pytest.approx(w[4, GEO] + ax.sprung_kg * vehicle.h_rc / ax.track_m)
     off = SlidingModeObserver(vehicle, replace(NOISE_AWARE, weigh_s=0.0)).gain_table
-    assert _onboard_table(st, off, w, NO_Y, 0.01, math.nan) is w
+    assert _onboard_table(st, off, w, NO_Y, 0.0, 0.01, math.nan) is w
 
 
 def test_the_weighing_keeps_the_rollover_band_under_a_wrong_mass(vehicle):

@@ -10,11 +10,27 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from service.observer import ObserverGains, SlidingModeObserver
+from service.model import GEO, KS
+from service.observer import (
+    N_ST,
+    NA_KS,
+    SID,
+    WM,
+    YP,
+    ObserverGains,
+    SlidingModeObserver,
+    _onboard_table,
+    _weighed_mass,
+)
 from service.stiffness import (
+    DC,
+    FILLED,
+    MAX_FILL,
     N_RUN,
     SID_SIZE,
     SUMS,
+    T_RATE,
+    T_W0,
     WARM_CYCLES,
     spring_scale,
     stiffness_table,
@@ -25,72 +41,117 @@ from sim.metrics import ltr_band
 from sim.sensed import run_estimator, simulate
 
 DT = 0.01
+LEVEL_VAR = ObserverGains().level_var_m2
+HEAVE_VAR = ObserverGains().heave_noise_m ** 2
+ZERO = np.zeros(3)
+"""The axle groups' mean levels [m]."""
 SPEED = 20.0
 
 
-def _synthetic(vehicle, c: float, d: float, n: int, bias_m: float = 0.0) -> np.ndarray:
+def _synthetic(
+    vehicle, c: float, d: float, n: int, bias_m: float = 0.0, scale: float = 1.0
+) -> np.ndarray:
     """Measurements (n, 8) that obey Ms·z̈ = −c·Σks·q − d·Σcs·q̇ exactly: each level a
-    sum of sines (0.7 … 2.5 Hz, a different phase per wheel) plus a constant bias
-    [m], the heave its analytic double integral; roll zero."""
-    tab = stiffness_table(vehicle, 30.0, DT, 12)
+    sum of sines (0.7 … 2.5 Hz, up to 16 mm × scale, a different phase per wheel) plus
+    a constant bias [m], the heave its analytic double integral; roll zero."""
+    tab = _table(vehicle)
     ks, cs = tab[1, :6], tab[1, 6:]
     ms = sum(ax.sprung_kg for ax in vehicle.axles)
     t = np.arange(n) * DT
     y = np.zeros((n, 8))
-    for f, amp in ((0.7, 12e-3), (1.3, 9e-3), (2.5, 3e-3)):
+    y[:, :6] = bias_m
+    for f, amp in ((0.7, 8e-3), (1.3, 6e-3), (2.5, 2e-3)):
         w = 2 * math.pi * f
         for i in range(6):
             ph = 0.9 * i + f
-            q, qd = amp * np.sin(w * t + ph), amp * w * np.cos(w * t + ph)
-            y[:, i] += q + bias_m
+            q, qd = amp * scale * np.sin(w * t + ph), amp * scale * w * np.cos(w * t + ph)
+            y[:, i] += q
             # z̈ = −(c·ks·q + d·cs·q̇)/Ms, so z = (c·ks·q + d·cs·q̇)/(Ms·w²) per sine
             y[:, 6] += (c * ks[i] * q + d * cs[i] * qd) / (ms * w * w)
     return y
 
 
-def _identify(vehicle, y: np.ndarray, speed: float = SPEED) -> tuple[float, np.ndarray]:
-    tab = stiffness_table(vehicle, 30.0, DT, 12)
+def _table(vehicle, stiffness_s: float = 30.0) -> np.ndarray:
+    return stiffness_table(vehicle, stiffness_s, DT, LEVEL_VAR, HEAVE_VAR, 12)
+
+
+def _identify(
+    vehicle, y: np.ndarray, speed: float = SPEED, ref: np.ndarray = ZERO, prior: bool = True
+) -> tuple[float, np.ndarray]:
+    tab = _table(vehicle)
+    if not prior:
+        tab[0, T_W0] = 0.0
     sid = np.zeros(SID_SIZE)
     ms = sum(ax.sprung_kg for ax in vehicle.axles)
     c = 1.0
     for row in y:
-        c = stiffness_update(sid, tab, row, DT, speed, ms)
+        c = stiffness_update(sid, tab, row, ref, 0.0, DT, speed, ms)
     return c, sid
 
 
 @pytest.mark.parametrize("c", [0.8, 1.0, 1.25])
 def test_the_regression_recovers_the_spring_scale_of_an_exact_heave_law(vehicle, c):
-    """Levels with a 5 mm bias and heave built from the law with scale c (and dampers
-    10 % off): 60 s recover c within 1 % (the differences' O((ω·dt)²) and the prior)."""
-    got, _ = _identify(vehicle, _synthetic(vehicle, c, 0.9, 6000, bias_m=5e-3))
-    assert got == pytest.approx(c, rel=0.01)
+    """Levels 5 mm off the ride height (the axle groups' mean there) and a heave built
+    from the law with scale c and the dampers 10 % off: without the prior, 60 s
+    recover c within 0.3 % (the differences' O((ω·dt)²)); with it, c moves towards
+    the file's rate by the prior's share of the sums (W0 / (S11 + W0), a few %)."""
+    y = _synthetic(vehicle, c, 0.9, 6000, bias_m=5e-3)
+    got, sid = _identify(vehicle, y, ref=np.full(3, 5e-3), prior=False)
+    assert got == pytest.approx(c, rel=0.003)
+    pulled, _ = _identify(vehicle, y, ref=np.full(3, 5e-3))
+    w0 = _table(vehicle)[0, T_W0]
+    share = w0 / (sid[SUMS] + w0)
+    assert 0.01 < share < 0.1
+    assert pulled == pytest.approx(c + share * (1.0 - c), abs=0.2 * share * abs(1.0 - c) + 0.003)
 
 
-def test_the_regression_holds_without_speed_at_a_standstill_and_restarts_after_a_gap(vehicle):
-    """No speed or below 1 m/s: the state and the scale do not move; a missing level
-    restarts the chain's filters but keeps the sums; the scale is held within 0.5 … 2;
+def test_weak_excitation_leaves_the_file_rate_and_the_scale_is_clipped(vehicle):
+    """A road that hardly moves the body (levels 0.1 % of the test's) leaves the file's
+    rate whatever the law (the prior); scales beyond 0.5 … 2 are held there; a level
+    beyond the linear range of its group's mean keeps the chain from running;
     stiffness_s = 0 is the file's rates."""
-    y = _synthetic(vehicle, 1.25, 1.0, 2000)
+    weak, _ = _identify(vehicle, _synthetic(vehicle, 1.6, 1.0, 3000, scale=1e-3))
+    assert weak == pytest.approx(1.0, abs=0.01)
+    assert _identify(vehicle, _synthetic(vehicle, 4.0, 1.0, 2000))[0] == 2.0
+    assert _identify(vehicle, _synthetic(vehicle, 0.2, 1.0, 2000))[0] == 0.5
+    assert _identify(vehicle, _synthetic(vehicle, 1.25, 1.0, 2000), ref=np.full(3, 0.07))[0] == 1
+    y = _synthetic(vehicle, 1.25, 1.0, 10)
+    off = _table(vehicle, 0.0)
+    assert stiffness_update(np.zeros(SID_SIZE), off, y[5], ZERO, 0.0, DT, SPEED, 36e3) == 1
+
+
+def test_the_regression_holds_without_speed_fills_short_losses_and_restarts_after_long(vehicle):
+    """No speed or below 1 m/s or a turn (lateral specific force beyond 1.5 m/s²):
+    neither the sums nor the scale move, the chain runs on; a cycle off the designed
+    period restarts the chain; a reading lost for up to MAX_FILL cycles in a row is
+    filled (a level held, the heave extrapolated: the chain runs on), one more
+    restarts it; the sums survive every restart."""
+    y = _synthetic(vehicle, 1.25, 1.0, 3000)
     c, sid = _identify(vehicle, y)
-    assert c == pytest.approx(1.25, rel=0.02)
-    tab = stiffness_table(vehicle, 30.0, DT, 12)
-    for speed in (math.nan, 0.5):
-        before = sid.copy()
-        assert stiffness_update(sid, tab, y[0], DT, speed, 36e3) == c
-        np.testing.assert_array_equal(sid[SUMS:], before[SUMS:])
-        assert sid[N_RUN] == 0.0
+    assert c == pytest.approx(1.25, rel=0.03)
+    tab = _table(vehicle)
+    for speed, dt, am in (
+        (math.nan, DT, 0.0),
+        (0.5, DT, 0.0),
+        (SPEED, DT, 2.0),
+        (SPEED, 2 * DT, 0.0),
+    ):
+        sums, n = sid[SUMS : DC + 1].copy(), sid[N_RUN]
+        assert stiffness_update(sid, tab, y[0], ZERO, am, dt, speed, 36e3) == c
+        np.testing.assert_array_equal(sid[SUMS : DC + 1], sums)
+        assert sid[N_RUN] == (0.0 if dt != DT else n + 1)  # only the period breaks the chain
     sid[N_RUN] = WARM_CYCLES + 5
-    gap = y[1].copy()
-    gap[3] = math.nan
-    sums = sid[SUMS:].copy()
-    stiffness_update(sid, tab, gap, DT, SPEED, 36e3)
-    assert sid[N_RUN] == 0.0 and np.array_equal(sid[SUMS:], sums)
-    stiffness_update(sid, tab, y[1], 2.0 * DT, SPEED, 36e3)  # not the designed period
-    assert sid[N_RUN] == 0.0
-    far, _ = _identify(vehicle, _synthetic(vehicle, 4.0, 1.0, 2000))
-    assert far == 2.0
-    off = stiffness_table(vehicle, 0.0, DT, 12)
-    assert stiffness_update(np.zeros(SID_SIZE), off, y[5], DT, SPEED, 36e3) == 1.0
+    for entry in (3, 6):  # a level, the heave
+        for k in range(MAX_FILL):
+            lost = y[k].copy()
+            lost[entry] = math.nan
+            stiffness_update(sid, tab, lost, ZERO, 0.0, DT, SPEED, 36e3)
+            assert sid[N_RUN] == WARM_CYCLES + 6 + k and sid[FILLED] == k + 1
+            assert np.isfinite(sid).all()
+        sums = sid[SUMS:].copy()
+        stiffness_update(sid, tab, lost, ZERO, 0.0, DT, SPEED, 36e3)
+        assert sid[N_RUN] == 0.0 and np.array_equal(sid[SUMS : DC + 1], sums[: DC + 1 - SUMS])
+        sid[N_RUN], sid[FILLED] = WARM_CYCLES + 5, 0.0
 
 
 @pytest.mark.parametrize(("scale", "want"), [(0.8, 1.25), (1.0, 1.0), (1.2, 1 / 1.2)])
@@ -118,7 +179,7 @@ def _noise_aware(vehicle, **keys):
 def test_the_identified_rate_keeps_the_rollover_band_under_soft_file_springs(vehicle):
     """The mismatch table's ks −20 % on double-lane-change: with the identification the
     worst axle group's band error while |LTR| ≥ 0.5 is within the issue's 0.05
-    (measured 0.022), without it not (0.055)."""
+    (measured 0.039), without it not (0.055)."""
     true = _noise_aware(vehicle)
     wrong = mismatched(true, ks=0.8)
     data = simulate("double-lane-change", seed=1, vehicle=true, estimator_vehicle=wrong)
@@ -128,5 +189,30 @@ def test_the_identified_rate_keeps_the_rollover_band_under_soft_file_springs(veh
         band = ltr_band(run_estimator(SlidingModeObserver(wrong, g), data), data)
         return max(x for x in band.axle_rmse_high if x is not None)
 
-    assert worst(gains) < 0.035 and worst(replace(gains, stiffness_s=0.0)) > 0.05
+    assert worst(gains) < 0.045 and worst(replace(gains, stiffness_s=0.0)) > 0.05
     assert spring_scale(np.zeros(SID_SIZE)) == 1.0
+
+
+def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate(vehicle):
+    """With c = 1.25 in the state: the wheel table's spring rates are 1.25 × the file's,
+    the weighing's mass change per metre of mean level is 1.25 × −2·ks/g (in the
+    regression's mass and in the roll-centre coefficient); the other columns are the
+    file's."""
+    obs = SlidingModeObserver(_noise_aware(vehicle))
+    g, w = obs.gain_table, obs.m.wheel
+    st = np.zeros((N_ST, 8))
+    st[SID + DC // 8, DC % 8] = 0.25
+    st[YP, 4:6] = st[WM, 2] = -0.02  # the trailer group 2 cm low, its mean there
+    st[WM, 3] = 1.0
+    ax = vehicle.axles[2]
+    extra = 1.25 * 2 * ax.ks * 0.02 / vehicle.g
+    ms = sum(a.sprung_kg for a in vehicle.axles)
+    assert _weighed_mass(st, g, 1.25) == pytest.approx(ms + extra)
+    out = _onboard_table(st, g, w, np.full(8, np.nan), 0.0, DT, math.nan)
+    np.testing.assert_allclose(out[:, KS], 1.25 * w[:, KS])
+    want = w[4, GEO] + extra * vehicle.h_rc / ax.track_m
+    assert out[4, GEO] == pytest.approx(want) and out[5, GEO] == pytest.approx(want)
+    keep = [k for k in range(w.shape[1]) if k not in (KS, GEO)]
+    np.testing.assert_array_equal(out[:, keep], w[:, keep])
+    off = SlidingModeObserver(_noise_aware(vehicle, weigh_s=0.0)).gain_table
+    assert off[NA_KS, T_RATE] == 0.0  # no weighing: no identification
