@@ -14,7 +14,7 @@ scale c on the springs and d on the dampers,
 a linear regression in measured signals only: the heave z and the six levels q.
 :func:`stiffness_update` forms both sides each cycle (z̈ a centred second difference,
 q̇ a centred first difference, so both are one cycle old), passes the three signals
-through the same 2 Hz low-pass (body bounce, not the sensors' noise) and 0.2 Hz
+through the same 2 Hz low-pass (body bounce, not the sensors' noise) and 0.5 Hz
 high-pass (no level bias or payload offset), started with the spring sum's filters at
 rest on its first value and the derivatives' at zero (the first second difference of
 a noisy heave is no value to rest on); the high-pass forgets the spring sum's start
@@ -22,17 +22,18 @@ within :data:`WARM_CYCLES`, after which the exponentially weighted least-squares
 sums of stiffness_s are kept. The estimate is the regularised solution with the
 prior c = d = 1, weighed by the heave sensor's noise (:func:`stiffness_table`: weak
 excitation — a smooth road, the first seconds — leaves the file's rate), held within
-0.5 … 2.
+0.5 … 2, and used less a dead band (:data:`DEADBAND`).
 Only d's regressor is there to keep the damper's part out of c; d is not used.
 
 A missing reading is filled for up to :data:`MAX_FILL` cycles in a row (a level
 held, the heave extrapolated); the chain restarts (filters and differences, not the
 sums) after more or after a cycle that is not the designed period (± 25 %). The
-sums do not take a cycle (the chain runs on) in a turn (:data:`LATERAL_LIMIT`), with
-a level beyond :data:`LINEAR_RANGE_M` of its group's mean, below
-:data:`MIN_SPEED_M_S` or without a speed (at a standstill the levels carry only their
-noise, which would pull c towards zero). Nothing runs without the onboard weighing
-(the regression's mass: with the file's, a mass 20 % off reads as springs 20 % off).
+sums do not take a cycle (the chain runs on), nor :data:`SETTLE_CYCLES` after, in a
+turn (:data:`LATERAL_LIMIT`), with a level beyond :data:`LINEAR_RANGE_M` of its
+group's mean, below :data:`MIN_SPEED_M_S` or without a speed (at a standstill the
+levels carry only their noise, which would pull c towards zero). Nothing runs without
+the onboard weighing (the regression's mass: with the file's, a mass 20 % off reads
+as springs 20 % off).
 Not modelled: progressive springs (their cubic term adds about 1 % at a class C
 road's 10 mm; heave stiffens as the body rolls, hence the lateral limit) and
 asymmetric dampers (their |q̇| part lines up with q over a few seconds: c ≈ 0.85 in
@@ -52,28 +53,40 @@ from service.params import N_WHEELS, Vehicle
 
 LOWPASS_HZ = 2.0
 """Corner of the regression's low-pass (2nd-order Butterworth) [Hz]."""
-HIGHPASS_HZ = 0.2
+HIGHPASS_HZ = 0.5
 """Corner of its first-order high-pass [Hz]."""
 PRIOR_SIGMA = 0.1
 """The prior: the file's spring rates are right to this fraction (one σ) [-]."""
 MIN_SPEED_M_S = 1.0
 """No identification below this speed [m/s]."""
-LATERAL_LIMIT = 1.5
+LATERAL_LIMIT = 2.5
 """No identification while the lateral specific force exceeds this [m/s²]: in a turn
 the body rolls on progressive springs, whose cubic term does not cancel left against
 right (heave stiffens as the body rolls; the scale rose to 1.08 through the
-ramp-turn and 1.2 at the j-turn's lift-off without this)."""
+ramp-turn and 1.2 at the j-turn's lift-off without this; about +2 % up to this
+limit, inside :data:`DEADBAND`)."""
 LINEAR_RANGE_M = 0.05
 """Nor while a level is further than this from its axle group's mean [m]: the stops
 (not in the file) are near (the default vehicle's bump gaps: 70–80 mm)."""
-WARM_CYCLES = 400
-"""Cycles of a (re)started chain before it adds to the sums: the high-pass (τ 0.8 s)
-has forgotten the spring sum's start to 1 % (with 100, 29 % of it was left: 1.12 for
-1.25 after 3 s on an exact law)."""
+WARM_CYCLES = 150
+"""Cycles of a (re)started chain before it adds to the sums: the high-pass (τ 0.32 s)
+has forgotten the spring sum's start to 1 % (with a 0.2 Hz high-pass and 100 cycles,
+29 % of it was left: 1.12 for 1.25 after 3 s on an exact law; a start late enough to
+miss a double-lane-change's first turn with 400)."""
+SETTLE_CYCLES = 100
+"""Cycles in a row the sums must have been open before they take one: the filters
+still hold what closed them (a turn's roll: the fishhook's reversal put c at 0.95
+in an instant without this)."""
 MAX_FILL = 2
 """Cycles in a row with a reading missing that are filled (a level held, the heave
 extrapolated) before the chain restarts: CAN.md's random frame losses would
 otherwise restart it every few dozen cycles."""
+DEADBAND = 0.03
+"""Deviations of the identified scale from 1 up to this are not used, larger ones less
+this [-]: with the file right the identification scatters by ±3 % over a manoeuvre's
+10–20 s (0.989 … 1.031 over eight runs of the suite: the heave law's unmodelled
+parts, not the sensors' noise), and at |LTR| ≥ 0.5 1 % of spring rate is ≈ 0.002 of
+band error (ramp-turn seed 1: 0.0149 with the file's rate, 0.0168 with 0.989)."""
 SCALE_LIMITS = (0.5, 2.0)
 """The spring scale is held within these [-]."""
 
@@ -81,10 +94,11 @@ SCALE_LIMITS = (0.5, 2.0)
 # two previous heaves [m], the two previous damper sums Σ cs·q [N] (times 1 s) and the
 # previous spring sum Σ ks·q [N], the low-pass (2 each) and high-pass (input, output)
 # states of the three signals, the sums S11, S12, S22, B1, B2 [N²], c − 1, the cycles
-# filled in a row and the levels last used (6,) [m].
+# filled in a row, the levels last used (6,) [m] and the cycles the sums have been
+# open in a row.
 N_RUN, Z1, Z2, C1, C2, K1 = range(6)
-LP0, HP0, SUMS, DC, FILLED, QH = 6, 12, 18, 23, 24, 25
-SID_SIZE = QH + N_WHEELS
+LP0, HP0, SUMS, DC, FILLED, QH, OPEN = 6, 12, 18, 23, 24, 25, 31
+SID_SIZE = OPEN + 1
 # Entries of the identifier's table: row 0 the low-pass b0, b1, b2, a1, a2, the
 # high-pass coefficient, 1/stiffness_s [1/s] (0: off), the prior's weight W0 [N²], the
 # designed period [s] and the level noise's part of the sums S11, S12, S22 [N², N²,
@@ -168,8 +182,10 @@ def _settle(v: np.ndarray, k: int, tab: np.ndarray, x: float) -> None:
 
 @njit(cache=True)
 def spring_scale(sid: np.ndarray) -> float:
-    """The identified scale c on the file's spring rates [-] (1 until identified)."""
-    return 1.0 + sid[DC]
+    """The scale c on the file's spring rates [-] that the observer uses: the
+    identified one shrunk towards 1 by :data:`DEADBAND` (1 until identified)."""
+    d = sid[DC]
+    return 1.0 + (d - DEADBAND if d > DEADBAND else (d + DEADBAND if d < -DEADBAND else 0.0))
 
 
 @njit(cache=True)
@@ -227,7 +243,8 @@ def stiffness_update(
         fz = _filter(sid, 0, tab, rz)
         fk = _filter(sid, 1, tab, rk)
         fc = _filter(sid, 2, tab, rc)
-        if use and n >= WARM_CYCLES:
+        sid[OPEN] = sid[OPEN] + 1.0 if use else 0.0
+        if sid[OPEN] > SETTLE_CYCLES and n >= WARM_CYCLES:
             a = min(1.0, dt * tab[0, T_RATE])
             s = SUMS
             sid[s] += a * (fk * fk - sid[s])

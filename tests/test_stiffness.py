@@ -24,6 +24,7 @@ from service.observer import (
 )
 from service.stiffness import (
     DC,
+    DEADBAND,
     FILLED,
     MAX_FILL,
     N_RUN,
@@ -83,10 +84,11 @@ def _identify(
         tab[0, T_W0] = 0.0
     sid = np.zeros(SID_SIZE)
     ms = sum(ax.sprung_kg for ax in vehicle.axles)
-    c = 1.0
+    used = 1.0
     for row in y:
-        c = stiffness_update(sid, tab, row, ref, 0.0, DT, speed, ms)
-    return c, sid
+        used = stiffness_update(sid, tab, row, ref, 0.0, DT, speed, ms)
+    assert used == spring_scale(sid)
+    return 1.0 + sid[DC], sid  # the identified scale, before the dead band
 
 
 @pytest.mark.parametrize("c", [0.8, 1.0, 1.25])
@@ -137,7 +139,8 @@ def test_the_regression_holds_without_speed_fills_short_losses_and_restarts_afte
         (SPEED, 2 * DT, 0.0),
     ):
         sums, n = sid[SUMS : DC + 1].copy(), sid[N_RUN]
-        assert stiffness_update(sid, tab, y[0], ZERO, am, dt, speed, 36e3) == c
+        assert stiffness_update(sid, tab, y[0], ZERO, am, dt, speed, 36e3) == spring_scale(sid)
+        assert 1.0 + sid[DC] == c
         np.testing.assert_array_equal(sid[SUMS : DC + 1], sums)
         assert sid[N_RUN] == (0.0 if dt != DT else n + 1)  # only the period breaks the chain
     sid[N_RUN] = WARM_CYCLES + 5
@@ -157,8 +160,9 @@ def test_the_regression_holds_without_speed_fills_short_losses_and_restarts_afte
 @pytest.mark.parametrize(("scale", "want"), [(0.8, 1.25), (1.0, 1.0), (1.2, 1 / 1.2)])
 def test_the_observer_identifies_the_plant_spring_rate_on_a_rough_road(vehicle, scale, want):
     """The observer's file with every ks scaled, the plant at the true rates, CAN.md's
-    sensor noise: after 20 s of class C road at 80 km/h the identified scale is the
-    plant's over the file's within 3 % (measured 1.24, 0.99, 0.83)."""
+    sensor noise: after 20 s of class C road at 80 km/h the scale in use is the
+    plant's over the file's less the dead band, within 3 % (measured 1.21, 1.00,
+    0.87)."""
     true = _noise_aware(vehicle)
     wrong = mismatched(true, ks=scale)
     data = simulate(
@@ -166,7 +170,9 @@ def test_the_observer_identifies_the_plant_spring_rate_on_a_rough_road(vehicle, 
     )
     obs = SlidingModeObserver(wrong)
     run_estimator(obs, data)
-    assert obs.spring_scale == pytest.approx(want, rel=0.03)
+    sid = np.zeros(SID_SIZE)
+    sid[DC] = want - 1.0
+    assert obs.spring_scale == pytest.approx(spring_scale(sid), rel=0.03)
     assert SlidingModeObserver(vehicle).spring_scale == 1.0  # the model form: the file's
 
 
@@ -179,7 +185,7 @@ def _noise_aware(vehicle, **keys):
 def test_the_identified_rate_keeps_the_rollover_band_under_soft_file_springs(vehicle):
     """The mismatch table's ks −20 % on double-lane-change: with the identification the
     worst axle group's band error while |LTR| ≥ 0.5 is within the issue's 0.05
-    (measured 0.039), without it not (0.055)."""
+    (measured 0.041), without it not (0.055)."""
     true = _noise_aware(vehicle)
     wrong = mismatched(true, ks=0.8)
     data = simulate("double-lane-change", seed=1, vehicle=true, estimator_vehicle=wrong)
@@ -194,14 +200,14 @@ def test_the_identified_rate_keeps_the_rollover_band_under_soft_file_springs(veh
 
 
 def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate(vehicle):
-    """With c = 1.25 in the state: the wheel table's spring rates are 1.25 × the file's,
-    the weighing's mass change per metre of mean level is 1.25 × −2·ks/g (in the
-    regression's mass and in the roll-centre coefficient); the other columns are the
-    file's."""
+    """With c = 1.25 in use (1.28 identified, less the dead band): the wheel table's
+    spring rates are 1.25 × the file's, the weighing's mass change per metre of mean
+    level is 1.25 × −2·ks/g (in the regression's mass and in the roll-centre
+    coefficient); the other columns are the file's."""
     obs = SlidingModeObserver(_noise_aware(vehicle))
     g, w = obs.gain_table, obs.m.wheel
     st = np.zeros((N_ST, 8))
-    st[SID + DC // 8, DC % 8] = 0.25
+    st[SID + DC // 8, DC % 8] = 0.25 + DEADBAND
     st[YP, 4:6] = st[WM, 2] = -0.02  # the trailer group 2 cm low, its mean there
     st[WM, 3] = 1.0
     ax = vehicle.axles[2]
@@ -216,3 +222,14 @@ def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate
     np.testing.assert_array_equal(out[:, keep], w[:, keep])
     off = SlidingModeObserver(_noise_aware(vehicle, weigh_s=0.0)).gain_table
     assert off[NA_KS, T_RATE] == 0.0  # no weighing: no identification
+
+
+@pytest.mark.parametrize(
+    ("identified", "used"), [(1.02, 1.0), (0.975, 1.0), (1.25, 1.22), (0.8, 0.83)]
+)
+def test_the_observer_uses_the_identified_scale_less_a_dead_band(identified, used):
+    """Within ±3 % of the file's rate the identification's own scatter: not used; beyond,
+    the deviation less 3 %."""
+    sid = np.zeros(SID_SIZE)
+    sid[DC] = identified - 1.0
+    assert spring_scale(sid) == pytest.approx(used)
