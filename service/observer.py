@@ -1377,12 +1377,16 @@ class SlidingModeObserver:
         Raises :class:`~service.errors.EstimationError` for a dt that is not a
         positive number and when the state diverged (non-finite or beyond
         :data:`Q_BOUNDS`); restarts from the measurement after a gap (dt >
-        ``max_gap_s``).
+        ``max_gap_s``), keeping the onboard weighing and the spring rate's
+        identification (rows from WM: the vehicle's mass and springs have not changed
+        in a gap; a reset, or a divergence, starts them over too).
         """
         if not (dt > 0 and math.isfinite(dt)):
             raise EstimationError(f"smo: dt must be a positive number of seconds, got {dt!r}")
         if dt > self.gains.max_gap_s and self._started:
+            slow = self._st[WM:].copy()  # what the vehicle is, not where it is
             self.reset()
+            self._st[WM:] = slow
             self.restarts += 1
         st, am = self._st, m.ay_meas
         finite_am = math.isfinite(am)

@@ -233,3 +233,28 @@ def test_the_observer_uses_the_identified_scale_less_a_dead_band(identified, use
     sid = np.zeros(SID_SIZE)
     sid[DC] = identified - 1.0
     assert spring_scale(sid) == pytest.approx(used)
+
+
+def test_a_gap_restart_keeps_the_identified_rate_and_the_weighing_a_reset_does_not(vehicle):
+    """After a gap (dt > max_gap_s) the observer restarts from the measurement but the
+    vehicle has not changed: the spring rate in use and the weighing's mean levels are
+    kept (the weighing's filter runs on over the gap's second); reset() starts them
+    over."""
+    true = _noise_aware(vehicle)
+    wrong = mismatched(true, ks=0.8)
+    data = simulate(
+        "straight-iso-c", seed=2, duration_s=20.0, vehicle=true, estimator_vehicle=wrong
+    )
+    obs = SlidingModeObserver(wrong)
+    run_estimator(obs, data)
+    used, levels = obs.spring_scale, obs._st[WM].copy()
+    assert used > 1.15 and levels[3] == 1.0
+    last = data.measurements[-1]
+    obs.step(replace(last, t=last.t + 1.0), 1.0)
+    assert obs.restarts == 1 and obs.spring_scale == used
+    step = 1.0 / ObserverGains().weigh_s  # the weighing's filter goes on over the 1 s
+    group = last.q[:6].reshape(3, 2).mean(axis=1)
+    np.testing.assert_allclose(obs._st[WM, :3], levels[:3] + step * (group - levels[:3]))
+    assert obs._st[WM, 3] == 1.0
+    obs.reset()
+    assert obs.spring_scale == 1.0 and not obs._st[WM].any()

@@ -37,7 +37,7 @@ import numpy as np
 from numba import njit
 
 from service.model import N_DOF, centripetal_ay, wheel_height
-from service.observer import UR, X1, YP, na_step, sane, smo_step
+from service.observer import UR, WM, X1, YP, na_step, sane, smo_step
 from service.params import N_GROUPS, N_WHEELS
 from service.trend import cv_kalman_step
 from service.ttr import predict_ttr
@@ -108,9 +108,15 @@ def _all_finite(x: np.ndarray) -> bool:
 
 
 @njit(cache=True)
-def _reset_observer(st: np.ndarray, pv: np.ndarray, ist: np.ndarray, fst: np.ndarray) -> None:
-    """SlidingModeObserver.reset() (no x0)."""
-    st[:] = 0.0
+def _reset_observer(
+    st: np.ndarray, pv: np.ndarray, ist: np.ndarray, fst: np.ndarray, keep_slow: bool
+) -> None:
+    """SlidingModeObserver.reset() (no x0); keep_slow: the restart after a gap, which
+    keeps the state's rows from WM (the weighing, the spring rate's identification)."""
+    if keep_slow:
+        st[:WM] = 0.0
+    else:
+        st[:] = 0.0
     pv[:] = 0.0
     ist[I_STARTED] = 0
     ist[I_MISSING] = 0
@@ -142,7 +148,7 @@ def _observer_step(
     if not (dt > 0 and math.isfinite(dt)):
         return FLAG_BAD_DT, np.nan, False
     if dt > ocfg[O_MAX_GAP] and ist[I_STARTED]:
-        _reset_observer(st, pv, ist, fst)
+        _reset_observer(st, pv, ist, fst, True)
         ist[I_RESTARTS] += 1
     finite_am = math.isfinite(am)
     if not ist[I_STARTED] and finite_am and _all_finite(y):
@@ -458,7 +464,7 @@ def run_block(
             if status == FLAG_DIVERGED:
                 div_x1[k] = st[X1]
             ist[I_DIVERGENCES] += 1
-            _reset_observer(st, pv, ist, fst)
+            _reset_observer(st, pv, ist, fst, False)
             row[:] = np.nan
             row[OUT_Q : OUT_Q + N_DOF] = yk
             vk, ok = np.nan, False
