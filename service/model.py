@@ -33,7 +33,8 @@ from service.params import N_GROUPS, N_WHEELS, Vehicle
 (Y, S, MU, KS, CS_BOUND, CS_REBOUND, KT, CT, FC, GEO, K3, BUMP, REBOUND, KSTOP, ARB, PARTNER) = (
     range(16)
 )
-N_COLS = 16
+Q0 = 16
+N_COLS = 17
 # Entries of the scalar table.
 MS, IX, MSHR, G = range(4)
 
@@ -45,11 +46,14 @@ IZ, ITH = 6, 7  # indices of z and θ in q
 class ModelArrays:
     """Packed parameters for the compiled kernels.
 
-    wheel: (6, 16) per-wheel table, columns named by the module constants
+    wheel: (6, 17) per-wheel table, columns named by the module constants
     (y_i [m], s_i [-], mu_i [kg], ks [N/m], bound / rebound damping [N·s/m],
     kt [N/m], ct [N·s/m], Fc [N], geometric transfer coefficient
     (Ms_j·h_rc + mu_j·r_w)/T_j [kg], cubic spring coefficient [N/m³], bump and
-    rebound gaps [m], stop stiffness [N/m], Karb/T² [N/m], partner wheel index);
+    rebound gaps [m], stop stiffness [N/m], Karb/T² [N/m], partner wheel index,
+    the level the cubic term is about [m]: 0 for the plant, whose q is the deviation
+    from its own static point; the observer's, whose levels read from the file's ride
+    height, puts the weighing's mean level there);
     scalar: [Ms [kg], Ix [kg·m²], Ms·h_r [kg·m], g [m/s²]].
     """
 
@@ -91,8 +95,10 @@ def model_arrays(v: Vehicle) -> ModelArrays:
 
 @njit(cache=True, inline="always")
 def suspension_force(w: np.ndarray, i: int, qi: float, qdi: float, q_partner: float) -> float:
-    """Fs_i = fk(q) + fc(q̇) + Farb, upward on the wheel [N] (MODEL.md §2)."""
-    f = w[i, KS] * qi + w[i, K3] * qi * qi * qi
+    """Fs_i = fk(q) + fc(q̇) + Farb, upward on the wheel [N] (MODEL.md §2); fk(q) =
+    ks·q + K3·(q − Q0)³ and the stops."""
+    dq = qi - w[i, Q0]
+    f = w[i, KS] * qi + w[i, K3] * dq * dq * dq
     if qi < -w[i, BUMP]:
         f += w[i, KSTOP] * (qi + w[i, BUMP])
     elif qi > w[i, REBOUND]:

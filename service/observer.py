@@ -110,11 +110,13 @@ from service.model import (
     GEO,
     ITH,
     IZ,
+    K3,
     KS,
     KT,
     MSHR,
     MU,
     N_DOF,
+    Q0,
     G,
     ModelArrays,
     S,
@@ -150,7 +152,15 @@ from service.preview import (
     preview_starts,
     preview_state,
 )
-from service.stiffness import SID_SIZE, spring_scale, stiffness_table, stiffness_update
+from service.stiffness import (
+    N_TABLE_ROWS,
+    SID_SIZE,
+    restart_chain,
+    spring_cubic,
+    spring_scale,
+    stiffness_table,
+    stiffness_update,
+)
 
 Q_BOUNDS = np.array([1.0] * N_WHEELS + [1.0, math.pi / 2])
 """|q̂| or a held |q| beyond these (8,) [m, m, rad] is no vehicle: the observer
@@ -515,7 +525,7 @@ wheel the sprung part of the roll-centre transfer coefficient Ms_j·h_rc/T_j [kg
 0..5) and, in its column 6, 1/weigh_s [1/s] (0: no weighing)."""
 NA_KS = N_GRID * NA_BLOCK + 5
 """Rows of the spring rate's identification (:func:`service.stiffness.stiffness_table`)."""
-NA_START = N_GRID * NA_BLOCK + 7
+NA_START = NA_KS + N_TABLE_ROWS
 """First row of the start-up gains: N_START blocks of N_NA rows (8 columns)."""
 N_NA_ROWS = NA_START + N_START * N_NA
 _N0 = 0.1
@@ -781,7 +791,7 @@ def na_gain_table(
     if weighing is not None:
         g[NA_W : NA_W + 2] = weighing
     if stiffness is not None:
-        g[NA_KS : NA_KS + 2] = stiffness
+        g[NA_KS : NA_KS + N_TABLE_ROWS] = stiffness
     middle = float(road_inputs(gains)[N_GRID // 2])  # the design of the first cycles
     start = start_gains(m, gains, middle, gains.design_cycle_s)
     g[NA_START:, :N_DOF] = start.reshape(N_START * N_NA, N_DOF)
@@ -1118,10 +1128,39 @@ def _interpolate_design(g: np.ndarray, ms: float, block: np.ndarray) -> float:
 def _weighed_mass(st: np.ndarray, g: np.ndarray, c: float) -> float:
     """The sprung mass the onboard weighing shows [kg] (:func:`weighing_table`; the
     file's when it is off), with the spring rates scaled by c [-]."""
-    ms = 0.0
+    ms, ms_file = 0.0, 0.0
     for i in range(N_WHEELS):
         ms += 0.5 * (g[NA_W + 1, i] + c * g[NA_W, N_WHEELS + i] * st[WM, i // 2])
-    return ms
+        ms_file += 0.5 * g[NA_W + 1, i]
+    return min(2.0 * ms_file, max(0.5 * ms_file, ms))  # as the roll-centre ratio
+
+
+@njit(cache=True)
+def _identifier(st: np.ndarray) -> np.ndarray:
+    """The spring rate identifier's state (SID_SIZE,), a copy of st's rows from SID."""
+    sid = np.empty(SID_SIZE)
+    for k in range(SID_SIZE):
+        sid[k] = st[SID + k // N_DOF, k % N_DOF]
+    return sid
+
+
+@njit(cache=True)
+def _store_identifier(st: np.ndarray, sid: np.ndarray) -> None:
+    """Write the identifier's state sid back into st's rows from SID."""
+    for k in range(SID_SIZE):
+        st[SID + k // N_DOF, k % N_DOF] = sid[k]
+
+
+@njit(cache=True)
+def restart_keeping_vehicle(st: np.ndarray) -> None:
+    """The packed state st after a gap: the motion's rows (before WM) zero, the
+    onboard weighing and the spring rate's identification kept (what the vehicle is
+    has not changed), the identifier's chain started over (its last readings are
+    from before the gap)."""
+    st[:WM] = 0.0
+    sid = _identifier(st)
+    restart_chain(sid)
+    _store_identifier(st, sid)
 
 
 @njit(cache=True)
@@ -1136,9 +1175,9 @@ def _onboard_table(
 ) -> np.ndarray:
     """The wheel table w as the onboard weighing sees it, for a cycle of dt [s] with
     the raw measurement y (8,), the lateral specific force am [m/s²] and the speed
-    [m/s]: the spring rates scaled by the
-    identified c (:func:`service.stiffness.stiffness_update`, state in st's rows from
-    SID, the weighed sprung mass in its regression), and the weighing of
+    [m/s]: the springs as identified (:func:`service.stiffness.stiffness_update`,
+    state in st's rows from SID, the weighed sprung mass in its regression): rates
+    c·ks, cubic coefficient c·β·ks about the axle group's mean level; and the weighing of
     :func:`weighing_table`: each axle group's mean level (of the held measurement, st
     row YP) through a first-order filter of weigh_s (started at the first cycle's;
     state in st row WM), the roll-centre coefficient scaled by the sprung mass that
@@ -1148,16 +1187,15 @@ def _onboard_table(
     rate = g[NA_W + 1, N_WHEELS]
     if rate <= 0.0:
         return w
-    sid = np.empty(SID_SIZE)
-    for k in range(SID_SIZE):
-        sid[k] = st[SID + k // N_DOF, k % N_DOF]
+    sid = _identifier(st)
     ms = _weighed_mass(st, g, spring_scale(sid))
-    c = stiffness_update(sid, g[NA_KS : NA_KS + 2], y, st[WM, :3], am, dt, speed, ms)
-    for k in range(SID_SIZE):
-        st[SID + k // N_DOF, k % N_DOF] = sid[k]
+    c = stiffness_update(sid, g[NA_KS : NA_KS + N_TABLE_ROWS], y, st[WM, :3], am, dt, speed, ms)
+    beta = spring_cubic(sid)
+    _store_identifier(st, sid)
     out = w.copy()
     for i in range(N_WHEELS):
         out[i, KS] = c * w[i, KS]
+        out[i, K3] = c * beta * w[i, KS]
     a = 1.0 if st[WM, 3] == 0.0 else min(1.0, dt * rate)
     for j in range(3):
         level = 0.5 * (st[YP, 2 * j] + st[YP, 2 * j + 1])
@@ -1168,6 +1206,7 @@ def _onboard_table(
         ratio = (ms_j + c * g[NA_W, N_WHEELS + i] * st[WM, i // 2]) / ms_j
         ratio = min(2.0, max(0.5, ratio))
         out[i, GEO] = w[i, GEO] + (ratio - 1.0) * g[NA_W, i]
+        out[i, Q0] = st[WM, i // 2]
     return out
 
 
@@ -1314,7 +1353,6 @@ class SlidingModeObserver:
                     vehicle,
                     gains.stiffness_s if gains.weigh_s > 0 else 0.0,
                     gains.design_cycle_s,
-                    gains.level_var_m2,
                     gains.heave_noise_m**2,
                     NA_COLS,
                 ),
@@ -1344,10 +1382,15 @@ class SlidingModeObserver:
 
     @property
     def spring_scale(self) -> float:
-        """Noise-aware form: the identified scale on the file's spring rates [-]
+        """Noise-aware form: the scale in use on the file's spring rates [-]
         (:mod:`service.stiffness`; 1 until identified and in the model form)."""
-        sid = self._st[SID:].ravel()[:SID_SIZE]
-        return float(spring_scale(sid))
+        return float(spring_scale(_identifier(self._st)))
+
+    @property
+    def spring_cubic(self) -> float:
+        """Noise-aware form: the identified cubic coefficient of the springs [1/m²]
+        (0 until identified and in the model form)."""
+        return float(spring_cubic(_identifier(self._st)))
 
     def _wheel_heights(self, q: np.ndarray) -> np.ndarray:
         """z_w,i = z + y_i·sin θ − q_i (6,) [m] (MODEL.md §1)."""
@@ -1384,9 +1427,10 @@ class SlidingModeObserver:
         if not (dt > 0 and math.isfinite(dt)):
             raise EstimationError(f"smo: dt must be a positive number of seconds, got {dt!r}")
         if dt > self.gains.max_gap_s and self._started:
-            slow = self._st[WM:].copy()  # what the vehicle is, not where it is
+            kept = self._st.copy()
             self.reset()
-            self._st[WM:] = slow
+            self._st[:] = kept
+            restart_keeping_vehicle(self._st)
             self.restarts += 1
         st, am = self._st, m.ay_meas
         finite_am = math.isfinite(am)

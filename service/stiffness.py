@@ -1,44 +1,52 @@
-"""Onboard identification of the suspension's spring rate from the body's heave.
+"""Onboard identification of the suspension's spring rate and progression from the
+body's heave.
 
 A spring rate in the parameter file that is off from the vehicle's (air springs
 stiffen with the load; a replaced spring or a wrong file) makes the spring force the
 observer subtracts from the wheel's motion wrong by the same fraction, and with it the
 suspension's part of the lateral load transfer, which no sensor shows: with ks 20 %
-low the load transfer while |LTR| ≥ 0.5 is about 0.055 off. The body's heave tells
-the rate: summing the wheels' Newton equations, Ms·z̈ = −Σ_i Fs_i (MODEL.md §3's
-note; the anti-roll bars cancel left against right), so with the file's rates and a
-scale c on the springs and d on the dampers,
+low the load transfer while |LTR| ≥ 0.5 is about 0.055 off. So is a progressive
+spring taken as linear: on a slow ramp to lift-off most of the rollover band's error
+(ramp-turn seed 3 vehicle band 0.0101 with the plant's progressive springs, 0.0051
+with linear ones). The body's heave tells both: summing the wheels' Newton equations,
+Ms·z̈ = −Σ_i Fs_i (MODEL.md §3's note; the anti-roll bars cancel left against
+right), so with the file's rates, a scale c on the springs, a cubic term β (tangent
+rate c·ks·(1 + 3β·δ²), δ the level from its axle group's mean) and a scale d on the
+dampers,
 
-    Ms·z̈ = −c·Σ_i ks_i·q_i − d·Σ_i cs_i·q̇_i,
+    Ms·z̈ = −c·Σ_i ks_i·q_i − c·β·Σ_i ks_i·δ_i³ − d·Σ_i cs_i·q̇_i,
 
-a linear regression in measured signals only: the heave z and the six levels q.
-:func:`stiffness_update` forms both sides each cycle (z̈ a centred second difference,
-q̇ a centred first difference, so both are one cycle old), passes the three signals
-through the same 2 Hz low-pass (body bounce, not the sensors' noise) and 0.5 Hz
-high-pass (no level bias or payload offset), started with the spring sum's filters at
-rest on its first value and the derivatives' at zero (the first second difference of
-a noisy heave is no value to rest on); the high-pass forgets the spring sum's start
-within :data:`WARM_CYCLES`, after which the exponentially weighted least-squares
-sums of stiffness_s are kept. The estimate is the regularised solution with the
-prior c = d = 1, weighed by the heave sensor's noise (:func:`stiffness_table`: weak
-excitation — a smooth road, the first seconds — leaves the file's rate), held within
-0.5 … 2, and used less a dead band (:data:`DEADBAND`).
-Only d's regressor is there to keep the damper's part out of c; d is not used.
+a linear regression in (c, c·β, d) on measured signals only: the heave z and the six
+levels q. The cubic sum is excited by heave while the body is rolled (δ_L³ + δ_R³ =
+(δ_L + δ_R)·(δ_L² − δ_L·δ_R + δ_R²)), which a linear fit would read as c rising with
+the roll (1.08 through the ramp-turn). :func:`stiffness_update` forms the sides each
+cycle (z̈ a centred second difference, q̇ a centred first difference, so all are one
+cycle old), passes the four signals through the same 2 Hz low-pass (body bounce, not
+the sensors' noise) and 0.5 Hz high-pass (no level bias or payload offset), started
+with the spring sums' filters at rest on their first values and the derivatives' at
+zero (the first second difference of a noisy heave is no value to rest on); the
+high-pass forgets the spring sums' start within :data:`WARM_CYCLES`, after which the
+exponentially weighted least-squares sums of stiffness_s are kept. The estimate is the
+regularised solution with the prior c = d = 1, β = 0 (the file's linear springs),
+weighed by the heave sensor's noise (:func:`stiffness_table`: weak excitation — a
+smooth road, the first seconds — leaves the file's springs); c is held within 0.5 …
+2 and used less a dead band (:data:`DEADBAND`), β within :data:`BETA_LIMITS`. Only
+d's regressor is there to keep the damper's part out of c; d is not used.
 
 A missing reading is filled for up to :data:`MAX_FILL` cycles in a row (a level
 held, the heave extrapolated); the chain restarts (filters and differences, not the
-sums) after more or after a cycle that is not the designed period (± 25 %). The
-sums do not take a cycle (the chain runs on), nor :data:`SETTLE_CYCLES` after, in a
-turn (:data:`LATERAL_LIMIT`), with a level beyond :data:`LINEAR_RANGE_M` of its
-group's mean, below :data:`MIN_SPEED_M_S` or without a speed (at a standstill the
-levels carry only their noise, which would pull c towards zero). Nothing runs without
-the onboard weighing (the regression's mass: with the file's, a mass 20 % off reads
-as springs 20 % off).
-Not modelled: progressive springs (their cubic term adds about 1 % at a class C
-road's 10 mm; heave stiffens as the body rolls, hence the lateral limit) and
-asymmetric dampers (their |q̇| part lines up with q over a few seconds: c ≈ 0.85 in
-the first 1.5 s of a lane-change with the right file, before the prior; ≈ 1.0 after
-10 s); one scale for all axles.
+sums) after more, after a cycle that is not the designed period (± 25 %) and after
+the observer's restart (:func:`restart_chain`). The sums do not take a cycle (the
+chain runs on), nor :data:`SETTLE_CYCLES` after, in a hard turn
+(:data:`LATERAL_LIMIT`), with a level beyond :data:`LINEAR_RANGE_M` of its group's
+mean, below :data:`MIN_SPEED_M_S` or without a speed (at a standstill the levels
+carry only their noise). Nothing runs without the onboard weighing (the regression's
+mass: with the file's, a mass 20 % off reads as springs 20 % off).
+
+Not modelled: asymmetric dampers (their |q̇| part lines up with q over a few seconds:
+c ≈ 0.85 over a lane-change's first 1.5 s with the right file, before the prior;
+≈ 1.0 after 10 s), the levels' noise in the regressors (its part of the sums is
+0.2 % of the prior's weight), one scale and one progression for all axles.
 """
 
 from __future__ import annotations
@@ -56,80 +64,79 @@ LOWPASS_HZ = 2.0
 HIGHPASS_HZ = 0.5
 """Corner of its first-order high-pass [Hz]."""
 PRIOR_SIGMA = 0.1
-"""The prior: the file's spring rates are right to this fraction (one σ) [-]."""
+"""The prior: the file's spring rates are right to this fraction (one σ) [-] ..."""
+PRIOR_BETA = 30.0
+"""... and linear to this cubic coefficient (one σ) [1/m²]: an air spring with tangent
+rate ks·(1 + (δ/q_p)²) has β = 1/(3·q_p²), 33 /m² for q_p = 0.1 m."""
+BETA_LIMITS = (0.0, 100.0)
+"""β is held within these [1/m²] (100: q_p = 5.8 cm)."""
 MIN_SPEED_M_S = 1.0
 """No identification below this speed [m/s]."""
-LATERAL_LIMIT = 2.5
-"""No identification while the lateral specific force exceeds this [m/s²]: in a turn
-the body rolls on progressive springs, whose cubic term does not cancel left against
-right (heave stiffens as the body rolls; the scale rose to 1.08 through the
-ramp-turn and 1.2 at the j-turn's lift-off without this; about +2 % up to this
-limit, inside :data:`DEADBAND`)."""
+LATERAL_LIMIT = 3.0
+"""Nor while the lateral specific force exceeds this [m/s²]: towards a lift-off the
+roll's dynamics break the heave law's fit (with 4 m/s², the fishhook's first turn at
+3.3 m/s² let in, c fell to 0.92 through its reversal and seed 2's worst wheel went
+4.14 → 4.81 %)."""
 LINEAR_RANGE_M = 0.05
 """Nor while a level is further than this from its axle group's mean [m]: the stops
 (not in the file) are near (the default vehicle's bump gaps: 70–80 mm)."""
 WARM_CYCLES = 150
 """Cycles of a (re)started chain before it adds to the sums: the high-pass (τ 0.32 s)
-has forgotten the spring sum's start to 1 % (with a 0.2 Hz high-pass and 100 cycles,
+has forgotten the spring sums' start to 1 % (with a 0.2 Hz high-pass and 100 cycles,
 29 % of it was left: 1.12 for 1.25 after 3 s on an exact law; a start late enough to
 miss a double-lane-change's first turn with 400)."""
 SETTLE_CYCLES = 100
 """Cycles in a row the sums must have been open before they take one: the filters
-still hold what closed them (a turn's roll: the fishhook's reversal put c at 0.95
-in an instant without this)."""
+still hold what closed them (the fishhook's reversal put c at 0.95 in an instant
+without this)."""
 MAX_FILL = 2
 """Cycles in a row with a reading missing that are filled (a level held, the heave
 extrapolated) before the chain restarts: CAN.md's random frame losses would
 otherwise restart it every few dozen cycles."""
 DEADBAND = 0.03
 """Deviations of the identified scale from 1 up to this are not used, larger ones less
-this [-]: with the file right the identification scatters by ±3 % over a manoeuvre's
-10–20 s (0.989 … 1.031 over eight runs of the suite: the heave law's unmodelled
-parts, not the sensors' noise), and at |LTR| ≥ 0.5 1 % of spring rate is ≈ 0.002 of
-band error (ramp-turn seed 1: 0.0149 with the file's rate, 0.0168 with 0.989)."""
+this [-]: with the file right the identification scatters by a few % over a
+manoeuvre's 10–20 s (0.989 … 1.031 at the end of eight runs of the suite; 0.96 …
+1.04 within the first seconds of straight-iso-c: the heave law's unmodelled parts, not
+the sensors' noise), and at |LTR| ≥ 0.5 1 % of spring rate is ≈ 0.002 of band error
+(ramp-turn seed 1: 0.0149 with the file's rate, 0.0168 with 0.989)."""
 SCALE_LIMITS = (0.5, 2.0)
 """The spring scale is held within these [-]."""
 
 # Entries of the identifier's state (SID_SIZE,): cycles since the chain started, the
-# two previous heaves [m], the two previous damper sums Σ cs·q [N] (times 1 s) and the
-# previous spring sum Σ ks·q [N], the low-pass (2 each) and high-pass (input, output)
-# states of the three signals, the sums S11, S12, S22, B1, B2 [N²], c − 1, the cycles
-# filled in a row, the levels last used (6,) [m] and the cycles the sums have been
-# open in a row.
-N_RUN, Z1, Z2, C1, C2, K1 = range(6)
-LP0, HP0, SUMS, DC, FILLED, QH, OPEN = 6, 12, 18, 23, 24, 25, 31
+# two previous heaves [m], the two previous damper sums Σ cs·q [N] (times 1 s), the
+# previous spring sum Σ ks·q and cubic sum Σ ks·δ³ [N, N·m²], the low-pass (2 each)
+# and high-pass (input, output) states of the four signals (heave, springs, dampers,
+# cubic), the sums S00, S01, S02, S11, S12, S22, B0, B1, B2 of the regressors
+# (springs, cubic, dampers) [N²], c − 1, β [1/m²], the cycles filled in a row, the
+# levels last used (6,) [m] and the cycles the sums have been open in a row.
+N_RUN, Z1, Z2, C1, C2, K1, P1 = range(7)
+LP0, HP0, SUMS, DC, BETA, FILLED, QH, OPEN = 7, 15, 23, 32, 33, 34, 35, 41
 SID_SIZE = OPEN + 1
-# Entries of the identifier's table: row 0 the low-pass b0, b1, b2, a1, a2, the
-# high-pass coefficient, 1/stiffness_s [1/s] (0: off), the prior's weight W0 [N²], the
-# designed period [s] and the level noise's part of the sums S11, S12, S22 [N², N²,
-# N²]; row 1 ks_i [N/m] (0..5) and cs_i [N·s/m] (6..11).
-T_B, T_A, T_HP, T_RATE, T_W0, T_DT, T_NOISE = 0, 3, 5, 6, 7, 8, 9
+# Entries of the identifier's table (N_TABLE_ROWS, ≥ 12): row 0 the low-pass b0, b1,
+# b2, a1, a2, the high-pass coefficient, 1/stiffness_s [1/s] (0: off), the prior's
+# weights on c and d and on c·β [N², N²·m⁴] and the designed period [s]; row 1 ks_i
+# [N/m] (0..5) and cs_i [N·s/m] (6..11).
+T_B, T_A, T_HP, T_RATE, T_W0, T_W3, T_DT = 0, 3, 5, 6, 7, 8, 9
+N_TABLE_ROWS = 2
 _IMPULSE_S = 30.0
-"""Length of the filters' impulse responses summed for the noise's part [s]."""
+"""Length of the filters' impulse response summed for the heave noise's part [s]."""
 
 
 def stiffness_table(
-    vehicle: Vehicle,
-    stiffness_s: float,
-    cycle_s: float,
-    level_var_m2: float,
-    heave_var_m2: float,
-    cols: int,
+    vehicle: Vehicle, stiffness_s: float, cycle_s: float, heave_var_m2: float, cols: int
 ) -> np.ndarray:
-    """The identifier's rows (2, cols ≥ 12) for the file's vehicle, the time constant
-    stiffness_s [s] (0: off), the sample period cycle_s [s] and the variances of a
-    level reading (white noise and quantisation) and of the heave's [m²].
+    """The identifier's rows (N_TABLE_ROWS, cols ≥ 12) for the file's vehicle, the time
+    constant stiffness_s [s] (0: off), the sample period cycle_s [s] and the variance
+    of the heave reading's noise [m²].
 
-    The noise in the levels is in both regressors, so its part of their sums would
-    pull the scale towards zero where the road excites little (errors in variables:
-    c ≈ 0.8 before a j-turn's smooth road); its expected part, from the filters'
-    impulse responses, is taken off (bias-compensated least squares). The heave's
-    noise, through the second difference and the filters, is the regression's error
-    σ_r; the prior's weight is σ_r²/(n·PRIOR_SIGMA²), n = 4·LOWPASS_HZ·stiffness_s
-    the independent samples in the sums' memory (2·stiffness_s long, at the band's
-    Nyquist rate), so that the estimate leaves the file's
-    rate only as far as the data are sure (on a smooth road ±9 % without it)."""
-    t = np.zeros((2, cols))
+    The heave's noise, through the second difference and the filters, is the
+    regression's error σ_r; the prior's weights are σ_r²/(n·σ²) for σ = PRIOR_SIGMA
+    (c, d) and PRIOR_BETA (c·β), n = 4·LOWPASS_HZ·stiffness_s the independent samples
+    in the sums' memory (2·stiffness_s long, at the band's Nyquist rate), so that the
+    estimate leaves the file's springs only as far as the data are sure (on a smooth
+    road ±9 % without it)."""
+    t = np.zeros((N_TABLE_ROWS, cols))
     b, a = butter(2, LOWPASS_HZ, fs=1.0 / cycle_s)
     t[0, T_B : T_B + 3] = b
     t[0, T_A : T_A + 2] = a[1:]
@@ -141,21 +148,17 @@ def stiffness_table(
         for i in (2 * j, 2 * j + 1):
             t[1, i] = ax.ks
             t[1, N_WHEELS + i] = ax.cs
-    impulse = np.zeros(round(_IMPULSE_S / cycle_s))
-    impulse[0] = 1.0
-    h = lfilter([alpha, -alpha], [1.0, -alpha], lfilter(b, a, impulse))
-    hk = np.concatenate([[0.0], h[:-1]])  # the spring sum enters a cycle late
-    hc = (h - np.concatenate([[0.0, 0.0], h[:-2]])) / (2.0 * cycle_s)
-    ks, cs = t[1, :N_WHEELS], t[1, N_WHEELS : 2 * N_WHEELS]
-    t[0, T_NOISE] = level_var_m2 * ks @ ks * hk @ hk
-    t[0, T_NOISE + 1] = level_var_m2 * ks @ cs * hk @ hc
-    t[0, T_NOISE + 2] = level_var_m2 * cs @ cs * hc @ hc
     if stiffness_s > 0:
-        t[0, T_RATE] = 1.0 / stiffness_s
+        impulse = np.zeros(round(_IMPULSE_S / cycle_s))
+        impulse[0] = 1.0
+        h = lfilter([alpha, -alpha], [1.0, -alpha], lfilter(b, a, impulse))
+        hz = h - 2.0 * np.concatenate([[0.0], h[:-1]]) + np.concatenate([[0.0, 0.0], h[:-2]])
         ms = sum(ax.sprung_kg for ax in vehicle.axles)
-        hz = (h - 2.0 * hk + np.concatenate([[0.0, 0.0], h[:-2]])) / cycle_s**2
-        sigma_r2 = heave_var_m2 * ms**2 * hz @ hz
-        t[0, T_W0] = sigma_r2 / (4.0 * LOWPASS_HZ * stiffness_s * PRIOR_SIGMA**2)
+        sigma_r2 = heave_var_m2 * ms**2 * (hz @ hz) / cycle_s**4
+        n = 4.0 * LOWPASS_HZ * stiffness_s
+        t[0, T_RATE] = 1.0 / stiffness_s
+        t[0, T_W0] = sigma_r2 / (n * PRIOR_SIGMA**2)
+        t[0, T_W3] = sigma_r2 / (n * PRIOR_BETA**2)
     return t
 
 
@@ -189,6 +192,21 @@ def spring_scale(sid: np.ndarray) -> float:
 
 
 @njit(cache=True)
+def spring_cubic(sid: np.ndarray) -> float:
+    """The identified cubic coefficient β of the springs [1/m²] (0 until identified)."""
+    return sid[BETA]
+
+
+@njit(cache=True)
+def restart_chain(sid: np.ndarray) -> None:
+    """Start the chain over (the observer restarted: the previous readings are not the
+    last ones), keeping what it identified and its sums."""
+    sid[N_RUN] = 0.0
+    sid[FILLED] = 0.0
+    sid[OPEN] = 0.0
+
+
+@njit(cache=True)
 def stiffness_update(
     sid: np.ndarray,
     tab: np.ndarray,
@@ -202,7 +220,7 @@ def stiffness_update(
     """One cycle of dt [s] with the measurement y (8,) [m, m, rad] (raw: NaN where
     missing), each axle group's mean level ref (3,) [m], the lateral specific force am
     [m/s²], the vehicle speed [m/s] and the sprung mass ms [kg] (weighed); state sid
-    (SID_SIZE,) updated in place; returns the spring scale c [-]."""
+    (SID_SIZE,) updated in place; returns the spring scale c [-] in use."""
     if tab[0, T_RATE] <= 0.0:
         return 1.0
     period = tab[0, T_DT]
@@ -223,44 +241,60 @@ def stiffness_update(
     if missing and (n < 2 or sid[FILLED] >= MAX_FILL):
         chain = False
     if not chain:
-        sid[N_RUN] = 0.0
-        sid[FILLED] = 0.0
+        restart_chain(sid)
         return spring_scale(sid)
     sid[FILLED] = sid[FILLED] + 1.0 if missing else 0.0
-    pk, pc = 0.0, 0.0
+    pk, pc, p3 = 0.0, 0.0, 0.0
     for i in range(N_WHEELS):
+        d = q[i] - ref[i // 2]
         pk += tab[1, i] * q[i]
         pc += tab[1, N_WHEELS + i] * q[i]
+        p3 += tab[1, i] * d * d * d
         sid[QH + i] = q[i]
     if n >= 2:
         rz = ms * (z - 2.0 * sid[Z1] + sid[Z2]) / (period * period)
-        rk = -sid[K1]
+        rk, r3 = -sid[K1], -sid[P1]
         rc = -(pc - sid[C2]) / (2.0 * period)
-        if n == 2:  # the derivatives have no constant part, the spring sum has
+        if n == 2:  # the derivatives have no constant part, the spring sums have
             _settle(sid, 0, tab, 0.0)
             _settle(sid, 1, tab, rk)
             _settle(sid, 2, tab, 0.0)
+            _settle(sid, 3, tab, r3)
         fz = _filter(sid, 0, tab, rz)
-        fk = _filter(sid, 1, tab, rk)
-        fc = _filter(sid, 2, tab, rc)
+        f0 = _filter(sid, 1, tab, rk)
+        f2 = _filter(sid, 2, tab, rc)
+        f1 = _filter(sid, 3, tab, r3)
         sid[OPEN] = sid[OPEN] + 1.0 if use else 0.0
         if sid[OPEN] > SETTLE_CYCLES and n >= WARM_CYCLES:
             a = min(1.0, dt * tab[0, T_RATE])
             s = SUMS
-            sid[s] += a * (fk * fk - sid[s])
-            sid[s + 1] += a * (fk * fc - sid[s + 1])
-            sid[s + 2] += a * (fc * fc - sid[s + 2])
-            sid[s + 3] += a * (fk * fz - sid[s + 3])
-            sid[s + 4] += a * (fc * fz - sid[s + 4])
-            w0, nz = tab[0, T_W0], T_NOISE
-            a11 = max(sid[s] - tab[0, nz], 0.0) + w0
-            a22 = max(sid[s + 2] - tab[0, nz + 2], 0.0) + w0
-            a12 = sid[s + 1] - tab[0, nz + 1]
-            r1, r2 = sid[s + 3] + w0, sid[s + 4] + w0
-            c = (r1 * a22 - a12 * r2) / (a11 * a22 - a12 * a12)
-            sid[DC] = min(SCALE_LIMITS[1], max(SCALE_LIMITS[0], c)) - 1.0
+            for k, x in enumerate(
+                (f0 * f0, f0 * f1, f0 * f2, f1 * f1, f1 * f2, f2 * f2, f0 * fz, f1 * fz, f2 * fz)
+            ):
+                sid[s + k] += a * (x - sid[s + k])
+            _solve(sid, tab)
     sid[Z2], sid[Z1] = sid[Z1], z
     sid[C2], sid[C1] = sid[C1], pc
-    sid[K1] = pk
+    sid[K1], sid[P1] = pk, p3
     sid[N_RUN] = n + 1.0
     return spring_scale(sid)
+
+
+@njit(cache=True)
+def _solve(sid: np.ndarray, tab: np.ndarray) -> None:
+    """The regularised normal equations of the sums (symmetric 3×3, positive definite
+    by the prior's weights, Cramer's rule) for c, e = c·β and d with the prior
+    (1, 0, 1); writes c − 1 and β = e/c, each held within its limits."""
+    s, w0, w3 = SUMS, tab[0, T_W0], tab[0, T_W3]
+    a00, a01, a02 = sid[s] + w0, sid[s + 1], sid[s + 2]
+    a11, a12, a22 = sid[s + 3] + w3, sid[s + 4], sid[s + 5] + w0
+    r0, r1, r2 = sid[s + 6] + w0, sid[s + 7], sid[s + 8] + w0
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    c = (r0 * c00 + r1 * c01 + r2 * c02) / det
+    e = (r0 * c01 + r1 * (a00 * a22 - a02 * a02) + r2 * (a01 * a02 - a00 * a12)) / det
+    c = min(SCALE_LIMITS[1], max(SCALE_LIMITS[0], c))
+    sid[DC] = c - 1.0
+    sid[BETA] = min(BETA_LIMITS[1], max(BETA_LIMITS[0], e / c))

@@ -14,7 +14,7 @@ import scipy.linalg
 from service.analysis.fast_pipeline import FastPipeline
 from service.errors import ConfigError, EstimationError
 from service.estimator import Measurement, make_estimator
-from service.model import GEO, ltr, model_arrays
+from service.model import GEO, Q0, ltr, model_arrays
 from service.observer import (
     N_GRID,
     N_NA,
@@ -544,7 +544,8 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     want = w[4, GEO] + extra * vehicle.h_rc / ax.track_m
     assert out[4, GEO] == pytest.approx(want) and out[5, GEO] == pytest.approx(want)
     np.testing.assert_array_equal(out[:4], w[:4])
-    np.testing.assert_array_equal(np.delete(out, GEO, axis=1), np.delete(w, GEO, axis=1))
+    others = [k for k in range(w.shape[1]) if k not in (GEO, Q0)]  # Q0: the mean level
+    np.testing.assert_array_equal(out[:, others], w[:, others])
     assert st[WM, 3] == 1.0 and st[WM, 2] == pytest.approx(-0.02)  # started at the level
     st[YP, 4:6] = 0.0  # then a first-order filter of weigh_s: one 10 ms step of 1/1000
     _onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)

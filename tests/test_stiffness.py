@@ -4,13 +4,14 @@ what it does for the rollover band under the mismatch table's ks −20 %."""
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from service.model import GEO, KS
+from service.model import GEO, K3, KS, Q0
 from service.observer import (
     N_ST,
     NA_KS,
@@ -23,16 +24,21 @@ from service.observer import (
     _weighed_mass,
 )
 from service.stiffness import (
+    BETA,
     DC,
     DEADBAND,
     FILLED,
     MAX_FILL,
     N_RUN,
+    OPEN,
+    SETTLE_CYCLES,
     SID_SIZE,
     SUMS,
     T_RATE,
     T_W0,
+    T_W3,
     WARM_CYCLES,
+    spring_cubic,
     spring_scale,
     stiffness_table,
     stiffness_update,
@@ -42,119 +48,176 @@ from sim.metrics import ltr_band
 from sim.sensed import run_estimator, simulate
 
 DT = 0.01
-LEVEL_VAR = ObserverGains().level_var_m2
 HEAVE_VAR = ObserverGains().heave_noise_m ** 2
 ZERO = np.zeros(3)
 """The axle groups' mean levels [m]."""
 SPEED = 20.0
+KEPT = slice(SUMS, BETA + 1)
+"""The sums and what they identified: what survives every restart."""
 
 
 def _synthetic(
-    vehicle, c: float, d: float, n: int, bias_m: float = 0.0, scale: float = 1.0
+    vehicle,
+    c: float,
+    d: float,
+    n: int,
+    bias_m: float = 0.0,
+    scale: float = 1.0,
+    beta: float = 0.0,
+    roll_m: float = 0.0,
 ) -> np.ndarray:
-    """Measurements (n, 8) that obey Ms·z̈ = −c·Σks·q − d·Σcs·q̇ exactly: each level a
-    sum of sines (0.7 … 2.5 Hz, up to 16 mm × scale, a different phase per wheel) plus
-    a constant bias [m], the heave its analytic double integral; roll zero."""
+    """Measurements (n, 8) that obey Ms·z̈ = −c·Σks·(q + β·δ³) − d·Σcs·q̇ exactly, δ the
+    level from its group's mean (bias_m): each level a sum of sines (0.7 … 2.5 Hz, up
+    to 16 mm × scale, a different phase per wheel), plus a body roll (a slow sine of
+    roll_m amplitude, left up when right down) and the bias [m]; the heave the
+    double integral of the law (cumulative sums: exact at the sample instants up to the
+    differences' O(dt²)); roll angle zero."""
     tab = _table(vehicle)
     ks, cs = tab[1, :6], tab[1, 6:]
     ms = sum(ax.sprung_kg for ax in vehicle.axles)
     t = np.arange(n) * DT
+    dev = np.zeros((n, 6))
+    for i in range(6):
+        side = 1.0 if i % 2 == 0 else -1.0
+        dev[:, i] = side * roll_m * np.sin(2 * math.pi * 0.05 * t)
+        for f, amp in ((0.7, 8e-3), (1.3, 6e-3), (2.5, 2e-3)):
+            dev[:, i] += amp * scale * np.sin(2 * math.pi * f * t + 0.9 * i + f)
+    qd = np.gradient(dev, DT, axis=0)
+    force = (c * (dev + beta * dev**3)) @ ks + d * (qd @ cs)
+    zdd = -force / ms
+    zd = np.concatenate([[0.0], np.cumsum(zdd[1:-1]) * DT])
+    z = np.concatenate([[0.0], np.cumsum(zd) * DT])
+    z -= np.polyval(np.polyfit(t, z, 1), t)  # the heave reading has no drift
     y = np.zeros((n, 8))
-    y[:, :6] = bias_m
-    for f, amp in ((0.7, 8e-3), (1.3, 6e-3), (2.5, 2e-3)):
-        w = 2 * math.pi * f
-        for i in range(6):
-            ph = 0.9 * i + f
-            q, qd = amp * scale * np.sin(w * t + ph), amp * scale * w * np.cos(w * t + ph)
-            y[:, i] += q
-            # z̈ = −(c·ks·q + d·cs·q̇)/Ms, so z = (c·ks·q + d·cs·q̇)/(Ms·w²) per sine
-            y[:, 6] += (c * ks[i] * q + d * cs[i] * qd) / (ms * w * w)
+    y[:, :6] = dev + bias_m
+    y[:, 6] = z
     return y
 
 
 def _table(vehicle, stiffness_s: float = 30.0) -> np.ndarray:
-    return stiffness_table(vehicle, stiffness_s, DT, LEVEL_VAR, HEAVE_VAR, 12)
+    return stiffness_table(vehicle, stiffness_s, DT, HEAVE_VAR, 12)
 
 
 def _identify(
     vehicle, y: np.ndarray, speed: float = SPEED, ref: np.ndarray = ZERO, prior: bool = True
-) -> tuple[float, np.ndarray]:
+) -> tuple[float, float, np.ndarray]:
+    """Run the regression over y; the identified scale (before the dead band), β and
+    the state."""
     tab = _table(vehicle)
     if not prior:
-        tab[0, T_W0] = 0.0
+        tab[0, T_W0] = tab[0, T_W3] = 1e-9 * tab[0, T_W0]
     sid = np.zeros(SID_SIZE)
     ms = sum(ax.sprung_kg for ax in vehicle.axles)
     used = 1.0
     for row in y:
         used = stiffness_update(sid, tab, row, ref, 0.0, DT, speed, ms)
     assert used == spring_scale(sid)
-    return 1.0 + sid[DC], sid  # the identified scale, before the dead band
+    return 1.0 + sid[DC], spring_cubic(sid), sid
 
 
-@pytest.mark.parametrize("c", [0.8, 1.0, 1.25])
-def test_the_regression_recovers_the_spring_scale_of_an_exact_heave_law(vehicle, c):
-    """Levels 5 mm off the ride height (the axle groups' mean there) and a heave built
-    from the law with scale c and the dampers 10 % off: without the prior, 60 s
-    recover c within 0.3 % (the differences' O((ω·dt)²)); with it, c moves towards
-    the file's rate by the prior's share of the sums (W0 / (S11 + W0), a few %)."""
-    y = _synthetic(vehicle, c, 0.9, 6000, bias_m=5e-3)
-    got, sid = _identify(vehicle, y, ref=np.full(3, 5e-3), prior=False)
-    assert got == pytest.approx(c, rel=0.003)
-    pulled, _ = _identify(vehicle, y, ref=np.full(3, 5e-3))
-    w0 = _table(vehicle)[0, T_W0]
-    share = w0 / (sid[SUMS] + w0)
-    assert 0.01 < share < 0.1
-    assert pulled == pytest.approx(c + share * (1.0 - c), abs=0.2 * share * abs(1.0 - c) + 0.003)
+@pytest.mark.parametrize(("c", "beta"), [(0.8, 0.0), (1.0, 0.0), (1.25, 0.0), (1.0, 30.0)])
+def test_the_regression_recovers_the_springs_of_an_exact_heave_law(vehicle, c, beta):
+    """Levels 5 mm off the ride height (the axle groups' mean there), a slow 20 mm body
+    roll and a heave built from the law with scale c, cubic coefficient β and the
+    dampers 10 % off: without the prior, 60 s recover c within 0.5 % and β within
+    3 /m² (the differences' O((ω·dt)²)); with it, c moves towards the file's rate by
+    the prior's share of the sums (W0 / (S00 + W0), a few %)."""
+    y = _synthetic(vehicle, c, 0.9, 6000, bias_m=5e-3, beta=beta, roll_m=0.02)
+    got, got_beta, sid = _identify(vehicle, y, ref=np.full(3, 5e-3), prior=False)
+    assert got == pytest.approx(c, rel=0.005)
+    assert got_beta == pytest.approx(beta, abs=3.0)
+    if beta == 0.0:
+        pulled, _, _ = _identify(vehicle, y, ref=np.full(3, 5e-3))
+        w0 = _table(vehicle)[0, T_W0]
+        share = w0 / (sid[SUMS] + w0)
+        assert 0.005 < share < 0.1
+        want = c + share * (1.0 - c)
+        assert pulled == pytest.approx(want, abs=0.3 * share * abs(1.0 - c) + 0.005)
 
 
-def test_weak_excitation_leaves_the_file_rate_and_the_scale_is_clipped(vehicle):
+def test_weak_excitation_leaves_the_file_springs_and_the_estimates_are_clipped(vehicle):
     """A road that hardly moves the body (levels 0.1 % of the test's) leaves the file's
-    rate whatever the law (the prior); scales beyond 0.5 … 2 are held there; a level
-    beyond the linear range of its group's mean keeps the chain from running;
-    stiffness_s = 0 is the file's rates."""
-    weak, _ = _identify(vehicle, _synthetic(vehicle, 1.6, 1.0, 3000, scale=1e-3))
-    assert weak == pytest.approx(1.0, abs=0.01)
+    springs whatever the law (the prior); scales beyond 0.5 … 2 are held there, β
+    within 0 … 100; a level beyond the linear range of its group's mean keeps the sums
+    closed; stiffness_s = 0 is the file's springs."""
+    weak, weak_beta, _ = _identify(vehicle, _synthetic(vehicle, 1.6, 1.0, 3000, scale=1e-3))
+    assert weak == pytest.approx(1.0, abs=0.01) and weak_beta == pytest.approx(0.0, abs=1.0)
     assert _identify(vehicle, _synthetic(vehicle, 4.0, 1.0, 2000))[0] == 2.0
     assert _identify(vehicle, _synthetic(vehicle, 0.2, 1.0, 2000))[0] == 0.5
-    assert _identify(vehicle, _synthetic(vehicle, 1.25, 1.0, 2000), ref=np.full(3, 0.07))[0] == 1
-    y = _synthetic(vehicle, 1.25, 1.0, 10)
+    soft = _synthetic(vehicle, 1.0, 1.0, 3000, beta=-300.0, roll_m=0.02)
+    assert _identify(vehicle, soft, prior=False)[1] == 0.0
+    far = _synthetic(vehicle, 1.25, 1.0, 2000)
+    assert _identify(vehicle, far, ref=np.full(3, 0.07))[:2] == (1.0, 0.0)
     off = _table(vehicle, 0.0)
-    assert stiffness_update(np.zeros(SID_SIZE), off, y[5], ZERO, 0.0, DT, SPEED, 36e3) == 1
+    assert stiffness_update(np.zeros(SID_SIZE), off, far[5], ZERO, 0.0, DT, SPEED, 36e3) == 1
 
 
-def test_the_regression_holds_without_speed_fills_short_losses_and_restarts_after_long(vehicle):
-    """No speed or below 1 m/s or a turn (lateral specific force beyond 1.5 m/s²):
-    neither the sums nor the scale move, the chain runs on; a cycle off the designed
-    period restarts the chain; a reading lost for up to MAX_FILL cycles in a row is
-    filled (a level held, the heave extrapolated: the chain runs on), one more
-    restarts it; the sums survive every restart."""
-    y = _synthetic(vehicle, 1.25, 1.0, 3000)
-    c, sid = _identify(vehicle, y)
-    assert c == pytest.approx(1.25, rel=0.03)
+def test_the_sums_wait_for_the_warm_up_and_the_settling(vehicle):
+    """A started chain adds nothing to the sums before WARM_CYCLES, nor before the sums
+    have been open SETTLE_CYCLES cycles in a row."""
+    y = _synthetic(vehicle, 1.25, 1.0, 400)
     tab = _table(vehicle)
-    for speed, dt, am in (
-        (math.nan, DT, 0.0),
-        (0.5, DT, 0.0),
-        (SPEED, DT, 2.0),
-        (SPEED, 2 * DT, 0.0),
-    ):
-        sums, n = sid[SUMS : DC + 1].copy(), sid[N_RUN]
-        assert stiffness_update(sid, tab, y[0], ZERO, am, dt, speed, 36e3) == spring_scale(sid)
-        assert 1.0 + sid[DC] == c
-        np.testing.assert_array_equal(sid[SUMS : DC + 1], sums)
-        assert sid[N_RUN] == (0.0 if dt != DT else n + 1)  # only the period breaks the chain
-    sid[N_RUN] = WARM_CYCLES + 5
+    sid = np.zeros(SID_SIZE)
+    for k, row in enumerate(y[: WARM_CYCLES + 1]):
+        stiffness_update(sid, tab, row, ZERO, 0.0, DT, SPEED, 36e3)
+        assert not sid[KEPT].any() or k >= WARM_CYCLES
+    assert sid[KEPT].any()  # open since the start: SETTLE_CYCLES < WARM_CYCLES
+    sid[OPEN] = 0.0
+    before = sid[KEPT].copy()
+    for row in y[WARM_CYCLES + 1 : WARM_CYCLES + 1 + SETTLE_CYCLES]:
+        stiffness_update(sid, tab, row, ZERO, 0.0, DT, SPEED, 36e3)
+    np.testing.assert_array_equal(sid[KEPT], before)
+    stiffness_update(sid, tab, y[WARM_CYCLES + 1 + SETTLE_CYCLES], ZERO, 0.0, DT, SPEED, 36e3)
+    assert not np.array_equal(sid[KEPT], before)
+
+
+@pytest.mark.parametrize(
+    ("speed", "dt", "am", "restarts"),
+    [
+        (math.nan, DT, 0.0, False),  # no speed
+        (0.5, DT, 0.0, False),  # below MIN_SPEED_M_S
+        (SPEED, DT, 3.5, False),  # a hard turn
+        (SPEED, DT, math.nan, False),  # no lateral acceleration
+        (SPEED, 2 * DT, 0.0, True),  # not the designed period
+    ],
+)
+def test_a_gated_cycle_leaves_the_sums_and_only_a_broken_period_restarts(
+    vehicle, speed, dt, am, restarts
+):
+    """Each gate alone, on a chain whose sums are open and settled: the sums and the
+    estimates do not move; the chain runs on, but for a cycle off the designed
+    period, which restarts it."""
+    y = _synthetic(vehicle, 1.25, 1.0, 3000)
+    _, _, sid = _identify(vehicle, y)
+    tab = _table(vehicle)
+    before, n = sid[KEPT].copy(), sid[N_RUN]
+    assert sid[OPEN] > SETTLE_CYCLES
+    stiffness_update(sid, tab, y[0], ZERO, am, dt, speed, 36e3)
+    np.testing.assert_array_equal(sid[KEPT], before)
+    assert sid[N_RUN] == (0.0 if restarts else n + 1)
+    assert sid[OPEN] == 0.0
+
+
+def test_short_losses_are_filled_and_longer_ones_restart_the_chain(vehicle):
+    """A reading lost for up to MAX_FILL cycles in a row is filled (a level held, the
+    heave extrapolated: the chain runs on, the sums take the cycles); one more
+    restarts the chain; the sums survive."""
+    y = _synthetic(vehicle, 1.25, 1.0, 3000)
+    _, _, sid = _identify(vehicle, y)
+    tab = _table(vehicle)
     for entry in (3, 6):  # a level, the heave
+        n = sid[N_RUN]
         for k in range(MAX_FILL):
             lost = y[k].copy()
             lost[entry] = math.nan
             stiffness_update(sid, tab, lost, ZERO, 0.0, DT, SPEED, 36e3)
-            assert sid[N_RUN] == WARM_CYCLES + 6 + k and sid[FILLED] == k + 1
+            assert sid[N_RUN] == n + 1 + k and sid[FILLED] == k + 1
             assert np.isfinite(sid).all()
-        sums = sid[SUMS:].copy()
+        kept = sid[KEPT].copy()
         stiffness_update(sid, tab, lost, ZERO, 0.0, DT, SPEED, 36e3)
-        assert sid[N_RUN] == 0.0 and np.array_equal(sid[SUMS : DC + 1], sums[: DC + 1 - SUMS])
-        sid[N_RUN], sid[FILLED] = WARM_CYCLES + 5, 0.0
+        assert sid[N_RUN] == 0.0 and np.array_equal(sid[KEPT], kept)
+        for row in y[: WARM_CYCLES + SETTLE_CYCLES]:
+            stiffness_update(sid, tab, row, ZERO, 0.0, DT, SPEED, 36e3)
 
 
 @pytest.mark.parametrize(("scale", "want"), [(0.8, 1.25), (1.0, 1.0), (1.2, 1 / 1.2)])
@@ -200,14 +263,16 @@ def test_the_identified_rate_keeps_the_rollover_band_under_soft_file_springs(veh
 
 
 def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate(vehicle):
-    """With c = 1.25 in use (1.28 identified, less the dead band): the wheel table's
-    spring rates are 1.25 × the file's, the weighing's mass change per metre of mean
-    level is 1.25 × −2·ks/g (in the regression's mass and in the roll-centre
-    coefficient); the other columns are the file's."""
+    """With c = 1.25 in use (1.28 identified, less the dead band) and β = 30 /m²: the
+    wheel table's spring rates are 1.25 × the file's, its cubic coefficients 1.25·30·ks
+    about each group's mean level, the weighing's mass change per metre of mean level
+    is 1.25 × −2·ks/g (in the regression's mass and in the roll-centre coefficient);
+    the other columns are the file's."""
     obs = SlidingModeObserver(_noise_aware(vehicle))
     g, w = obs.gain_table, obs.m.wheel
     st = np.zeros((N_ST, 8))
     st[SID + DC // 8, DC % 8] = 0.25 + DEADBAND
+    st[SID + BETA // 8, BETA % 8] = 30.0
     st[YP, 4:6] = st[WM, 2] = -0.02  # the trailer group 2 cm low, its mean there
     st[WM, 3] = 1.0
     ax = vehicle.axles[2]
@@ -218,7 +283,9 @@ def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate
     np.testing.assert_allclose(out[:, KS], 1.25 * w[:, KS])
     want = w[4, GEO] + extra * vehicle.h_rc / ax.track_m
     assert out[4, GEO] == pytest.approx(want) and out[5, GEO] == pytest.approx(want)
-    keep = [k for k in range(w.shape[1]) if k not in (KS, GEO)]
+    np.testing.assert_allclose(out[:, K3], 1.25 * 30.0 * w[:, KS])
+    np.testing.assert_array_equal(out[:, Q0], [0.0, 0.0, 0.0, 0.0, -0.02, -0.02])
+    keep = [k for k in range(w.shape[1]) if k not in (KS, GEO, K3, Q0)]
     np.testing.assert_array_equal(out[:, keep], w[:, keep])
     off = SlidingModeObserver(_noise_aware(vehicle, weigh_s=0.0)).gain_table
     assert off[NA_KS, T_RATE] == 0.0  # no weighing: no identification
@@ -250,8 +317,19 @@ def test_a_gap_restart_keeps_the_identified_rate_and_the_weighing_a_reset_does_n
     used, levels = obs.spring_scale, obs._st[WM].copy()
     assert used > 1.15 and levels[3] == 1.0
     last = data.measurements[-1]
+    kept = obs._st[SID:].ravel()[KEPT].copy()
+    # a first cycle after the gap that cannot start the observer: the chain stays
+    # restarted (its readings before the gap are not the last ones)
+    other = copy.deepcopy(obs)
+    lost = last.q.copy()
+    lost[3] = math.nan
+    other.step(replace(last, t=last.t + 1.0, q=lost), 1.0)
+    other.step(replace(last, t=last.t + 1.01), DT)
+    assert other.restarts == 1 and other._st[SID:].ravel()[N_RUN] == 1.0
     obs.step(replace(last, t=last.t + 1.0), 1.0)
     assert obs.restarts == 1 and obs.spring_scale == used
+    sid = obs._st[SID:].ravel()
+    assert sid[N_RUN] == 0.0 and np.array_equal(sid[KEPT], kept)
     step = 1.0 / ObserverGains().weigh_s  # the weighing's filter goes on over the 1 s
     group = last.q[:6].reshape(3, 2).mean(axis=1)
     np.testing.assert_allclose(obs._st[WM, :3], levels[:3] + step * (group - levels[:3]))

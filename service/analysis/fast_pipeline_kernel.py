@@ -37,7 +37,15 @@ import numpy as np
 from numba import njit
 
 from service.model import N_DOF, centripetal_ay, wheel_height
-from service.observer import UR, WM, X1, YP, na_step, sane, smo_step
+from service.observer import (
+    UR,
+    X1,
+    YP,
+    na_step,
+    restart_keeping_vehicle,
+    sane,
+    smo_step,
+)
 from service.params import N_GROUPS, N_WHEELS
 from service.trend import cv_kalman_step
 from service.ttr import predict_ttr
@@ -114,7 +122,7 @@ def _reset_observer(
     """SlidingModeObserver.reset() (no x0); keep_slow: the restart after a gap, which
     keeps the state's rows from WM (the weighing, the spring rate's identification)."""
     if keep_slow:
-        st[:WM] = 0.0
+        restart_keeping_vehicle(st)
     else:
         st[:] = 0.0
     pv[:] = 0.0
