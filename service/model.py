@@ -69,10 +69,11 @@ class ModelArrays:
 def model_arrays(v: Vehicle) -> ModelArrays:
     """Pack a vehicle into the kernel tables of the nominal model (what the service knows).
 
-    The plant-only columns (progressive spring K3, bump/rebound stops, tyre damping
-    CT) stay zero and the damper is symmetric; the simulator fills them in
-    (:func:`sim.plant.plant_arrays`), so the service's model never reads
-    :class:`~service.params.PlantExtras`.
+    The plant-only columns (progressive spring K3 and its level Q0, bump/rebound
+    stops, tyre damping CT) stay zero and the damper is symmetric; the simulator fills
+    them in (:func:`sim.plant.plant_arrays`), so the service's model never reads
+    :class:`~service.params.PlantExtras` (the noise-aware observer writes K3 and Q0 of
+    its own copy from what it identifies: :mod:`service.stiffness`).
     """
     w = np.zeros((N_WHEELS, N_COLS))
     for j, ax in enumerate(v.axles):

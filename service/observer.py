@@ -1177,7 +1177,8 @@ def _onboard_table(
     the raw measurement y (8,), the lateral specific force am [m/s²] and the speed
     [m/s]: the springs as identified (:func:`service.stiffness.stiffness_update`,
     state in st's rows from SID, the weighed sprung mass in its regression): rates
-    c·ks, cubic coefficient c·β·ks about the axle group's mean level; and the weighing of
+    c·ks (c less its dead band), cubic coefficient c·β·ks (as identified) about the
+    axle group's mean level; and the weighing of
     :func:`weighing_table`: each axle group's mean level (of the held measurement, st
     row YP) through a first-order filter of weigh_s (started at the first cycle's;
     state in st row WM), the roll-centre coefficient scaled by the sprung mass that
@@ -1190,12 +1191,12 @@ def _onboard_table(
     sid = _identifier(st)
     ms = _weighed_mass(st, g, spring_scale(sid))
     c = stiffness_update(sid, g[NA_KS : NA_KS + N_TABLE_ROWS], y, st[WM, :3], am, dt, speed, ms)
-    beta = spring_cubic(sid)
+    cubic = spring_cubic(sid)
     _store_identifier(st, sid)
     out = w.copy()
     for i in range(N_WHEELS):
         out[i, KS] = c * w[i, KS]
-        out[i, K3] = c * beta * w[i, KS]
+        out[i, K3] = cubic * w[i, KS]
     a = 1.0 if st[WM, 3] == 0.0 else min(1.0, dt * rate)
     for j in range(3):
         level = 0.5 * (st[YP, 2 * j] + st[YP, 2 * j + 1])
@@ -1388,8 +1389,9 @@ class SlidingModeObserver:
 
     @property
     def spring_cubic(self) -> float:
-        """Noise-aware form: the identified cubic coefficient of the springs [1/m²]
-        (0 until identified and in the model form)."""
+        """Noise-aware form: the identified cubic term c·β on the file's spring rates
+        [1/m²] (the springs' cubic coefficient is this times ks; 0 until identified
+        and in the model form)."""
         return float(spring_cubic(_identifier(self._st)))
 
     def _wheel_heights(self, q: np.ndarray) -> np.ndarray:

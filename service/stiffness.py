@@ -108,7 +108,8 @@ SCALE_LIMITS = (0.5, 2.0)
 # previous spring sum Σ ks·q and cubic sum Σ ks·δ³ [N, N·m²], the low-pass (2 each)
 # and high-pass (input, output) states of the four signals (heave, springs, dampers,
 # cubic), the sums S00, S01, S02, S11, S12, S22, B0, B1, B2 of the regressors
-# (springs, cubic, dampers) [N²], c − 1, β [1/m²], the cycles filled in a row, the
+# (springs [N], cubic [N·m²], dampers [N]; so N², N²·m², …), c − 1, β [1/m²], the
+# cycles filled in a row, the
 # levels last used (6,) [m] and the cycles the sums have been open in a row.
 N_RUN, Z1, Z2, C1, C2, K1, P1 = range(7)
 LP0, HP0, SUMS, DC, BETA, FILLED, QH, OPEN = 7, 15, 23, 32, 33, 34, 35, 41
@@ -193,8 +194,10 @@ def spring_scale(sid: np.ndarray) -> float:
 
 @njit(cache=True)
 def spring_cubic(sid: np.ndarray) -> float:
-    """The identified cubic coefficient β of the springs [1/m²] (0 until identified)."""
-    return sid[BETA]
+    """The identified cubic term on the file's rates, c·β [1/m²]: the springs' cubic
+    coefficient is this times ks (0 until identified; c the identified scale, before
+    the dead band, as the fit found it)."""
+    return (1.0 + sid[DC]) * sid[BETA]
 
 
 @njit(cache=True)
@@ -284,7 +287,9 @@ def stiffness_update(
 def _solve(sid: np.ndarray, tab: np.ndarray) -> None:
     """The regularised normal equations of the sums (symmetric 3×3, positive definite
     by the prior's weights, Cramer's rule) for c, e = c·β and d with the prior
-    (1, 0, 1); writes c − 1 and β = e/c, each held within its limits."""
+    (1, 0, 1); writes c − 1 (held within SCALE_LIMITS) and β = e/c. A β outside
+    BETA_LIMITS is held at the limit and c solved again with e = c·β fixed there
+    (the 2×2 of c and d)."""
     s, w0, w3 = SUMS, tab[0, T_W0], tab[0, T_W3]
     a00, a01, a02 = sid[s] + w0, sid[s + 1], sid[s + 2]
     a11, a12, a22 = sid[s + 3] + w3, sid[s + 4], sid[s + 5] + w0
@@ -295,6 +300,11 @@ def _solve(sid: np.ndarray, tab: np.ndarray) -> None:
     det = a00 * c00 + a01 * c01 + a02 * c02
     c = (r0 * c00 + r1 * c01 + r2 * c02) / det
     e = (r0 * c01 + r1 * (a00 * a22 - a02 * a02) + r2 * (a01 * a02 - a00 * a12)) / det
-    c = min(SCALE_LIMITS[1], max(SCALE_LIMITS[0], c))
-    sid[DC] = c - 1.0
-    sid[BETA] = min(BETA_LIMITS[1], max(BETA_LIMITS[0], e / c))
+    beta = e / c if c > 0.0 else 0.0
+    held = min(BETA_LIMITS[1], max(BETA_LIMITS[0], beta))
+    if held != beta:  # c and d with the cubic term held: (a00 + β·a01)·c + a02·d = r0 …
+        m00, m02 = a00 + held * a01, a02
+        m20, m22 = a02 + held * a12, a22
+        c = (r0 * m22 - m02 * r2) / (m00 * m22 - m02 * m20)
+    sid[DC] = min(SCALE_LIMITS[1], max(SCALE_LIMITS[0], c)) - 1.0
+    sid[BETA] = held

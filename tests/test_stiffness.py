@@ -11,6 +11,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from service.analysis.fast_pipeline import FastPipeline
+from service.estimator import Measurement
 from service.model import GEO, K3, KS, Q0
 from service.observer import (
     N_ST,
@@ -23,6 +25,7 @@ from service.observer import (
     _onboard_table,
     _weighed_mass,
 )
+from service.pipeline import RolloverPipeline
 from service.stiffness import (
     BETA,
     DC,
@@ -38,7 +41,6 @@ from service.stiffness import (
     T_W0,
     T_W3,
     WARM_CYCLES,
-    spring_cubic,
     spring_scale,
     stiffness_table,
     stiffness_update,
@@ -99,20 +101,28 @@ def _table(vehicle, stiffness_s: float = 30.0) -> np.ndarray:
 
 
 def _identify(
-    vehicle, y: np.ndarray, speed: float = SPEED, ref: np.ndarray = ZERO, prior: bool = True
+    vehicle,
+    y: np.ndarray,
+    speed: float = SPEED,
+    ref: np.ndarray = ZERO,
+    prior: bool = True,
+    linear: bool = False,
 ) -> tuple[float, float, np.ndarray]:
-    """Run the regression over y; the identified scale (before the dead band), β and
-    the state."""
+    """Run the regression over y (without the prior; or with the springs held linear
+    by a huge weight on the cubic term's prior); the identified scale (before the dead
+    band), β and the state."""
     tab = _table(vehicle)
     if not prior:
         tab[0, T_W0] = tab[0, T_W3] = 1e-9 * tab[0, T_W0]
+    if linear:
+        tab[0, T_W3] = 1e6 * tab[0, T_W0]
     sid = np.zeros(SID_SIZE)
     ms = sum(ax.sprung_kg for ax in vehicle.axles)
     used = 1.0
     for row in y:
         used = stiffness_update(sid, tab, row, ref, 0.0, DT, speed, ms)
     assert used == spring_scale(sid)
-    return 1.0 + sid[DC], spring_cubic(sid), sid
+    return 1.0 + sid[DC], sid[BETA], sid
 
 
 @pytest.mark.parametrize(("c", "beta"), [(0.8, 0.0), (1.0, 0.0), (1.25, 0.0), (1.0, 30.0)])
@@ -264,10 +274,10 @@ def test_the_identified_rate_keeps_the_rollover_band_under_soft_file_springs(veh
 
 def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate(vehicle):
     """With c = 1.25 in use (1.28 identified, less the dead band) and β = 30 /m²: the
-    wheel table's spring rates are 1.25 × the file's, its cubic coefficients 1.25·30·ks
-    about each group's mean level, the weighing's mass change per metre of mean level
-    is 1.25 × −2·ks/g (in the regression's mass and in the roll-centre coefficient);
-    the other columns are the file's."""
+    wheel table's spring rates are 1.25 × the file's, its cubic coefficients 1.28·30·ks
+    (as identified) about each group's mean level, the weighing's mass change per
+    metre of mean level is 1.25 × −2·ks/g (in the regression's mass and in the
+    roll-centre coefficient); the other columns are the file's."""
     obs = SlidingModeObserver(_noise_aware(vehicle))
     g, w = obs.gain_table, obs.m.wheel
     st = np.zeros((N_ST, 8))
@@ -283,7 +293,7 @@ def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate
     np.testing.assert_allclose(out[:, KS], 1.25 * w[:, KS])
     want = w[4, GEO] + extra * vehicle.h_rc / ax.track_m
     assert out[4, GEO] == pytest.approx(want) and out[5, GEO] == pytest.approx(want)
-    np.testing.assert_allclose(out[:, K3], 1.25 * 30.0 * w[:, KS])
+    np.testing.assert_allclose(out[:, K3], (1.25 + DEADBAND) * 30.0 * w[:, KS])
     np.testing.assert_array_equal(out[:, Q0], [0.0, 0.0, 0.0, 0.0, -0.02, -0.02])
     keep = [k for k in range(w.shape[1]) if k not in (KS, GEO, K3, Q0)]
     np.testing.assert_array_equal(out[:, keep], w[:, keep])
@@ -336,3 +346,47 @@ def test_a_gap_restart_keeps_the_identified_rate_and_the_weighing_a_reset_does_n
     assert obs._st[WM, 3] == 1.0
     obs.reset()
     assert obs.spring_scale == 1.0 and not obs._st[WM].any()
+
+
+def test_with_the_prior_the_cubic_moves_towards_the_law_and_a_held_one_refits_the_rate(vehicle):
+    """With the prior on, 60 s of an exact law with β = 30 /m² take β part of the way
+    (the prior holds the file's linear springs, σ 30 /m²) and c stays near 1; a
+    linear law with c = 0.8 would fit a negative β, which is held at 0 with c fitted
+    again with the cubic term held: then c is what a fit of the linear law alone
+    finds."""
+    roll = {"bias_m": 5e-3, "roll_m": 0.02}
+    ref = np.full(3, 5e-3)
+    c, beta, _ = _identify(vehicle, _synthetic(vehicle, 1.0, 1.0, 6000, beta=30.0, **roll), ref=ref)
+    assert 3.0 < beta < 30.0 and c == pytest.approx(1.0, abs=0.03)
+    soft = _synthetic(vehicle, 0.8, 1.0, 6000, **roll)
+    held, held_beta, _ = _identify(vehicle, soft, ref=ref)
+    alone, _, _ = _identify(vehicle, soft, ref=ref, linear=True)
+    assert held_beta == 0.0 and held == pytest.approx(alone, abs=0.002)
+
+
+def test_the_compiled_chain_keeps_and_restarts_the_identification_as_the_live_one(vehicle):
+    """FastPipeline against the live chain, bit for bit, with the file's springs 20 %
+    soft (so the identified rate is in use), through a gap whose first cycle lacks a
+    level (the observer cannot start on it) and a divergence-free run after it."""
+    true = _noise_aware(vehicle)
+    wrong = mismatched(true, ks=0.8)
+    data = simulate(
+        "straight-iso-c", seed=2, duration_s=16.0, vehicle=true, estimator_vehicle=wrong
+    )
+    ms = data.measurements
+    t = np.array([m.t for m in ms])
+    q = np.array([m.q for m in ms])
+    am = np.array([m.ay_meas for m in ms])
+    speed = np.array([m.speed for m in ms])
+    t[1200:] += 0.5  # a gap
+    q[1200, 2] = math.nan  # whose first cycle cannot start the observer
+    dt = np.diff(t, prepend=t[0] - DT)
+    fresh = np.ones(len(ms), bool)
+    pipe = RolloverPipeline(wrong, "smo")
+    want = [
+        pipe.step(Measurement(t[i], q[i], am[i], speed[i], True), dt[i]).estimate
+        for i in range(len(ms))
+    ]
+    assert pipe.estimator.spring_scale > 1.1 and pipe.estimator.restarts == 1
+    got = FastPipeline(wrong).run(t, q, am, speed, fresh, dt)
+    np.testing.assert_array_equal(got.fn, np.array([e.fn for e in want]))
