@@ -1124,31 +1124,29 @@ def _interpolate_design(g: np.ndarray, ms: float, block: np.ndarray) -> float:
     return k + a
 
 
+@njit(cache=True, inline="always")
+def _group_mass(st: np.ndarray, g: np.ndarray, c: float, i: int) -> float:
+    """The sprung mass of wheel i's axle group that the onboard weighing shows [kg]
+    (:func:`weighing_table`): the file's plus c·(−2·ks/g) per metre of mean level."""
+    return g[NA_W + 1, i] + c * g[NA_W, N_WHEELS + i] * st[WM, i // 2]
+
+
 @njit(cache=True)
 def _weighed_mass(st: np.ndarray, g: np.ndarray, c: float) -> float:
-    """The sprung mass the onboard weighing shows [kg] (:func:`weighing_table`; the
-    file's when it is off), with the spring rates scaled by c [-]."""
+    """The sprung mass the onboard weighing shows [kg] (the file's when it is off),
+    with the spring rates scaled by c [-], held within 0.5 … 2 of the file's (as the
+    roll-centre ratio)."""
     ms, ms_file = 0.0, 0.0
-    for i in range(N_WHEELS):
-        ms += 0.5 * (g[NA_W + 1, i] + c * g[NA_W, N_WHEELS + i] * st[WM, i // 2])
+    for i in range(N_WHEELS):  # both wheels of a group carry its mass: halves
+        ms += 0.5 * _group_mass(st, g, c, i)
         ms_file += 0.5 * g[NA_W + 1, i]
-    return min(2.0 * ms_file, max(0.5 * ms_file, ms))  # as the roll-centre ratio
+    return min(2.0 * ms_file, max(0.5 * ms_file, ms))
 
 
 @njit(cache=True)
 def _identifier(st: np.ndarray) -> np.ndarray:
-    """The spring rate identifier's state (SID_SIZE,), a copy of st's rows from SID."""
-    sid = np.empty(SID_SIZE)
-    for k in range(SID_SIZE):
-        sid[k] = st[SID + k // N_DOF, k % N_DOF]
-    return sid
-
-
-@njit(cache=True)
-def _store_identifier(st: np.ndarray, sid: np.ndarray) -> None:
-    """Write the identifier's state sid back into st's rows from SID."""
-    for k in range(SID_SIZE):
-        st[SID + k // N_DOF, k % N_DOF] = sid[k]
+    """The spring rate identifier's state (SID_SIZE,): a view of st's rows from SID."""
+    return st.reshape(st.size)[SID * N_DOF : SID * N_DOF + SID_SIZE]
 
 
 @njit(cache=True)
@@ -1158,9 +1156,7 @@ def restart_keeping_vehicle(st: np.ndarray) -> None:
     has not changed), the identifier's chain started over (its last readings are
     from before the gap)."""
     st[:WM] = 0.0
-    sid = _identifier(st)
-    restart_chain(sid)
-    _store_identifier(st, sid)
+    restart_chain(_identifier(st))
 
 
 @njit(cache=True)
@@ -1192,7 +1188,6 @@ def _onboard_table(
     ms = _weighed_mass(st, g, spring_scale(sid))
     c = stiffness_update(sid, g[NA_KS : NA_KS + N_TABLE_ROWS], y, st[WM, :3], am, dt, speed, ms)
     cubic = spring_cubic(sid)
-    _store_identifier(st, sid)
     out = w.copy()
     for i in range(N_WHEELS):
         out[i, KS] = c * w[i, KS]
@@ -1203,9 +1198,7 @@ def _onboard_table(
         st[WM, j] += a * (level - st[WM, j])
     st[WM, 3] = 1.0
     for i in range(N_WHEELS):
-        ms_j = g[NA_W + 1, i]
-        ratio = (ms_j + c * g[NA_W, N_WHEELS + i] * st[WM, i // 2]) / ms_j
-        ratio = min(2.0, max(0.5, ratio))
+        ratio = min(2.0, max(0.5, _group_mass(st, g, c, i) / g[NA_W + 1, i]))
         out[i, GEO] = w[i, GEO] + (ratio - 1.0) * g[NA_W, i]
         out[i, Q0] = st[WM, i // 2]
     return out
@@ -1352,7 +1345,7 @@ class SlidingModeObserver:
                 weighing_table(vehicle, gains),
                 stiffness_table(
                     vehicle,
-                    gains.stiffness_s if gains.weigh_s > 0 else 0.0,
+                    gains.stiffness_s,
                     gains.design_cycle_s,
                     gains.heave_noise_m**2,
                     NA_COLS,
@@ -1429,10 +1422,10 @@ class SlidingModeObserver:
         if not (dt > 0 and math.isfinite(dt)):
             raise EstimationError(f"smo: dt must be a positive number of seconds, got {dt!r}")
         if dt > self.gains.max_gap_s and self._started:
-            kept = self._st.copy()
+            kept = self._st  # reset() puts a new array in its place
             self.reset()
-            self._st[:] = kept
-            restart_keeping_vehicle(self._st)
+            self._st = kept
+            restart_keeping_vehicle(kept)
             self.restarts += 1
         st, am = self._st, m.ay_meas
         finite_am = math.isfinite(am)

@@ -231,10 +231,12 @@ def stiffness_update(
     chain = abs(dt - period) <= 0.25 * period
     use = math.isfinite(speed) and speed >= MIN_SPEED_M_S and abs(am) <= LATERAL_LIMIT
     missing = False
-    q = np.empty(N_WHEELS)
+    q = sid[QH : QH + N_WHEELS]  # the levels in use: a missing one held
     for j in range(N_WHEELS):
-        q[j] = y[j] if math.isfinite(y[j]) else sid[QH + j]
-        missing = missing or not math.isfinite(y[j])
+        if math.isfinite(y[j]):
+            q[j] = y[j]
+        else:
+            missing = True
         if abs(q[j] - ref[j // 2]) > LINEAR_RANGE_M:
             use = False
     z = y[N_WHEELS]
@@ -253,7 +255,6 @@ def stiffness_update(
         pk += tab[1, i] * q[i]
         pc += tab[1, N_WHEELS + i] * q[i]
         p3 += tab[1, i] * d * d * d
-        sid[QH + i] = q[i]
     if n >= 2:
         rz = ms * (z - 2.0 * sid[Z1] + sid[Z2]) / (period * period)
         rk, r3 = -sid[K1], -sid[P1]

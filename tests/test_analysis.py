@@ -18,6 +18,7 @@ import can
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from vehicles import noise_aware
 
 from service.analysis.drive import analyze_drive
 from service.analysis.readers import FrameSource, find_logs, read_candump
@@ -361,9 +362,7 @@ def test_the_compiled_chain_gives_what_the_service_objects_give(
     else:
         path = drive[name]
     if name.endswith("noise-aware"):
-        sections = {**vehicle.sections}
-        sections["observer"] = {**sections["observer"], "form": "noise-aware"}
-        vehicle = dataclasses.replace(vehicle, sections=sections)
+        vehicle = noise_aware(vehicle)
     fast = analyze_drive(path, vehicle=vehicle)
     slow = analyze_drive(path, vehicle=vehicle, compiled=False)
     assert set(fast.summary["chain_us_per_cycle"]) == {"parse", "pipeline"}

@@ -10,6 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import scipy.linalg
+from vehicles import noise_aware, with_observer
 
 from service.analysis.fast_pipeline import FastPipeline
 from service.errors import ConfigError, EstimationError
@@ -58,8 +59,7 @@ NOISELESS = SensorSpec.noiseless()
 def vehicle(vehicle):
     """The default vehicle with MODEL.md's form of the observer whatever the file's
     default: this module names the form it tests (the noise-aware one below)."""
-    sections = {**vehicle.sections, "observer": {**vehicle.sections["observer"], "form": "model"}}
-    return replace(vehicle, sections=sections)
+    return with_observer(vehicle, form="model")
 
 
 @pytest.mark.parametrize("road_bw", [0.0, 2.0])
@@ -179,9 +179,7 @@ def test_the_noise_aware_form_meets_the_2_percent_goal_in_the_papers_setting(veh
     """The same in the noise-aware form, its gains designed for the 1 ms sample period
     and ideal sensors (gains_for_rate): straight-iso-c, the roughest of the four
     (measured 1.21 %; with the bus's 10 ms designs it was 11.7 %)."""
-    nrmse = smo_fn_nrmse(
-        noise_aware_vehicle(vehicle), "straight-iso-c", 1000.0, refined=False, seed=1
-    )
+    nrmse = smo_fn_nrmse(noise_aware(vehicle), "straight-iso-c", 1000.0, refined=False, seed=1)
     assert nrmse.max() <= 0.02
 
 
@@ -277,13 +275,6 @@ def test_gain_table_validation():
 
 
 NOISE_AWARE = ObserverGains(form="noise-aware")
-
-
-def noise_aware_vehicle(vehicle, **keys):
-    """The vehicle with the noise-aware form (and other ``[observer]`` keys) configured."""
-    sections = dict(vehicle.sections)
-    sections["observer"] = {**sections["observer"], "form": "noise-aware", **keys}
-    return replace(vehicle, sections=sections)
 
 
 def test_noise_aware_cycle_matches_the_reference(vehicle):
@@ -446,7 +437,7 @@ def test_the_design_follows_the_road(vehicle):
 def test_the_compiled_pipeline_runs_the_noise_aware_form(vehicle):
     """FastPipeline equals the live chain bit for bit with form = "noise-aware", through
     missing entries, a stale stretch and a gap (restart)."""
-    other = noise_aware_vehicle(vehicle)
+    other = noise_aware(vehicle)
     data = simulate("lane-change", seed=1)
     ms = data.measurements[:900]
     t = np.array([m.t for m in ms])
@@ -558,13 +549,20 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     assert _onboard_table(st, off, w, NO_Y, 0.0, 0.01, math.nan) is w
 
 
-def test_the_weighing_keeps_the_rollover_band_under_a_wrong_mass(vehicle):
-    """The mismatch table's Ms −20 % on double-lane-change (the observer's file 20 %
-    light, the levels zeroed at its ride height): with the weighing the worst axle
-    group's band error while |LTR| ≥ 0.5 is within the issue's 0.05 (measured 0.040),
-    without it not (0.073)."""
-    true = noise_aware_vehicle(vehicle)
-    wrong = mismatched(true, sprung=0.8)
+@pytest.mark.parametrize(
+    ("case", "off", "without"),
+    [({"sprung": 0.8}, "weigh_s", 0.06), ({"ks": 0.8}, "stiffness_s", 0.05)],
+)
+def test_the_onboard_identification_keeps_the_rollover_band_under_a_wrong_file(
+    vehicle, case, off, without
+):
+    """The mismatch table's Ms −20 % (the observer's file 20 % light, the levels zeroed
+    at its ride height) and ks −20 % on double-lane-change: with the onboard weighing,
+    resp. the spring identification, the worst axle group's band error while |LTR| ≥
+    0.5 is within the issue's 0.05 (measured 0.039 and 0.034), without it not (0.073
+    and 0.055)."""
+    true = noise_aware(vehicle)
+    wrong = mismatched(true, **case)
     data = simulate("double-lane-change", seed=1, vehicle=true, estimator_vehicle=wrong)
     gains = ObserverGains.from_table(wrong.sections["observer"])
 
@@ -572,4 +570,4 @@ def test_the_weighing_keeps_the_rollover_band_under_a_wrong_mass(vehicle):
         band = ltr_band(run_estimator(SlidingModeObserver(wrong, g), data), data)
         return max(x for x in band.axle_rmse_high if x is not None)
 
-    assert worst(gains) < 0.045 and worst(replace(gains, weigh_s=0.0)) > 0.06
+    assert worst(gains) < 0.045 and worst(replace(gains, **{off: 0.0})) > without

@@ -10,13 +10,13 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from vehicles import noise_aware
 
 from service.analysis.fast_pipeline import FastPipeline
 from service.estimator import Measurement
 from service.model import GEO, K3, KS, Q0
 from service.observer import (
     N_ST,
-    NA_KS,
     SID,
     WM,
     YP,
@@ -37,7 +37,6 @@ from service.stiffness import (
     SETTLE_CYCLES,
     SID_SIZE,
     SUMS,
-    T_RATE,
     T_W0,
     T_W3,
     WARM_CYCLES,
@@ -46,7 +45,6 @@ from service.stiffness import (
     stiffness_update,
 )
 from sim.evaluation import mismatched
-from sim.metrics import ltr_band
 from sim.sensed import run_estimator, simulate
 
 DT = 0.01
@@ -236,7 +234,7 @@ def test_the_observer_identifies_the_plant_spring_rate_on_a_rough_road(vehicle, 
     sensor noise: after 20 s of class C road at 80 km/h the scale in use is the
     plant's over the file's less the dead band, within 3 % (measured 1.21, 1.00,
     0.87)."""
-    true = _noise_aware(vehicle)
+    true = noise_aware(vehicle)
     wrong = mismatched(true, ks=scale)
     data = simulate(
         "straight-iso-c", seed=2, duration_s=20.0, vehicle=true, estimator_vehicle=wrong
@@ -247,29 +245,9 @@ def test_the_observer_identifies_the_plant_spring_rate_on_a_rough_road(vehicle, 
     sid[DC] = want - 1.0
     assert obs.spring_scale == pytest.approx(spring_scale(sid), rel=0.03)
     assert SlidingModeObserver(vehicle).spring_scale == 1.0  # the model form: the file's
-
-
-def _noise_aware(vehicle, **keys):
-    sections = dict(vehicle.sections)
-    sections["observer"] = {**sections["observer"], "form": "noise-aware", **keys}
-    return replace(vehicle, sections=sections)
-
-
-def test_the_identified_rate_keeps_the_rollover_band_under_soft_file_springs(vehicle):
-    """The mismatch table's ks −20 % on double-lane-change: with the identification the
-    worst axle group's band error while |LTR| ≥ 0.5 is within the issue's 0.05
-    (measured 0.041), without it not (0.055)."""
-    true = _noise_aware(vehicle)
-    wrong = mismatched(true, ks=0.8)
-    data = simulate("double-lane-change", seed=1, vehicle=true, estimator_vehicle=wrong)
-    gains = ObserverGains.from_table(wrong.sections["observer"])
-
-    def worst(g: ObserverGains) -> float:
-        band = ltr_band(run_estimator(SlidingModeObserver(wrong, g), data), data)
-        return max(x for x in band.axle_rmse_high if x is not None)
-
-    assert worst(gains) < 0.045 and worst(replace(gains, stiffness_s=0.0)) > 0.05
-    assert spring_scale(np.zeros(SID_SIZE)) == 1.0
+    unweighed = SlidingModeObserver(mismatched(noise_aware(vehicle, weigh_s=0.0), ks=scale))
+    run_estimator(unweighed, data)  # no weighing, no mass: no identification
+    assert unweighed.spring_scale == 1.0 and unweighed.spring_cubic == 0.0
 
 
 def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate(vehicle):
@@ -278,7 +256,7 @@ def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate
     (as identified) about each group's mean level, the weighing's mass change per
     metre of mean level is 1.25 × −2·ks/g (in the regression's mass and in the
     roll-centre coefficient); the other columns are the file's."""
-    obs = SlidingModeObserver(_noise_aware(vehicle))
+    obs = SlidingModeObserver(noise_aware(vehicle))
     g, w = obs.gain_table, obs.m.wheel
     st = np.zeros((N_ST, 8))
     st[SID + DC // 8, DC % 8] = 0.25 + DEADBAND
@@ -297,8 +275,6 @@ def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate
     np.testing.assert_array_equal(out[:, Q0], [0.0, 0.0, 0.0, 0.0, -0.02, -0.02])
     keep = [k for k in range(w.shape[1]) if k not in (KS, GEO, K3, Q0)]
     np.testing.assert_array_equal(out[:, keep], w[:, keep])
-    off = SlidingModeObserver(_noise_aware(vehicle, weigh_s=0.0)).gain_table
-    assert off[NA_KS, T_RATE] == 0.0  # no weighing: no identification
 
 
 @pytest.mark.parametrize(
@@ -317,7 +293,7 @@ def test_a_gap_restart_keeps_the_identified_rate_and_the_weighing_a_reset_does_n
     vehicle has not changed: the spring rate in use and the weighing's mean levels are
     kept (the weighing's filter runs on over the gap's second); reset() starts them
     over."""
-    true = _noise_aware(vehicle)
+    true = noise_aware(vehicle)
     wrong = mismatched(true, ks=0.8)
     data = simulate(
         "straight-iso-c", seed=2, duration_s=20.0, vehicle=true, estimator_vehicle=wrong
@@ -368,7 +344,7 @@ def test_the_compiled_chain_keeps_and_restarts_the_identification_as_the_live_on
     """FastPipeline against the live chain, bit for bit, with the file's springs 20 %
     soft (so the identified rate is in use), through a gap whose first cycle lacks a
     level (the observer cannot start on it) and a divergence-free run after it."""
-    true = _noise_aware(vehicle)
+    true = noise_aware(vehicle)
     wrong = mismatched(true, ks=0.8)
     data = simulate(
         "straight-iso-c", seed=2, duration_s=16.0, vehicle=true, estimator_vehicle=wrong
