@@ -106,6 +106,7 @@ from numba import njit
 
 from service.errors import ConfigError, EstimationError
 from service.estimator import NOMINAL_CYCLE_S, Measurement
+from service.inputs import INPUT_MESSAGES, fresh_speed
 from service.model import (
     ARB,
     CS_BOUND,
@@ -691,7 +692,12 @@ class Smoother:
         return self.smooth_arrays(
             np.array([np.asarray(m.q, float) for m in measurements]).reshape(-1, N_DOF),
             np.array([m.ay_meas for m in measurements], float),
-            np.array([m.speed for m in measurements], float),
+            fresh_speed(
+                np.array([m.speed for m in measurements], float),
+                np.array([m.inputs_fresh for m in measurements], bool).reshape(
+                    -1, len(INPUT_MESSAGES)
+                ),
+            ),
             np.array([bool(m.fresh) for m in measurements], bool),
             dts,
         )

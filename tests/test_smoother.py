@@ -24,8 +24,12 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
+from service.analysis.chains import ChainBlock
+from service.analysis.drive import _WindowedSmoother
+from service.analysis.fast_cycles import CycleArrays
 from service.errors import ConfigError, EstimationError
 from service.estimator import Measurement
+from service.inputs import SPEED_INPUT
 from service.model import GEO, ITH, IZ, N_DOF, S, centripetal_ay, derivatives, model_arrays
 from service.observer import SlidingModeObserver
 from service.params import Vehicle
@@ -208,6 +212,55 @@ def test_without_speed_the_preview_changes_nothing(
     a, b = smoother.smooth_arrays(*cols), without.smooth_arrays(*cols)
     np.testing.assert_array_equal(a.fn, b.fn)
     np.testing.assert_array_equal(a.u, b.u)
+
+
+def _stale_speed(ms: list[Measurement], lo: int, hi: int) -> tuple[list, list]:
+    """The cycles lo..hi with CCVS1 stale (its speed held by the parser), and the same
+    cycles with no speed at all."""
+    stale, none = list(ms), list(ms)
+    for k in range(lo, hi):
+        flags = list(ms[k].inputs_fresh)
+        flags[SPEED_INPUT] = False
+        stale[k] = dataclasses.replace(ms[k], speed=ms[lo - 1].speed, inputs_fresh=tuple(flags))
+        none[k] = dataclasses.replace(ms[k], speed=math.nan)
+    return stale, none
+
+
+def test_a_stale_speed_is_no_speed_to_the_preview(
+    runs: dict[str, EstimationData], smoother: Smoother
+) -> None:
+    """While CCVS1 is stale the parser holds its last speed; the preview must not
+    integrate it (bit-equal to no speed there), in smooth() and in analyze's windowed
+    smoother (from the cycles' arrays)."""
+    data = runs["lane-change"]
+    stale, none = _stale_speed(list(data.measurements), 300, 600)
+    a, b = smoother.smooth(stale, data.dts), smoother.smooth(none, data.dts)
+    np.testing.assert_array_equal(a.fn, b.fn)
+    held = [dataclasses.replace(m, inputs_fresh=none[k].inputs_fresh) for k, m in enumerate(stale)]
+    assert not np.array_equal(smoother.smooth(held, data.dts).fn, a.fn)  # the test can fail
+    windowed = [_windowed(smoother.vehicle, ms, data.dts) for ms in (stale, none)]
+    np.testing.assert_array_equal(*windowed)
+
+
+def _windowed(vehicle: Vehicle, ms: list[Measurement], dts) -> np.ndarray:
+    """analyze's windowed smoother over the cycles of ms, one block: the wheel loads."""
+    n = len(ms)
+    cycles = CycleArrays(
+        t=np.array([m.t for m in ms]),
+        q=np.array([m.q for m in ms]),
+        ay_meas=np.array([m.ay_meas for m in ms]),
+        speed=np.array([m.speed for m in ms]),
+        fresh=np.array([m.fresh for m in ms]),
+        inputs_fresh=np.array([m.inputs_fresh for m in ms]),
+        dt=np.asarray(dts, float),
+        opened=np.zeros(n),
+        closed_by=np.zeros(n, np.int8),
+    )
+    smoother = _WindowedSmoother(vehicle)
+    smoother.push(ChainBlock(cycles, None))  # type: ignore[arg-type]  # results unused
+    out = smoother.push(None)
+    assert out is not None
+    return out[1]
 
 
 def test_previews_are_the_steer_road_a_wheelbase_back(vehicle: Vehicle, smoother: Smoother) -> None:

@@ -31,7 +31,6 @@ from service.analysis.fast_pipeline import FastPipeline, PipelineArrays
 from service.analysis.readers import FrameSource
 from service.can.parser import ParserStats
 from service.cycle import Cycle
-from service.inputs import fresh_speed
 from service.params import Vehicle
 from service.pipeline import CycleResult
 from service.replay import Replay
@@ -184,8 +183,7 @@ class CompiledChain:
         yield self._run(self._cycles.finish())
 
     def _run(self, c: CycleArrays) -> ChainBlock:
-        speed = fresh_speed(c.speed, c.inputs_fresh)  # the observer's
-        return ChainBlock(c, self._pipeline.run(c.t, c.q, c.ay_meas, speed, c.fresh, c.dt))
+        return ChainBlock(c, self._pipeline.run(c.t, c.q, c.ay_meas, c.valid_speed, c.fresh, c.dt))
 
     @property
     def stats(self) -> ParserStats:

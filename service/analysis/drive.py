@@ -107,7 +107,7 @@ class _WindowedSmoother:
         if block is not None:
             parts.append(rows(block.cycles, 0, SMOOTH_MARGIN_CYCLES))
         c = joined(parts)
-        out = self.smoother.smooth_arrays(c.q, c.ay_meas, c.speed, c.fresh, c.dt)
+        out = self.smoother.smooth_arrays(c.q, c.ay_meas, c.valid_speed, c.fresh, c.dt)
         a = len(self._tail) if self._tail is not None else 0
         b = a + len(previous)
         self._tail = rows(previous.cycles, -SMOOTH_MARGIN_CYCLES, copy=True)

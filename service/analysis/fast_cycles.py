@@ -32,7 +32,14 @@ from service.can.parser import FrameParser, ParserStats
 from service.cycle import CycleAssembler
 from service.errors import ConfigError
 from service.estimator import MOTION_INPUTS
-from service.inputs import AY_SIGNAL, INPUT_MESSAGES, KMH_PER_MS, Q_SIGNALS, SPEED_SIGNAL
+from service.inputs import (
+    AY_SIGNAL,
+    INPUT_MESSAGES,
+    KMH_PER_MS,
+    Q_SIGNALS,
+    SPEED_SIGNAL,
+    fresh_speed,
+)
 from service.replay import MANAGEMENT_PGNS, service_parser
 from service.topics import FrameBlock
 
@@ -72,6 +79,13 @@ class CycleArrays:
 
     def __len__(self) -> int:
         return int(self.t.size)
+
+    @property
+    def valid_speed(self) -> np.ndarray:
+        """(n,) the speed [m/s] where CCVS1 is valid, NaN where the parser holds a stale
+        one (:func:`service.inputs.fresh_speed`): what the wheelbase previews of the
+        observer and the smoother integrate."""
+        return fresh_speed(self.speed, self.inputs_fresh)
 
 
 class _Tables:
