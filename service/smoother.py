@@ -128,6 +128,7 @@ from service.model import (
 )
 from service.observer import filter_riccati, wheel_offsets
 from service.params import N_WHEELS, POSITIVE, Vehicle, config_number
+from service.preview import N_PREVIEW, PV_MIN_LOAD, PV_MIN_SPEED_M_S
 
 log = logging.getLogger(__name__)
 
@@ -139,10 +140,6 @@ ID = IU + N_WHEELS
 """Index of d_z (d_θ follows)."""
 N_IN = 1 + N_WHEELS
 """Known inputs: the IMU's specific force a_m [m/s²], the damper forces δ_i [N]."""
-N_PREVIEW = 4
-"""Preview measurements: the road of the drive and trailer wheels (2..5)."""
-PV_MIN_LOAD = 0.1
-"""Share of its static load below which a steer wheel's road is not previewed [-]."""
 N_XP = N_X + N_PREVIEW
 """States of the preview pass: the 24, then an offset b per previewed wheel."""
 N_YP = N_DOF + N_PREVIEW
@@ -171,7 +168,7 @@ SMOOTHER_DEFAULTS: dict[str, float | bool] = {
     "preview": True,
     "preview_track_m": 1.0e-3,
     "preview_offset_walk": 0.2e-3,
-    "preview_min_speed_m_s": 1.0,
+    "preview_min_speed_m_s": PV_MIN_SPEED_M_S,
 }
 """The ``[smoother]`` keys and their defaults.
 
@@ -424,7 +421,7 @@ def design(vehicle: Vehicle) -> SmootherDesign:
     cached = _DESIGNS.get(key)
     if cached is not None:
         return cached
-    ks, gs, ps, qds = [], [], [], []
+    ks, gs, ps, pfs, qds = [], [], [], [], []
     phi = None
     bd = discretise_input(a, b, NOMINAL_CYCLE_S)  # the same at every speed
     for v, qc in zip(speeds, qcs, strict=True):
@@ -433,17 +430,16 @@ def design(vehicle: Vehicle) -> SmootherDesign:
             p = sla.solve_discrete_are(phi.T, c.T, qd, r)
         except (np.linalg.LinAlgError, ValueError) as exc:
             raise EstimationError(f"smoother: no steady-state gain at {v:.1f} m/s ({exc})") from exc
-        k = np.linalg.solve(c @ p @ c.T + r, c @ p).T
-        pf = (np.eye(N_X) - k @ c) @ p
-        g = np.linalg.solve(p, phi @ pf).T  # P_f·Φᵀ·P⁻¹ (P symmetric)
+        k, pf, g = _steady_gains(phi, c, p, r)
         ks.append(k)
         gs.append(g)
         ps.append(p)
+        pfs.append(pf)
         qds.append(qd)
     assert phi is not None
     pv = None
     if cfg["preview"]:
-        pv = _preview_design(phi, bd, ks, gs, ps, qds, r, speeds, cfg)
+        pv = _preview_design(phi, bd, gs, ps, pfs, qds, r, speeds, cfg)
     result = SmootherDesign(
         phi, bd, speeds, np.array(ks), np.array(gs), np.array(ps), r, np.array(qds), dft, m, cfg, pv
     )
@@ -453,12 +449,22 @@ def design(vehicle: Vehicle) -> SmootherDesign:
     return result
 
 
+def _steady_gains(
+    phi: np.ndarray, c: np.ndarray, p: np.ndarray, r: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """From the steady predicted covariance P: the Kalman gain K, the filtered
+    covariance P_f = (I − K·C)·P and the RTS gain G = P_f·Φᵀ·P⁻¹ (P symmetric)."""
+    k = np.linalg.solve(c @ p @ c.T + r, c @ p).T
+    pf = (np.eye(p.shape[0]) - k @ c) @ p
+    return k, pf, np.linalg.solve(p, phi @ pf).T
+
+
 def _preview_design(
     phi: np.ndarray,
     bd: np.ndarray,
-    ks: list[np.ndarray],
     gs: list[np.ndarray],
     ps: list[np.ndarray],
+    pfs: list[np.ndarray],
     qds: list[np.ndarray],
     r: np.ndarray,
     speeds: np.ndarray,
@@ -472,8 +478,6 @@ def _preview_design(
     ``preview_offset_walk``. Riccati by structured doubling (the observer's
     :func:`~service.observer.filter_riccati`: scipy's QZ refuses some such pencils).
     """
-    c1 = np.zeros((N_DOF, N_X))
-    c1[:, :N_DOF] = np.eye(N_DOF)
     c2 = np.zeros((N_YP, N_XP))
     c2[:N_DOF, :N_DOF] = np.eye(N_DOF)
     for j in range(N_PREVIEW):
@@ -485,8 +489,7 @@ def _preview_design(
     bd2[:N_X] = bd
     k2s, g2s, sig = [], [], []
     walk = cfg["preview_offset_walk"] ** 2 * NOMINAL_CYCLE_S
-    for v, k, g, p, qd in zip(speeds, ks, gs, ps, qds, strict=True):
-        pf = (np.eye(N_X) - k @ c1) @ p
+    for v, g, p, pf, qd in zip(speeds, gs, ps, pfs, qds, strict=True):
         psm = sla.solve_discrete_lyapunov(g, pf - g @ p @ g.T)
         var = 0.5 * (psm[IU, IU] + psm[IU + 1, IU + 1])
         sigma = math.sqrt(max(var, 0.0) + cfg["preview_track_m"] ** 2)
@@ -500,10 +503,9 @@ def _preview_design(
             p2 = filter_riccati(phi2, c2, q2, r2)
         except ConfigError as exc:
             raise EstimationError(f"smoother: no preview gain at {v:.1f} m/s ({exc})") from exc
-        k2 = np.linalg.solve(c2 @ p2 @ c2.T + r2, c2 @ p2).T
-        pf2 = (np.eye(N_XP) - k2 @ c2) @ p2
+        k2, _, g2 = _steady_gains(phi2, c2, p2, r2)
         k2s.append(k2)
-        g2s.append(np.linalg.solve(p2, phi2 @ pf2).T)
+        g2s.append(g2)
         sig.append(sigma)
     return PreviewDesign(phi2, bd2, c2, np.array(k2s), np.array(g2s), np.array(sig))
 
@@ -719,8 +721,6 @@ class Smoother:
         if n and not np.all(dt > 0):
             raise EstimationError("smoother: every dt must be > 0 s")
         des = self.design
-        wtab = des.arrays.wheel
-        g = self.vehicle.g
         y = usable_q(q, fresh)
         am = np.asarray(ay_meas, float)
         speed = np.asarray(speed, float)
@@ -738,9 +738,7 @@ class Smoother:
                 continue
             xs, a_m = rows
             theta[lo:hi] = xs[:, 7]
-            ay = (a_m - g * np.sin(xs[:, 7])) / np.cos(xs[:, 7])
-            f = wtab[:, FC] + wtab[:, S] * wtab[:, GEO] * ay[:, None] + xs @ des.dft.T
-            fn[lo:hi] = np.maximum(f, 0.0)
+            fn[lo:hi] = np.maximum(self._loads(xs, a_m, slice(None)), 0.0)
             u[lo:hi] = xs[:, IU:ID]
         axles, veh = ltr(fn)
         return SmoothedSeries(fn, axles, veh, u)
@@ -787,6 +785,15 @@ class Smoother:
             xf = xp[:, :N_X]
         return xf[pos], am_f
 
+    def _loads(self, xs: np.ndarray, am: np.ndarray, wheels: slice) -> np.ndarray:
+        """The wheel loads (m, wheels) [N] of the smoothed states xs (m, ≥ 24) with the
+        specific force am (m,) [m/s²], before the lift-off clip: Fc + s·ΔFgeo + the
+        tyre forces of the road states."""
+        w = self.design.arrays.wheel[wheels]
+        th = xs[:, 7]
+        ay = (am - self.vehicle.g * np.sin(th)) / np.cos(th)
+        return w[:, FC] + w[:, S] * w[:, GEO] * ay[:, None] + xs @ self.design.dft[wheels].T
+
     def _damper_inputs(self, xs: np.ndarray, inputs: np.ndarray) -> None:
         """The damper forces of the smoothed q̇ of xs (m, ≥ 24) into inputs[:, 1:]."""
         dmp = damper_forces(xs[:, N_DOF : N_DOF + N_WHEELS], self.vehicle)
@@ -800,13 +807,11 @@ class Smoother:
         below ``preview_min_speed_m_s``, s − x_m not yet driven in this stretch of known
         speed, or the steer wheel below PV_MIN_LOAD of its static load there."""
         des = self.design
-        w = des.arrays.wheel
         n = len(xs)
         out = np.full((n, N_PREVIEW), np.nan)
-        th = xs[:, 7]
-        ay = (am - self.vehicle.g * np.sin(th)) / np.cos(th)
-        f_steer = w[:2, FC] + w[:2, S] * w[:2, GEO] * ay[:, None] + xs @ des.dft[:2].T
-        road = np.where(f_steer >= PV_MIN_LOAD * w[:2, FC], xs[:, IU : IU + 2], np.nan)
+        f_steer = self._loads(xs, am, slice(0, 2))
+        fc = des.arrays.wheel[:2, FC]
+        road = np.where(f_steer >= PV_MIN_LOAD * fc, xs[:, IU : IU + 2], np.nan)
         x_m = wheel_offsets(self.vehicle)
         known = np.isfinite(speed) & (speed >= 0.0)
         edges = np.flatnonzero(np.diff(np.concatenate(([0], known.astype(np.int8), [0]))))

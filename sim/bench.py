@@ -121,8 +121,8 @@ def bench_estimators(quick: bool = False) -> dict[str, float]:
     data = simulate("lane-change", 1, 10.0 if quick else 20.0, vehicle=vehicle).measurements
     repeat = 3 if quick else 5
     estimators = {name: make_estimator(name, vehicle) for name in ESTIMATORS}
-    other = ObserverGains.from_table(vehicle.sections.get("observer", {}), vehicle.source)
-    noise_aware = dataclasses.replace(other, form="noise-aware")
+    configured = ObserverGains.from_table(vehicle.sections.get("observer", {}), vehicle.source)
+    noise_aware = dataclasses.replace(configured, form="noise-aware")
     estimators["observer_noise_aware"] = SlidingModeObserver(vehicle, noise_aware)
     for est in estimators.values():
         _pass_us(est, data[:50])  # warm-up: compiles

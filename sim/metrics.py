@@ -144,11 +144,10 @@ def oracle_leads(
     series never crosses."""
     true_axles, _ = ltr(data.truth.fn)
     t = data.truth.t
+    lifted = np.nonzero(np.nanmax(np.abs(true_axles), axis=1) >= lift_ltr)[0]
     leads: list[float | None] = []
     for series in (true_axles, band_filter(true_axles)):
-        mag = np.nanmax(np.abs(series), axis=1) if len(series) else np.zeros(0)
-        lifted = np.nonzero(np.nanmax(np.abs(true_axles), axis=1) >= lift_ltr)[0]
-        crossed = np.nonzero(mag >= threshold)[0]
+        crossed = np.nonzero(np.nanmax(np.abs(series), axis=1) >= threshold)[0]
         if not len(lifted) or not len(crossed):
             leads.append(None)
         else:
