@@ -31,13 +31,22 @@ the code runs.
 
 * *frame time*: the receive timestamps of the frames. The parser's timeouts run
   on it, measurements are stamped with it, and the estimator's dt comes from it
-  through the sensor cycle: ``dt = cycle_s × max(1, round((o_k − o_{k−1}) /
-  cycle_s))``, with o_k the opening time of cycle k (the timestamp of its first
-  frame; the first cycle has dt = ``cycle_s``). Jitter below half a cycle gives
-  exactly 0.01 s, a lost cycle 0.02 s, a gap its length in whole cycles, and a
-  replay of the same frames at another wall time gives identical results.
-  Opening times, not closing times, so that a cycle closed by its deadline does
-  not look a cycle longer than one closed complete.
+  through the sensor cycle (:func:`estimator_step`): the estimator keeps its own
+  time c_k, which moves in whole sensor cycles, ``dt = cycle_s × round((o_k −
+  c_{k−1}) / cycle_s)`` with o_k the opening time of cycle k (the timestamp of its
+  first frame; the first cycle has dt = ``cycle_s``), and then follows o_k when it
+  is within a quarter cycle of the new time (jitter, the drift of the sensors'
+  clocks). Jitter below half a cycle gives exactly 0.01 s, a lost cycle 0.02 s,
+  a gap its length in whole cycles, and a replay of the same frames at another
+  wall time gives identical results. A cycle that opens no more than half a
+  cycle after the estimator's time gets no step (dt 0): it is *merged*, counted and not
+  returned, its frames' values read by the next cycle. So no input, however fast
+  it comes (a babbling sender, a flood of copies, a sender's burst after a
+  stall), makes the estimator's time run ahead of the frames': it stays within
+  half a cycle of them. Opening times, not closing times, so that a cycle closed
+  by its deadline does not look a cycle longer than one closed complete. After a
+  confirmed step of the frame time back (:func:`~service.can.parser.time_gate`)
+  the estimator's time starts again at the next cycle.
 * *monotonic time*: the live service's deadlines (``time.monotonic``). The
   service converts a monotonic deadline to frame time (offset of the last
   frame's timestamp against its monotonic arrival) and calls
@@ -48,12 +57,16 @@ the code runs.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Final, Literal
 
-from service.can.parser import TIME_FAR, FrameParser
+import numpy as np
+from numba import njit
+
+from service.can.parser import TIME_FAR, TIME_GATE_S, FrameParser, RateLimitedLog
 from service.errors import ConfigError
 from service.estimator import NOMINAL_CYCLE_S, Measurement
 from service.inputs import measurement
@@ -63,15 +76,30 @@ CYCLE_S: Final = NOMINAL_CYCLE_S
 DEADLINE_S: Final = 0.008
 """Default time after a cycle's first frame at which it is closed incomplete [s]."""
 
+_log = RateLimitedLog(logging.getLogger(__name__))
+
 ClosedBy = Literal["complete", "next", "deadline"]
 
+FOLLOW_GAIN: Final = 0.1
+"""After its step, the estimator's time moves this fraction of the way to the cycle's
+opening time [-]: it follows a sender's phase (after a gap, a clock's drift) within a
+few cycles, while a flood that opens a cycle with every frame gains it at most 5 %."""
 
-def cycle_dt(opened_s: float, previous_opened_s: float | None, cycle_s: float = CYCLE_S) -> float:
-    """The estimator's dt [s] of a cycle opened at ``opened_s`` after one opened at
-    ``previous_opened_s`` (None: the first cycle), by the clock policy above."""
-    if previous_opened_s is None:
-        return cycle_s
-    return cycle_s * max(1, round((opened_s - previous_opened_s) / cycle_s))
+
+@njit(cache=True)
+def estimator_step(opened_s: float, clock_s: float, cycle_s: float) -> tuple[float, float]:
+    """The estimator's (dt [s], new time [s]) for a cycle opened at ``opened_s`` [s],
+    given its time ``clock_s`` [s] (NaN: no cycle yet, or the frame time stepped
+    back); dt 0: the cycle is merged and the time stays (the module docstring). An
+    opening time more than the time gate and a cycle before the estimator's time comes
+    only after a confirmed step back (the gate takes no frame further back)."""
+    if math.isnan(clock_s) or opened_s < clock_s - (TIME_GATE_S + cycle_s):
+        return cycle_s, opened_s
+    n = np.rint((opened_s - clock_s) / cycle_s)
+    if n < 1.0:
+        return 0.0, clock_s
+    grid = clock_s + n * cycle_s
+    return n * cycle_s, grid + FOLLOW_GAIN * (opened_s - grid)
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,9 +158,13 @@ class CycleAssembler:
             raise ConfigError(f"no tracked message has the cycle time {cycle_s} s")
         self._heard: set[str] = set()
         self._opened_s: float | None = None
-        self._previous_opened_s: float | None = None
+        self._clock_s = math.nan
+        """The estimator's time [s] (:func:`estimator_step`; NaN: no cycle yet)."""
         self.closed = {"complete": 0, "next": 0, "deadline": 0}
-        """How many cycles closed each way [-]."""
+        """How many cycles closed each way [-] (merged ones too)."""
+        self.merged = 0
+        """Cycles merged into the next (opened within half a cycle of the estimator's
+        time: no step, not returned) [-]."""
 
     @property
     def parser(self) -> FrameParser:
@@ -181,13 +213,17 @@ class CycleAssembler:
         self._heard.add(name)
         return self._opened_s
 
-    def _close(self, opened: float, t: float, closed_by: ClosedBy) -> Cycle:
-        """Close the cycle opened at ``opened`` [s], its measurement read at t [s]."""
-        dt = cycle_dt(opened, self._previous_opened_s, self.cycle_s)
-        self._previous_opened_s = opened
+    def _close(self, opened: float, t: float, closed_by: ClosedBy) -> Cycle | None:
+        """Close the cycle opened at ``opened`` [s], its measurement read at t [s]
+        (None: merged, no measurement)."""
+        dt, self._clock_s = estimator_step(opened, self._clock_s, self.cycle_s)
         self._opened_s = None
         self._heard.clear()
         self.closed[closed_by] += 1
+        if dt == 0.0:
+            self.merged += 1
+            _log.warning("merged", "cycles opened within half a cycle of the last: merged")
+            return None
         return Cycle(measurement(self._parser, t, self.needs), dt, closed_by, opened)
 
 

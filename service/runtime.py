@@ -253,6 +253,11 @@ class RolloverService:
         """Implausible input frames counted so far [-]."""
         self._implausible_t = -math.inf
         """Frame time of the cycle that saw the latest implausible frame [s]."""
+        self._merged = 0
+        """Cycles the assembler had merged at the latest stepped cycle [-]."""
+        self._flood_run = 0
+        """Stepped cycles in a row each after merged ones (an input faster than its
+        period: a babbling sender, a flood) [-]."""
         self._next_status_t = -math.inf
         self._next_watchdog = 0.0
         self._ready_sent = False
@@ -457,6 +462,9 @@ class RolloverService:
         health = self.parser.health
         if needed_missing is not None:  # a stepped cycle: the pipeline counts missing signals
             self._implausible_run = self.pipeline.missing_run if fresh else 0
+            merged = self.assembler.merged
+            self._flood_run = self._flood_run + 1 if merged != self._merged else 0
+            self._merged = merged
         implausible = sum(h.implausible for h in health.values())
         if implausible != self._implausible:
             self._implausible, self._implausible_t = implausible, t
@@ -472,6 +480,7 @@ class RolloverService:
             Fault.SPEED_TIMEOUT: stale("CCVS1", t) or _failing(health["CCVS1"]),
             Fault.OBSERVER_DIVERGENCE: t - self._diverged_t < DEGRADED_HOLD_S,
             Fault.IMPLAUSIBLE_INPUT: self._implausible_run >= MISSING_CYCLES
+            or self._flood_run >= MISSING_CYCLES
             or t - self._implausible_t < DEGRADED_HOLD_S,
             Fault.RECORDING_FAILURE: self.recorder is not None and self.recorder.failed,
             Fault.TWO_SENDERS: any(t - h.other_sender_s < DEGRADED_HOLD_S for h in health.values()),
@@ -727,6 +736,7 @@ class RolloverService:
             "estimator_resets": self.pipeline.errors,
             "bus_rebuilds": self.link.rebuilds,
             "closed_by": dict(self.closed_by),
+            "cycles_merged": self.assembler.merged,
             "loop_errors": self.loop_errors,
             "clock_steps": self.clock_steps,
             "latency_ms_p50": _percentile(self.latencies_ms, 50),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from service.can import FrameEncoder, FrameParser, load_database
-from service.cycle import CycleAssembler, cycle_dt, replay
+from service.cycle import CycleAssembler, estimator_step, replay
 from service.errors import ConfigError
 from service.estimator import MOTION_INPUTS
 from service.inputs import INPUT_MESSAGES
@@ -63,17 +63,70 @@ def test_a_second_frame_before_the_others_closes_the_cycle_first():
     c = a.feed(0.004, *enc2)
     assert c is not None and c.closed_by == "next" and c.measurement.t == 0.004
     assert a.opened_s == 0.004  # the frame opened the next cycle
-    assert a.expire(0.012) is None and a.expire(0.0121).closed_by == "deadline"
+    # closed by its deadline, but opened 4 ms after the first: merged, no step
+    assert a.expire(0.012) is None and a.expire(0.0121) is None
+    assert a.closed == {"complete": 0, "next": 1, "deadline": 1} and a.merged == 1
+    a.feed(0.02, *ids["BodyMotion"])
+    c = a.expire(0.0281)
+    assert c is not None and c.dt == 0.02  # the estimator's time follows the frames'
 
 
 def test_dt_comes_from_the_sensor_cycle():
-    assert cycle_dt(0.0113, 0.0, 0.01) == 0.01  # jitter below half a cycle
-    assert cycle_dt(0.0204, 0.0, 0.01) == 0.02  # a lost cycle
-    assert cycle_dt(1.003, 0.0, 0.01) == pytest.approx(1.0)  # a gap: its length
-    assert cycle_dt(0.0001, 0.0, 0.01) == 0.01  # never below one cycle
-    assert cycle_dt(5.0, None, 0.01) == 0.01  # the first cycle
+    step = estimator_step
+    assert step(0.0113, 0.0, 0.01) == pytest.approx((0.01, 0.01013))  # jitter: a tenth
+    assert step(0.0204, 0.0, 0.01) == pytest.approx((0.02, 0.02004))  # a lost cycle
+    assert step(1.003, 0.0, 0.01) == pytest.approx((1.0, 1.0003))  # a gap: its length
+    assert step(0.0001, 0.0, 0.01) == (0.0, 0.0)  # no time: merged
+    assert step(0.005, 0.0, 0.01) == (0.0, 0.0)  # half a cycle: merged
+    assert step(0.0051, 0.0, 0.01) == pytest.approx((0.01, 0.00951))
+    clock = 0.0  # a sender 4 ms out of phase after a gap: followed within 30 cycles
+    for k in range(1, 31):
+        dt, clock = step(k * 0.01 + 0.004, clock, 0.01)
+        assert dt == 0.01
+    assert abs(clock - 0.304) < 2e-4
+    assert estimator_step(5.0, np.nan, 0.01) == (0.01, 5.0)  # the first cycle
+    assert estimator_step(-0.5, 0.0, 0.01) == (0.0, 0.0)  # stamped back, within the gate
+    assert estimator_step(-5.0, 0.0, 0.01) == (0.01, -5.0)  # after a step back: anew
     jittery = frames(np.arange(100) * 0.01, jitter=0.003)
     assert {c.dt for c in replay(jittery, assembler())} == {0.01}
+
+
+def _copies(base, name, rate_hz, start_s, stop_s):
+    """``base`` with copies of the latest frame of ``name`` at ``rate_hz`` in [start_s,
+    stop_s) [s]."""
+    can_id = DB.message(name).frame_id
+    stamps = list(start_s + np.arange(int(rate_hz * (stop_s - start_s))) / rate_hz)
+    out, latest = [], None
+    for t, i, d, e in base:
+        while latest is not None and stamps and stamps[0] < t:
+            out.append((float(stamps.pop(0)), can_id, latest, True))
+        if i == can_id:
+            latest = d
+        out.append((t, i, d, e))
+    return out
+
+
+def test_no_input_makes_the_estimators_time_run_ahead_of_the_frames():
+    """Issue 18 item 13: copies of VDC2 at 7 600 frames/s closed a cycle per frame, each
+    stepped 10 ms (the estimator's time ran 76 times too fast: 52 resets). Now the
+    cycles that open within half a cycle of the estimator's time are merged: the steps
+    add up to the frames' time span; so after a sender's burst (five cycles' frames at
+    one stamp after a 50 ms stall)."""
+    base = frames(np.arange(200) * 0.01)
+    flood = _copies(base, "VDC2", 7600.0, 0.5, 1.0)
+    a = assembler()
+    cycles = list(replay(flood, a))
+    assert a.merged > 3000 and a.closed["next"] > 3000  # a cycle closed per copy
+    # 2 s of frames; in the 0.5 s flood the steps gain 5.3 % (FOLLOW_GAIN), and a cycle
+    assert 2.0 <= sum(c.dt for c in cycles) <= 2.0 + 0.053 * 0.5 + 0.01
+    assert {c.dt for c in cycles} == {0.01}
+    burst = [f for f in frames(np.arange(100) * 0.01) if not 0.3 < f[0] < 0.355]
+    burst += [(0.35 + 1e-5 * k, i, d, e) for k, (_, i, d, e) in enumerate(frames([0.0] * 5))]
+    burst.sort(key=lambda f: f[0])
+    a = assembler()
+    cycles = list(replay(burst, a))
+    assert sum(c.dt for c in cycles) == pytest.approx(1.0) and a.merged == 4
+    assert [c.dt for c in cycles if 0.3 <= c.opened_s <= 0.37] == [0.01, 0.05, 0.01, 0.01]
 
 
 def test_replay_at_another_wall_time_gives_identical_cycles():

@@ -136,6 +136,7 @@ def assert_same(
     )
     assert fast.stats == chain.parser.stats
     assert fast.closed == chain.assembler.closed
+    assert fast.merged == chain.assembler.merged
     assert fast.management == chain.management
     assert fast.skipped == skipped
     return chain, cycles, got
@@ -384,6 +385,33 @@ def test_everything_at_once_in_random_blocks(frames: Frames, vehicle: Vehicle) -
     edited = Frames.of(out)
     for seed in (12, 13, 14):
         check(edited, vehicle, seed=seed)
+
+
+def test_a_flood_of_copies_and_jitter(frames: Frames, vehicle: Vehicle) -> None:
+    """Copies of the genuine VDC2 frame at 7 600 frames/s for 0.5 s and of BodyMotion at
+    2 000 frames/s (their E2E counters repeated), then every frame jittered by up to
+    ±4 ms: the cycles each copy opens are merged alike (:func:`service.cycle.
+    estimator_step`), and the steps add up to the frames' time, as in the clean drive."""
+    rows = frames.rows()
+    out = []
+    latest: dict[str, tuple[int, bool, bool, bytes]] = {}
+    rates = {"VDC2": (7600.0, 3.0, 3.5), "BodyMotion": (2000.0, 8.0, 8.5)}
+    stamps = {n: list(a + np.arange(int(r * (b - a))) / r) for n, (r, a, b) in rates.items()}
+    rng = np.random.default_rng(15)
+    for t, can_id, ext, err, data in rows:
+        for name in rates:
+            while name in latest and stamps[name] and stamps[name][0] < t:
+                out.append((float(stamps[name].pop(0)), *latest[name]))
+        name = _layout(can_id).name
+        if name in rates:
+            latest[name] = (can_id, ext, err, data)
+        jitter = float(rng.uniform(-0.004, 0.004)) if 12.0 <= t < 14.0 else 0.0
+        out.append((t + jitter, can_id, ext, err, data))
+    out.sort(key=lambda r: r[0])
+    chain, got = check(Frames.of(out), vehicle)
+    assert chain.assembler.merged >= 3800 + 1000 - 110
+    _, clean = _fast(frames.blocks())
+    assert abs(float(got.dt.sum()) - float(clean.dt.sum())) <= 0.053 * 1.0 + 0.02
 
 
 def _gap_frames(frames: Frames) -> Frames:

@@ -632,3 +632,43 @@ def test_outputs_keep_their_schedule_whatever_the_stamps_jitter() -> None:
     assert service.parser.stats.bad_timestamp == 0  # every jittered frame taken
     # 1.5 s at 20 ms: 72 of 75 leaves a loaded machine three late slots
     assert len(jittered) >= 72, f"{len(jittered)} of 75 RolloverWarning frames in 1.5 s"
+
+
+def test_a_flood_of_valid_vdc2_frames_keeps_the_estimators_time() -> None:
+    """Issue 18 item 13: copies of the genuine VDC2 frame (its source address, its
+    payload) at 7 600 frames/s for 0.5 s on a straight drive. Each copy was "a second
+    frame first" and closed a cycle stepped 10 ms (the estimator's time ran 76 times
+    too fast: 52 estimator resets). The cycles that open within half a cycle of the
+    estimator's time are merged (:func:`service.cycle.estimator_step`): about 50 cycles
+    run in the 0.5 s, no reset, no level; VDC2 (no E2E) stays valid, and the flood is
+    reported while it lasts (merged cycles before three stepped ones in a row: DTC
+    "implausible input")."""
+    frames = _straight(4.0)
+    vdc2 = DB.message("VDC2").pgn
+    flood_s = (1.5, 2.0)
+    copies = []
+    latest = None
+    stamps = list(flood_s[0] + np.arange(int(7600 * (flood_s[1] - flood_s[0]))) / 7600)
+    for t, can_id, data in frames:
+        while latest is not None and stamps and stamps[0] < t:
+            copies.append((float(stamps.pop(0)), *latest))
+        if _pgn(can_id) == vdc2:
+            latest = (can_id, data)
+    traffic = sorted(frames + copies, key=lambda f: f[0])
+    h = Harness()
+    h.play(f for f in traffic if f[0] < flood_s[0])
+    before = h.service.cycles
+    h.play(f for f in traffic if flood_s[0] <= f[0] < flood_s[1])
+    during = h.service.cycles - before
+    flooded = h.service.faults.active_faults
+    h.play(f for f in traffic if f[0] >= flood_s[1])
+    summary = h.service.summary()
+    h.close()
+    assert len(copies) == 3800
+    assert summary["estimator_resets"] == 0
+    assert 48 <= during <= 53, f"{during} cycles in 0.5 s of flood"
+    assert summary["cycles_merged"] >= 3800 - 60
+    assert summary["warnings"] == []  # no level raised
+    assert flooded == (Fault.IMPLAUSIBLE_INPUT,), flooded
+    assert h.service.parser.health["VDC2"].valid
+    assert not h.service.faults.active_faults  # cleared after it

@@ -121,6 +121,11 @@ class Chain(Protocol):
         """Cycles whose estimator diverged (and was reset) [-]."""
         ...
 
+    @property
+    def merged(self) -> int:
+        """Cycles merged into the next (``CycleAssembler.merged``) [-]."""
+        ...
+
     def cost_us(self) -> dict[str, float]:
         """Wall time per cycle of each stage [µs]."""
         ...
@@ -250,6 +255,11 @@ class CompiledChain:
         """See :class:`Chain`."""
         return self._pipeline.divergences
 
+    @property
+    def merged(self) -> int:
+        """See :class:`Chain`."""
+        return self._cycles.merged
+
     def cost_us(self) -> dict[str, float]:
         """See :class:`Chain`: ``parse`` (frames → cycles) and ``pipeline``."""
         n = max(self.cycles, 1)
@@ -317,6 +327,11 @@ class PythonChain:
     def divergences(self) -> int:
         """See :class:`Chain`."""
         return self._replay.pipeline.divergences
+
+    @property
+    def merged(self) -> int:
+        """See :class:`Chain`."""
+        return self._replay.assembler.merged
 
     def cost_us(self) -> dict[str, float]:
         """See :class:`Chain`: the pipeline's ``estimator``, ``ttr`` and ``warning``."""

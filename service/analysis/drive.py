@@ -235,6 +235,7 @@ def analyze_drive(
             "frames_skipped": chain.skipped,
             "frames_out_of_order": chain.times.out_of_order,
             "cycles": chain.cycles,
+            "cycles_merged": chain.merged,
             "divergences": chain.divergences,
             "chain_us_per_cycle": chain.cost_us(),
         },

@@ -297,6 +297,11 @@ class FastCycles:
         """How many cycles closed each way (``CycleAssembler.closed``) [-]."""
         return {name: int(self._g_i[k.GI_COMPLETE + c]) for c, name in enumerate(CLOSED_BY)}
 
+    @property
+    def merged(self) -> int:
+        """Cycles merged into the next (``CycleAssembler.merged``) [-]."""
+        return int(self._g_i[k.GI_MERGED])
+
     def _log_summary(self) -> None:
         s = self.stats
         log.debug(
@@ -313,6 +318,11 @@ class FastCycles:
         )
         if s.time_backwards:
             log.warning("fast cycles: frame time went backwards %d times", s.time_backwards)
+        if self.merged:
+            log.warning(
+                "fast cycles: %d cycles opened within half a cycle of the last: merged",
+                self.merged,
+            )
         for r, name in enumerate(self._t.names):
             mi = self._m_i[r]
             rejected = (

@@ -41,6 +41,7 @@ from service.can.parser import (
     time_gate,
 )
 from service.can.plausibility import implausible, reanchored
+from service.cycle import estimator_step
 
 MI_PGN, MI_LENGTH, MI_E2E, MI_CRC_START, MI_MEMBER, MI_NEED, MI_SA = range(7)
 MI_N = 7
@@ -62,17 +63,19 @@ SC_DEADLINE, SC_CYCLE, SC_CHECK_PERIOD, SC_KMH_PER_MS = range(4)
 SC_N = 4
 """scal: deadline, sensor cycle, timeout check period [s]; km/h per m/s."""
 GF_LATEST, GF_CANDIDATE, GF_AGREED = TG_LATEST, TG_CANDIDATE, TG_AGREED
-GF_NEXT_CHECK, GF_OPENED, GF_PREVIOUS = range(TG_N, TG_N + 3)
+GF_NEXT_CHECK, GF_OPENED, GF_CLOCK = range(TG_N, TG_N + 3)
 GF_N = TG_N + 3
 """g_f: the parser's time gate (:func:`~service.can.parser.time_gate`, its first TG_N
 entries: latest frame time, far candidate, agreeing frames), next timeout check, open
-cycle's and previous cycle's opening time [s] (NaN: none)."""
+cycle's opening time, the estimator's time (:func:`service.cycle.estimator_step`) [s]
+(NaN: none)."""
 GI_HEARD, GI_ALL, GI_UNKNOWN, GI_BACKWARDS, GI_MANAGEMENT, GI_SKIPPED, GI_STEPS = range(7)
 GI_COMPLETE = 7
+GI_MERGED = 10
 """g_i: bits of the cycle messages heard in the open cycle, all their bits, counters
 (GI_STEPS: confirmed steps of the frame time); from GI_COMPLETE on, the cycles closed
-each way (index + closed_by)."""
-GI_N = 10
+each way (index + closed_by); cycles merged (``CycleAssembler.merged``)."""
+GI_N = 11
 MF_GOOD_S, MF_RX_S = range(2)
 MF_N = 2
 """m_f: time of the last good frame (NaN: none yet), of the last authentic E2E frame [s]."""
@@ -377,17 +380,15 @@ def _close(
     out_by: np.ndarray,
 ) -> int:
     """``CycleAssembler._close`` and :func:`service.inputs.measurement` at t [s] into
-    output row ``k``; returns k + 1."""
-    cycle_s = scal[SC_CYCLE]
-    previous = g_f[GF_PREVIOUS]
-    if math.isnan(previous):
-        dt = cycle_s
-    else:
-        dt = cycle_s * max(1.0, np.rint((opened - previous) / cycle_s))
-    g_f[GF_PREVIOUS] = opened
+    output row ``k``; returns k + 1 (k: merged, no row)."""
+    dt, clock = estimator_step(opened, g_f[GF_CLOCK], scal[SC_CYCLE])
+    g_f[GF_CLOCK] = clock
     g_f[GF_OPENED] = np.nan
     g_i[GI_HEARD] = 0
     g_i[GI_COMPLETE + closed_by] += 1
+    if dt == 0.0:
+        g_i[GI_MERGED] += 1
+        return k
     _check_timeouts(t, g_f, m_f, m_i, timeout, scal)
     for j in range(Q_N):
         out_q[k, j] = held[j] * factor[j]
