@@ -40,7 +40,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import can
@@ -255,6 +255,8 @@ class RolloverService:
         """Frame time of the cycle that saw the latest implausible frame [s]."""
         self._merged = 0
         """Cycles the assembler had merged at the latest stepped cycle [-]."""
+        self._merged_seen = 0
+        """Cycles merged that the outputs have seen (:meth:`_merged_cycle`) [-]."""
         self._flood_run = 0
         """Stepped cycles in a row each after merged ones (an input faster than its
         period: a babbling sender, a flood) [-]."""
@@ -347,6 +349,8 @@ class RolloverService:
         closed = self.assembler.feed(t, msg.arbitration_id, data, msg.is_extended_id)
         if closed is not None:
             self._run_cycle(closed)
+        elif self.assembler.merged != self._merged_seen:
+            self._merged_cycle()
 
     def _gated(self, msg: can.Message) -> bool:
         """Whether the parser's time gate takes ``msg`` (a frame of a tracked input)."""
@@ -409,6 +413,20 @@ class RolloverService:
         self.roadstats.update(result.estimate, m.speed, cycle.dt)  # after the frames went out
         if time.perf_counter() - t0 > self.assembler.cycle_s / self.config.speedup:
             self.overruns += 1  # longer than a sensor cycle of wall time
+
+    def _merged_cycle(self) -> None:
+        """A cycle merged into the next (no estimator step: frames faster than the
+        sensor cycle, or stamps jittered back): the outputs keep their schedule, with
+        the last cycle's result (no new warning event, nothing recorded)."""
+        self._merged_seen = self.assembler.merged
+        last = self._last_result
+        now = self._schedule_now()
+        if last is None or not (self._claim_ok and self.claimer.ready(now)):
+            return
+        result = replace(last, warning=replace(last.warning, changed=False))
+        fresh = tuple(self.parser.health[n].valid for n in INPUT_MESSAGES)
+        frames = self.outputs.cycle(now, result, self._status(fresh), *self._road)
+        self._send(frames, self.clock())
 
     def _silent_cycle(self, t: float) -> None:
         """No cycle for ``silence_s``: report an invalid estimate (the pipeline is not
@@ -715,6 +733,8 @@ class RolloverService:
             closed = self.assembler.expire(now)
             if closed is not None:
                 self._run_cycle(closed)
+            elif self.assembler.merged != self._merged_seen:
+                self._merged_cycle()
         if now - self._last_cycle_t > self.config.silence_s:
             self._silent_cycle(now)
         if not self._claim_ready_logged and self.claimer.state is ClaimState.CLAIMED:
