@@ -177,24 +177,28 @@ class CycleAssembler:
         return self._opened_s
 
     def feed(self, t: float, can_id: int, data: bytes, is_extended: bool = True) -> Cycle | None:
-        """Take one frame received at t [s] (frame time); return the cycle it closed."""
-        name = self._parser.message_of(can_id, is_extended)
+        """Take one frame received at t [s] (frame time); return the cycle it closed.
+        The cycle's times are the frame's :meth:`~service.can.parser.FrameParser.
+        frame_time` (never ahead of the latest stamp before it)."""
+        parser = self._parser
+        name = parser.message_of(can_id, is_extended)
         if (
             name not in self.members
             or t - t != 0.0  # t NaN/±inf
-            or self._parser.time_verdict(t) == TIME_FAR
+            or parser.time_verdict(t) == TIME_FAR
         ):  # not a cycle frame, or one the parser rejects for its time
-            self._parser.update(t, can_id, data, is_extended)
+            parser.update(t, can_id, data, is_extended)
             return None
+        now = parser.frame_time(t)
         if self._opened_s is not None and name in self._heard:  # a second frame: close first
-            closed = self._close(self._opened_s, t, "next")
-            self._parser.update(t, can_id, data, is_extended)
-            self._open(name, t)
+            closed = self._close(self._opened_s, now, "next")
+            parser.update(t, can_id, data, is_extended)
+            self._open(name, now)
             return closed
-        self._parser.update(t, can_id, data, is_extended)
-        opened = self._open(name, t)
+        parser.update(t, can_id, data, is_extended)
+        opened = self._open(name, now)
         if len(self._heard) == len(self.members):
-            return self._close(opened, t, "complete")
+            return self._close(opened, now, "complete")
         return None
 
     def expire(self, now: float) -> Cycle | None:
@@ -232,14 +236,15 @@ def replay(
 ) -> Iterator[Cycle]:
     """The cycles of recorded frames (t [s], identifier, payload, extended), offline.
 
-    Before each frame ``expire(t)`` with its timestamp (finite and not far from the
-    frame time: :func:`~service.can.parser.time_gate`), then ``feed``; at the end
+    Before each frame ``expire`` at its time (its stamp if finite and not far from the
+    frame time, :func:`~service.can.parser.time_gate`, as
+    :meth:`~service.can.parser.FrameParser.frame_time` gives it), then ``feed``; at the end
     the open cycle, if any, is closed by its deadline. The same cycles as the live
     service gets from the same frames.
     """
     for t, can_id, data, is_extended in frames:
         if t - t == 0.0 and assembler.parser.time_verdict(t) != TIME_FAR:
-            cycle = assembler.expire(t)
+            cycle = assembler.expire(assembler.parser.frame_time(t))
             if cycle is not None:
                 yield cycle
         cycle = assembler.feed(t, can_id, data, is_extended)

@@ -321,13 +321,15 @@ class RolloverService:
         # a frame stamped far from the frame time (one glitched stamp) moves no clock or
         # deadline: the parser rejects it; a step its gate confirms is the clock's
         verdict = self.parser.time_verdict(t) if math.isfinite(t) else TIME_FAR
+        now = self.parser.frame_time(t) if verdict != TIME_FAR else math.nan
         if verdict != TIME_FAR:
             if self.first_frame_t is None:
                 self.first_frame_t = t
-            # deadlines and silence follow the latest stamp, as the replay's do (a clock
-            # kept ahead of the stamps made every cycle "silent" after a step back of
-            # less than the gate: no warning at all); the output schedules do not
-            self._offset = t - time.monotonic() * self.config.speedup
+            # deadlines and silence follow the latest stamp (as corroborated: one frame
+            # stamped ahead moves nothing), as the replay's do (a clock kept ahead of
+            # the stamps made every cycle "silent" after a step back of less than the
+            # gate: no warning at all); the output schedules do not
+            self._offset = now - time.monotonic() * self.config.speedup
             if verdict == TIME_STEP_BACK and self._gated(msg):
                 self._clock_stepped_back(t)
         data = bytes(msg.data)
@@ -341,7 +343,7 @@ class RolloverService:
         if is_management(msg.arbitration_id, msg.is_extended_id):
             self._on_management(msg.arbitration_id, data)
             return
-        closed = self.assembler.expire(t) if verdict != TIME_FAR else None
+        closed = self.assembler.expire(now) if verdict != TIME_FAR else None
         if closed is not None:
             self._run_cycle(closed)
         closed = self.assembler.feed(t, msg.arbitration_id, data, msg.is_extended_id)

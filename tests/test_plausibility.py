@@ -391,23 +391,28 @@ def test_a_level_that_really_moved_is_taken_after_three_implausible_frames(frame
     assert chain.stats.implausible == 3
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open (issue 18's note): one frame stamped up to 1 s ahead times the other inputs "
-    "out; rejecting frames 20 ms ahead lost real frames in the HIL guest (no Critical)",
-)
-def test_one_frame_stamped_ahead_times_no_input_out(frames, vehicle):
-    """Review finding: one BodyMotion frame stamped +0.5 s (within the time gate's second)
-    times every other input out; the fix must not drop a real bus's late bursts."""
+@pytest.mark.parametrize("ahead_s", [0.02, 0.5, 0.99])
+def test_one_frame_stamped_ahead_times_no_input_out(frames, vehicle, ahead_s):
+    """Review finding: one BodyMotion frame stamped +0.5 s (within the time gate's
+    second) timed every other input out and closed cycles half a second ahead. The
+    clocks take a frame's time no later than the latest stamp before it
+    (:func:`service.can.parser.corroborated`): no timeout, the cycles and their steps
+    as on the clean drive, in the service's chain and the compiled one alike; the
+    frame itself is not dropped (a real bus's late bursts must not be)."""
     body = DB.message("BodyMotion")
     k = next(j for j, f in enumerate(frames) if f[0] >= 3.0 and BY_PGN.get(pgn_of(f[1])) is body)
     bad = list(frames)
     t, can_id, data, ext = bad[k]
-    bad[k] = (t + 0.5, can_id, data, ext)
+    bad[k] = (t + ahead_s, can_id, data, ext)
     clean = Replay(vehicle, deadline_s=DEADLINE_S)
-    for _ in clean.cycles(frames):
-        pass
+    clean_cycles = [c for c, _ in clean.cycles(frames)]
     replay = Replay(vehicle, deadline_s=DEADLINE_S)
-    for _ in replay.cycles(bad):
-        pass
-    assert replay.parser.stats.timeouts == clean.parser.stats.timeouts
+    cycles = [c for c, _ in replay.cycles(bad)]
+    assert replay.parser.stats.timeouts == clean.parser.stats.timeouts == 0
+    assert replay.parser.stats.dropped == clean.parser.stats.dropped
+    assert abs(len(cycles) - len(clean_cycles)) <= 1
+    assert sum(c.dt for c in cycles) == pytest.approx(sum(c.dt for c in clean_cycles), abs=0.02)
+    assert all(c.measurement.fresh for c in cycles if c.measurement.t > 1.0)
+    assert replay.pipeline.errors == 0
+    _, chain = compiled_levels(bad, vehicle)
+    assert chain.stats == replay.parser.stats and chain.cycles == len(cycles)

@@ -672,3 +672,26 @@ def test_a_flood_of_valid_vdc2_frames_keeps_the_estimators_time() -> None:
     assert flooded == (Fault.IMPLAUSIBLE_INPUT,), flooded
     assert h.service.parser.health["VDC2"].valid
     assert not h.service.faults.active_faults  # cleared after it
+
+
+def test_one_frame_stamped_ahead_raises_no_timeout_dtc() -> None:
+    """Review finding: one BodyMotion frame stamped +0.5 s on the live service timed the
+    other inputs out (their DTCs, Degraded) and moved its clock half a second ahead.
+    Its clocks take a frame's time no later than the latest stamp before it
+    (:meth:`~service.can.parser.FrameParser.frame_time`): nothing times out."""
+    frames = _straight(3.0)
+    body = DB.message("BodyMotion").pgn
+    k = next(j for j, f in enumerate(frames) if f[0] >= 2.0 and _pgn(f[1]) == body)
+    t, can_id, data = frames[k]
+    h = Harness()
+    h.play(frames[:k])
+    h.advance(t)  # the wall clock runs on with the bus; only the stamp is ahead
+    h.sender.send(can.Message(timestamp=t + 0.5, arbitration_id=can_id, data=data))
+    h.drain()
+    h.play(frames[k + 1 : k + 40])
+    during = h.service.faults.active_faults
+    h.play(frames[k + 40 :])
+    summary = h.service.summary()
+    h.close()
+    assert during == () and h.service.parser.stats.timeouts == 0
+    assert summary["estimator_resets"] == 0 and summary["warnings"] == []

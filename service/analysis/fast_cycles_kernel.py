@@ -38,6 +38,7 @@ from service.can.parser import (
     TIME_FAR,
     TIME_OK,
     TIME_STEP_BACK,
+    corroborated,
     time_gate,
 )
 from service.can.plausibility import implausible, reanchored
@@ -292,8 +293,10 @@ def _update(
 ) -> None:
     """:meth:`FrameParser.update` of one frame of message ``i`` (-1: untracked) at t [s]."""
     finite = t - t == 0.0
-    if finite and t >= g_f[GF_NEXT_CHECK] and time_gate(g_f[:TG_N], t, False) != TIME_FAR:
-        _check_timeouts(t, g_f, m_f, m_i, timeout, scal)
+    if finite:
+        now = corroborated(g_f[:TG_N], t)
+        if now >= g_f[GF_NEXT_CHECK] and time_gate(g_f[:TG_N], t, False) != TIME_FAR:
+            _check_timeouts(now, g_f, m_f, m_i, timeout, scal)
     if i < 0 or not extended:
         g_i[GI_UNKNOWN] += 1
         return
@@ -493,9 +496,10 @@ def run_block(
         tf = t[f]
         finite = tf - tf == 0.0
         far = finite and time_gate(g_f[:TG_N], tf, False) == TIME_FAR
-        if finite and not far and _expired(tf, g_f[GF_OPENED], scal[SC_DEADLINE]):
+        now = corroborated(g_f[:TG_N], tf) if finite and not far else tf
+        if finite and not far and _expired(now, g_f[GF_OPENED], scal[SC_DEADLINE]):
             k = expire(
-                tf, k, msg_i, timeout, factor, inputs, scal, g_f, g_i, m_f, m_i, held,
+                now, k, msg_i, timeout, factor, inputs, scal, g_f, g_i, m_f, m_i, held,
                 out_f, out_q, out_b, out_fresh, out_by,
             )  # fmt: skip
         i = _resolve(can_id, ext, msg_i, m_i)
@@ -512,7 +516,7 @@ def run_block(
         second = not math.isnan(opened) and (g_i[GI_HEARD] & mask) != 0
         if second:  # a second frame of a message: close the open cycle first
             k = _close(
-                opened, tf, CLOSED_NEXT, k, msg_i, timeout, factor, inputs, scal, g_f, g_i,
+                opened, now, CLOSED_NEXT, k, msg_i, timeout, factor, inputs, scal, g_f, g_i,
                 m_f, m_i, held, out_f, out_q, out_b, out_fresh, out_by,
             )  # fmt: skip
         _update(
@@ -520,11 +524,11 @@ def run_block(
             scal, g_f, g_i, m_f, m_i, held,
         )  # fmt: skip
         if math.isnan(g_f[GF_OPENED]):
-            g_f[GF_OPENED] = tf
+            g_f[GF_OPENED] = now
         g_i[GI_HEARD] |= mask
         if not second and g_i[GI_HEARD] == g_i[GI_ALL]:
             k = _close(
-                g_f[GF_OPENED], tf, CLOSED_COMPLETE, k, msg_i, timeout, factor, inputs, scal,
+                g_f[GF_OPENED], now, CLOSED_COMPLETE, k, msg_i, timeout, factor, inputs, scal,
                 g_f, g_i, m_f, m_i, held, out_f, out_q, out_b, out_fresh, out_by,
             )  # fmt: skip
     return k

@@ -28,6 +28,10 @@ the last of them is taken and the frame time moves there (counted,
 within the gate, is counted (``time_backwards``) and otherwise treated as any
 frame: it passes the same checks, and if good its time becomes its message's
 last-good time, so the message's timeout can only come earlier, never later.
+The clocks that time inputs out and open, close and expire cycles take a frame's
+time as :func:`corroborated` gives it: no later than the latest stamp before it, so
+one frame stamped ahead within the gate (a glitch) times no other input out; the
+cost is one frame's interval of delay (a fraction of a millisecond on a busy bus).
 
 Frames are matched J1939 style: on the PGN (priority and source address
 masked) and then on the expected source address, which defaults to the DBC's
@@ -110,6 +114,17 @@ def time_gate(g: np.ndarray, t: float, commit: bool) -> int:
         g[TG_LATEST] = t
         g[TG_AGREED] = 0.0
     return TIME_STEP_BACK if t < latest else TIME_STEP_FORWARD
+
+
+@njit(cache=True)
+def corroborated(g: np.ndarray, t: float) -> float:
+    """The time [s] a frame stamped t [s] (finite) gives the clocks that time out inputs
+    and open, close and expire cycles, given the time gate's state g (TG_N,) before
+    the frame: its stamp, but no later than the latest stamp before it. One frame
+    stamped ahead (within the gate) moves no clock alone: another frame must say so
+    first (the module docstring, "Time")."""
+    latest = g[TG_LATEST]
+    return t if latest == -np.inf or t < latest else latest
 
 
 log = logging.getLogger(__name__)
@@ -462,6 +477,11 @@ class FrameParser:
         """Names of the tracked messages."""
         return tuple(rx.layout.name for rx in self._rx)
 
+    def frame_time(self, t: float) -> float:
+        """The clocks' time [s] of a frame stamped t [s] (finite) arriving now, by
+        :func:`corroborated`; a query, nothing changes."""
+        return float(corroborated(self._time, t))
+
     def time_verdict(self, t: float) -> int:
         """What :meth:`update` would make of a frame stamped t [s] (finite), by
         :func:`time_gate` (``TIME_*``); a query, nothing changes."""
@@ -542,12 +562,13 @@ class FrameParser:
         tracked PGN from another source address is foreign (``other_sender``).
         """
         finite = timestamp_s - timestamp_s == 0.0  # False for NaN and ±inf
-        if (
-            finite
-            and timestamp_s >= self._next_check_s
-            and time_gate(self._time, timestamp_s, False) != TIME_FAR  # no far stamp
-        ):
-            self.check_timeouts(timestamp_s)
+        if finite:
+            now = corroborated(self._time, timestamp_s)
+            if (
+                now >= self._next_check_s
+                and time_gate(self._time, timestamp_s, False) != TIME_FAR  # no far stamp
+            ):
+                self.check_timeouts(now)
         rx = self._by_id.get(arbitration_id, _MISS)
         if rx is _MISS:
             rx = self._resolve(arbitration_id)

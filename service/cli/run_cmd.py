@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from service.busio import BusLink, bus_factory
-from service.can.parser import new_gate, time_gate
+from service.can.parser import corroborated, new_gate, time_gate
 from service.can.plausibility import implausible, reanchored
 from service.cycle import estimator_step
 from service.errors import ConfigError
@@ -133,6 +133,7 @@ def warm_up() -> None:
     implausible(0.0, 0.0, 0.01, 1.0, 0.01)
     reanchored(0)
     time_gate(new_gate(), 0.0, False)
+    corroborated(new_gate(), 0.0)
     estimator_step(0.01, 0.0, 0.01)
 
 
