@@ -111,7 +111,7 @@ def test_no_input_makes_the_estimators_time_run_ahead_of_the_frames():
     stepped 10 ms (the estimator's time ran 76 times too fast: 52 resets). Now the
     cycles that open within half a cycle of the estimator's time are merged: the steps
     add up to the frames' time span; so after a sender's burst (five cycles' frames at
-    one stamp after a 50 ms stall)."""
+    one stamp after a 50 ms stall: four merged)."""
     base = frames(np.arange(200) * 0.01)
     flood = _copies(base, "VDC2", 7600.0, 0.5, 1.0)
     a = assembler()
@@ -126,7 +126,10 @@ def test_no_input_makes_the_estimators_time_run_ahead_of_the_frames():
     a = assembler()
     cycles = list(replay(burst, a))
     assert sum(c.dt for c in cycles) == pytest.approx(1.0) and a.merged == 4
-    assert [c.dt for c in cycles if 0.3 <= c.opened_s <= 0.37] == [0.01, 0.05, 0.01, 0.01]
+    # the burst's first frame moves the cycles' clock 20 ms on (one frame alone moves it
+    # no further: service.can.parser.corroborated), the next frame the rest of the way
+    steps = [c.dt for c in cycles if 0.3 <= c.opened_s <= 0.37]
+    assert steps == pytest.approx([0.01, 0.02, 0.03, 0.01, 0.01])
 
 
 def test_replay_at_another_wall_time_gives_identical_cycles():

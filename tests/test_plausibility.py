@@ -395,7 +395,7 @@ def test_a_level_that_really_moved_is_taken_after_three_implausible_frames(frame
 def test_one_frame_stamped_ahead_times_no_input_out(frames, vehicle, ahead_s):
     """Review finding: one BodyMotion frame stamped +0.5 s (within the time gate's
     second) timed every other input out and closed cycles half a second ahead. The
-    clocks take a frame's time no later than the latest stamp before it
+    clocks take a frame's time at most 20 ms after the latest stamp before it
     (:func:`service.can.parser.corroborated`): no timeout, the cycles and their steps
     as on the clean drive, in the service's chain and the compiled one alike; the
     frame itself is not dropped (a real bus's late bursts must not be)."""

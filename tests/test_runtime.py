@@ -677,7 +677,7 @@ def test_a_flood_of_valid_vdc2_frames_keeps_the_estimators_time() -> None:
 def test_one_frame_stamped_ahead_raises_no_timeout_dtc() -> None:
     """Review finding: one BodyMotion frame stamped +0.5 s on the live service timed the
     other inputs out (their DTCs, Degraded) and moved its clock half a second ahead.
-    Its clocks take a frame's time no later than the latest stamp before it
+    Its clocks take a frame's time at most 20 ms after the latest stamp before it
     (:meth:`~service.can.parser.FrameParser.frame_time`): nothing times out."""
     frames = _straight(3.0)
     body = DB.message("BodyMotion").pgn

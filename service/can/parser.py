@@ -29,9 +29,9 @@ within the gate, is counted (``time_backwards``) and otherwise treated as any
 frame: it passes the same checks, and if good its time becomes its message's
 last-good time, so the message's timeout can only come earlier, never later.
 The clocks that time inputs out and open, close and expire cycles take a frame's
-time as :func:`corroborated` gives it: no later than the latest stamp before it, so
-one frame stamped ahead within the gate (a glitch) times no other input out; the
-cost is one frame's interval of delay (a fraction of a millisecond on a busy bus).
+time as :func:`corroborated` gives it: no more than :data:`AHEAD_S` after the latest
+stamp before it, so one frame stamped ahead within the gate (a glitch) times no other
+input out; after a real silence the clocks catch up with the next frame.
 
 Frames are matched J1939 style: on the PGN (priority and source address
 masked) and then on the expected source address, which defaults to the DBC's
@@ -116,15 +116,24 @@ def time_gate(g: np.ndarray, t: float, commit: bool) -> int:
     return TIME_STEP_BACK if t < latest else TIME_STEP_FORWARD
 
 
+AHEAD_S: Final = 0.02
+"""The most one frame's time may lead the latest stamp before it [s]: a lost sensor
+cycle (two cycles of 10 ms), less than an input's timeout (3.5 cycles) minus the cycle
+since its last frame, so that one frame stamped ahead times no other input out."""
+
+
 @njit(cache=True)
 def corroborated(g: np.ndarray, t: float) -> float:
     """The time [s] a frame stamped t [s] (finite) gives the clocks that time out inputs
     and open, close and expire cycles, given the time gate's state g (TG_N,) before
-    the frame: its stamp, but no later than the latest stamp before it. One frame
-    stamped ahead (within the gate) moves no clock alone: another frame must say so
-    first (the module docstring, "Time")."""
+    the frame: its stamp, but no more than :data:`AHEAD_S` after the latest stamp
+    before it. One frame stamped further ahead (within the gate) moves no clock further
+    alone: the next frame's stamp must say so (the module docstring, "Time"). A frame
+    the gate takes more than :data:`TIME_GATE_S` ahead confirms a step: its stamp."""
     latest = g[TG_LATEST]
-    return t if latest == -np.inf or t < latest else latest
+    if latest == -np.inf or t <= latest + AHEAD_S or t > latest + TIME_GATE_S:
+        return t
+    return latest + AHEAD_S
 
 
 log = logging.getLogger(__name__)
@@ -562,13 +571,13 @@ class FrameParser:
         tracked PGN from another source address is foreign (``other_sender``).
         """
         finite = timestamp_s - timestamp_s == 0.0  # False for NaN and ±inf
-        if finite:
-            now = corroborated(self._time, timestamp_s)
-            if (
-                now >= self._next_check_s
-                and time_gate(self._time, timestamp_s, False) != TIME_FAR  # no far stamp
-            ):
-                self.check_timeouts(now)
+        if (  # the corroborated time is at most the stamp: no check due before it is
+            finite
+            and timestamp_s >= self._next_check_s
+            and (now := corroborated(self._time, timestamp_s)) >= self._next_check_s
+            and time_gate(self._time, timestamp_s, False) != TIME_FAR  # no far stamp
+        ):
+            self.check_timeouts(now)
         rx = self._by_id.get(arbitration_id, _MISS)
         if rx is _MISS:
             rx = self._resolve(arbitration_id)
