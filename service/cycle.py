@@ -178,8 +178,9 @@ class CycleAssembler:
 
     def feed(self, t: float, can_id: int, data: bytes, is_extended: bool = True) -> Cycle | None:
         """Take one frame received at t [s] (frame time); return the cycle it closed.
-        The cycle's times are the frame's :meth:`~service.can.parser.FrameParser.
-        frame_time` (never ahead of the latest stamp before it)."""
+        A cycle closes at its closing frame's :meth:`~service.can.parser.FrameParser.
+        frame_time` (at most 20 ms after the latest stamp before it), and opened at its
+        first frame's stamp, but no later than it closes (:meth:`_close`)."""
         parser = self._parser
         name = parser.message_of(can_id, is_extended)
         if (
@@ -193,10 +194,10 @@ class CycleAssembler:
         if self._opened_s is not None and name in self._heard:  # a second frame: close first
             closed = self._close(self._opened_s, now, "next")
             parser.update(t, can_id, data, is_extended)
-            self._open(name, now)
+            self._open(name, t)
             return closed
         parser.update(t, can_id, data, is_extended)
-        opened = self._open(name, now)
+        opened = self._open(name, t)
         if len(self._heard) == len(self.members):
             return self._close(opened, now, "complete")
         return None
@@ -219,7 +220,9 @@ class CycleAssembler:
 
     def _close(self, opened: float, t: float, closed_by: ClosedBy) -> Cycle | None:
         """Close the cycle opened at ``opened`` [s], its measurement read at t [s]
-        (None: merged, no measurement)."""
+        (None: merged, no measurement). Its opening time is no later than t: one first
+        frame stamped ahead does not move the cycle (nor the estimator's time)."""
+        opened = min(opened, t)
         dt, self._clock_s = estimator_step(opened, self._clock_s, self.cycle_s)
         self._opened_s = None
         self._heard.clear()

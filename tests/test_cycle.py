@@ -126,10 +126,8 @@ def test_no_input_makes_the_estimators_time_run_ahead_of_the_frames():
     a = assembler()
     cycles = list(replay(burst, a))
     assert sum(c.dt for c in cycles) == pytest.approx(1.0) and a.merged == 4
-    # the burst's first frame moves the cycles' clock 20 ms on (one frame alone moves it
-    # no further: service.can.parser.corroborated), the next frame the rest of the way
     steps = [c.dt for c in cycles if 0.3 <= c.opened_s <= 0.37]
-    assert steps == pytest.approx([0.01, 0.02, 0.03, 0.01, 0.01])
+    assert steps == pytest.approx([0.01, 0.05, 0.01, 0.01])
 
 
 def test_replay_at_another_wall_time_gives_identical_cycles():

@@ -383,7 +383,9 @@ def _close(
     out_by: np.ndarray,
 ) -> int:
     """``CycleAssembler._close`` and :func:`service.inputs.measurement` at t [s] into
-    output row ``k``; returns k + 1 (k: merged, no row)."""
+    output row ``k``; returns k + 1 (k: merged, no row). The opening time is no
+    later than t (``CycleAssembler._close``)."""
+    opened = min(opened, t)
     dt, clock = estimator_step(opened, g_f[GF_CLOCK], scal[SC_CYCLE])
     g_f[GF_CLOCK] = clock
     g_f[GF_OPENED] = np.nan
@@ -524,7 +526,7 @@ def run_block(
             scal, g_f, g_i, m_f, m_i, held,
         )  # fmt: skip
         if math.isnan(g_f[GF_OPENED]):
-            g_f[GF_OPENED] = now
+            g_f[GF_OPENED] = tf
         g_i[GI_HEARD] |= mask
         if not second and g_i[GI_HEARD] == g_i[GI_ALL]:
             k = _close(
