@@ -63,13 +63,13 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Final, Literal
 
-import numpy as np
 from numba import njit
 
 from service.can.parser import TIME_FAR, TIME_GATE_S, FrameParser, RateLimitedLog
 from service.errors import ConfigError
 from service.estimator import NOMINAL_CYCLE_S, Measurement
 from service.inputs import measurement
+from service.jit import plain
 
 CYCLE_S: Final = NOMINAL_CYCLE_S
 """The sensor cycle of the level, body-motion and VDC2 frames [s] (CAN.md)."""
@@ -95,11 +95,14 @@ def estimator_step(opened_s: float, clock_s: float, cycle_s: float) -> tuple[flo
     only after a confirmed step back (the gate takes no frame further back)."""
     if math.isnan(clock_s) or opened_s < clock_s - (TIME_GATE_S + cycle_s):
         return cycle_s, opened_s
-    n = np.rint((opened_s - clock_s) / cycle_s)
-    if n < 1.0:
+    n = round((opened_s - clock_s) / cycle_s)  # half to even, compiled or not
+    if n < 1:
         return 0.0, clock_s
     grid = clock_s + n * cycle_s
     return n * cycle_s, grid + FOLLOW_GAIN * (opened_s - grid)
+
+
+_estimator_step = plain(estimator_step)
 
 
 @dataclass(frozen=True, slots=True)
@@ -223,7 +226,7 @@ class CycleAssembler:
         (None: merged, no measurement). Its opening time is no later than t: one first
         frame stamped ahead does not move the cycle (nor the estimator's time)."""
         opened = min(opened, t)
-        dt, self._clock_s = estimator_step(opened, self._clock_s, self.cycle_s)
+        dt, self._clock_s = _estimator_step(opened, self._clock_s, self.cycle_s)
         self._opened_s = None
         self._heard.clear()
         self.closed[closed_by] += 1

@@ -61,6 +61,7 @@ import numpy as np
 from numba import njit
 
 from service.errors import ConfigError, DatabaseError, DecodeError
+from service.jit import plain
 
 from . import j1939
 from .database import CanDatabase, MessageLayout
@@ -85,18 +86,19 @@ TG_N = 3
 first far frame's time [s], how many far frames in a row agree with it [-]."""
 
 
-def new_gate() -> np.ndarray:
-    """A :func:`time_gate` state with no frame seen yet."""
-    return np.array([-math.inf, math.nan, 0.0])
+def new_gate() -> list[float]:
+    """A :func:`time_gate` state with no frame seen yet (a list: the live parser calls
+    the rule's plain body, :func:`service.jit.plain`; the kernels keep it in an array)."""
+    return [-math.inf, math.nan, 0.0]
 
 
 @njit(cache=True)
-def time_gate(g: np.ndarray, t: float, commit: bool) -> int:
+def time_gate(g: np.ndarray | list[float], t: float, commit: bool) -> int:
     """The verdict on a frame stamped t [s] (finite), given the gate's state g (TG_N,);
     with ``commit`` the state follows it (without: a query, g unchanged). The one rule
     of the live parser and the analysis kernel (the module docstring, "Time")."""
     latest = g[TG_LATEST]
-    if abs(t - latest) <= TIME_GATE_S or latest == -np.inf:
+    if abs(t - latest) <= TIME_GATE_S or latest == -math.inf:
         if commit:
             g[TG_LATEST] = max(latest, t)
             g[TG_AGREED] = 0.0
@@ -123,7 +125,7 @@ since its last frame, so that one frame stamped ahead times no other input out."
 
 
 @njit(cache=True)
-def corroborated(g: np.ndarray, t: float) -> float:
+def corroborated(g: np.ndarray | list[float], t: float) -> float:
     """The time [s] a frame stamped t [s] (finite) gives the clocks that time out inputs
     and open, close and expire cycles, given the time gate's state g (TG_N,) before
     the frame: its stamp, but no more than :data:`AHEAD_S` after the latest stamp
@@ -131,13 +133,17 @@ def corroborated(g: np.ndarray, t: float) -> float:
     alone: the next frame's stamp must say so (the module docstring, "Time"). A frame
     the gate takes more than :data:`TIME_GATE_S` ahead confirms a step: its stamp."""
     latest = g[TG_LATEST]
-    if latest == -np.inf or t <= latest + AHEAD_S or t > latest + TIME_GATE_S:
+    if latest == -math.inf or t <= latest + AHEAD_S or t > latest + TIME_GATE_S:
         return t
     return latest + AHEAD_S
 
 
 log = logging.getLogger(__name__)
 
+_gate = plain(time_gate)
+_corroborated = plain(corroborated)
+_implausible = plain(implausible)
+_reanchored = plain(reanchored)
 _NAN: Final = math.nan
 _MISS: Final = object()
 _LAST_ACCEPTED: Final = P01Status.INITIAL
@@ -489,12 +495,12 @@ class FrameParser:
     def frame_time(self, t: float) -> float:
         """The clocks' time [s] of a frame stamped t [s] (finite) arriving now, by
         :func:`corroborated`; a query, nothing changes."""
-        return float(corroborated(self._time, t))
+        return _corroborated(self._time, t)
 
     def time_verdict(self, t: float) -> int:
         """What :meth:`update` would make of a frame stamped t [s] (finite), by
         :func:`time_gate` (``TIME_*``); a query, nothing changes."""
-        return int(time_gate(self._time, t, False))
+        return _gate(self._time, t, False)
 
     @property
     def check_period_s(self) -> float:
@@ -574,8 +580,8 @@ class FrameParser:
         if (  # the corroborated time is at most the stamp: no check due before it is
             finite
             and timestamp_s >= self._next_check_s
-            and (now := corroborated(self._time, timestamp_s)) >= self._next_check_s
-            and time_gate(self._time, timestamp_s, False) != TIME_FAR  # no far stamp
+            and (now := _corroborated(self._time, timestamp_s)) >= self._next_check_s
+            and _gate(self._time, timestamp_s, False) != TIME_FAR  # no far stamp
         ):
             self.check_timeouts(now)
         rx = self._by_id.get(arbitration_id, _MISS)
@@ -592,7 +598,7 @@ class FrameParser:
             self._fail(rx, "timestamp %r", timestamp_s)
             return None
         latest = self._time[TG_LATEST]
-        verdict = time_gate(self._time, timestamp_s, True)
+        verdict = _gate(self._time, timestamp_s, True)
         if verdict == TIME_FAR:
             h.bad_timestamp += 1
             self._fail(rx, "stamped %+.3f s from the frame time", timestamp_s - latest)
@@ -635,8 +641,8 @@ class FrameParser:
             old = h.values
             since = timestamp_s - h.timestamp_s if h.timestamp_s is not None else _NAN
             for name, step in rx.limits:
-                if implausible(values[name], old[name], since, step, rx.period_s):
-                    if reanchored(h.implausible_run):  # the held values are the outlier
+                if _implausible(values[name], old[name], since, step, rx.period_s):
+                    if _reanchored(h.implausible_run):  # the held values are the outlier
                         self._log.warning(
                             (h.name, "reanchored"), "%s: taken after implausible frames", h.name
                         )
@@ -672,7 +678,7 @@ class FrameParser:
         h.other_sender += 1
         h.other_sender_sa = arbitration_id & 0xFF
         finite = timestamp_s - timestamp_s == 0.0
-        if finite and time_gate(self._time, timestamp_s, False) != TIME_FAR:
+        if finite and _gate(self._time, timestamp_s, False) != TIME_FAR:
             h.other_sender_s = max(h.other_sender_s, timestamp_s)  # a far stamp: counted only
         self._log.warning(
             (h.name, "other sender", h.other_sender_sa),

@@ -11,9 +11,6 @@ from pathlib import Path
 from typing import Any
 
 from service.busio import BusLink, bus_factory
-from service.can.parser import corroborated, new_gate, time_gate
-from service.can.plausibility import implausible, reanchored
-from service.cycle import estimator_step
 from service.errors import ConfigError
 from service.estimator import ESTIMATORS
 from service.params import load_vehicle
@@ -126,15 +123,9 @@ def warm_up() -> None:
     road = RoadStats()
     for _ in range(5):  # 1 m: the road profile reaches the compiled Sayers loop
         road.update(near, 20.0, 0.01)
-    # the warning's entry confirmation (a valid estimate), the inputs' plausibility and
-    # the parser's time gate and the estimator's time (no sensor frame in the loop
-    # before the first drive)
+    # the warning's entry confirmation (a valid estimate); the frame rules (time gate,
+    # plausibility, the estimator's time) run as plain Python live (service.jit)
     pipe.warning.update(0.04, np.full(3, 0.8), None, True)
-    implausible(0.0, 0.0, 0.01, 1.0, 0.01)
-    reanchored(0)
-    time_gate(new_gate(), 0.0, False)
-    corroborated(new_gate(), 0.0)
-    estimator_step(0.01, 0.0, 0.01)
 
 
 def open_link(interface: str, channel: str, bitrate: int | None) -> BusLink:
