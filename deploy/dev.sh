@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up (once) and run the project on a fresh Debian/Ubuntu machine.
 #   deploy/dev.sh demo [ARGS]   the main job (rollover demo, or any subcommand: deploy/dev.sh sim ...)
-#   deploy/dev.sh test          the whole test suite (ruff + pytest)
+#   deploy/dev.sh test          the whole test suite (ruff + lint-imports + pytest)
 # The virtual environment lives in .venv next to this checkout; it is reused
 # when pyproject.toml has not changed since it was made.
 set -euo pipefail
@@ -40,6 +40,7 @@ ensure_venv
 case "$cmd" in
     test)
         "$venv/bin/ruff" check service sim tests
+        "$venv/bin/lint-imports" --no-cache  # the layers of pyproject.toml [tool.importlinter]
         exec "$venv/bin/python" -m pytest -q "$@"
         ;;
     demo)

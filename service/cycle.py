@@ -63,12 +63,19 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Final, Literal
 
+import numpy as np
 from numba import njit
 
 from service.can.parser import TIME_FAR, TIME_GATE_S, FrameParser, RateLimitedLog
 from service.errors import ConfigError
-from service.estimator import NOMINAL_CYCLE_S, Measurement
-from service.inputs import measurement
+from service.estimator import MOTION_INPUTS, NOMINAL_CYCLE_S, Measurement
+from service.inputs import (
+    AY_SIGNAL,
+    INPUT_MESSAGES,
+    KMH_PER_MS,
+    Q_SIGNALS,
+    SPEED_SIGNAL,
+)
 from service.jit import plain
 
 CYCLE_S: Final = NOMINAL_CYCLE_S
@@ -235,6 +242,23 @@ class CycleAssembler:
             _log.warning("merged", "cycles opened within half a cycle of the last: merged")
             return None
         return Cycle(measurement(self._parser, t, self.needs), dt, closed_by, opened)
+
+
+def measurement(parser: FrameParser, t: float, needs: Iterable[str] = MOTION_INPUTS) -> Measurement:
+    """The measurement of the cycle ending at t [s] (the parser's timebase).
+
+    Timeouts are checked at t first, so a silent bus makes the measurement stale.
+    ``fresh`` is True when every message of ``needs`` is valid; ``inputs_fresh``
+    holds the validity of each of :data:`INPUT_MESSAGES` (False when untracked).
+    """
+    parser.check_timeouts(t)
+    health = parser.health
+    q = np.array([health[msg].values.get(sig, math.nan) * k for msg, sig, k in Q_SIGNALS])
+    ay = health[AY_SIGNAL[0]].values.get(AY_SIGNAL[1], math.nan)
+    speed_kmh = health[SPEED_SIGNAL[0]].values.get(SPEED_SIGNAL[1], math.nan)
+    inputs_fresh = tuple(name in health and health[name].valid for name in INPUT_MESSAGES)
+    fresh = all(health[msg].valid for msg in needs)
+    return Measurement(t, q, ay, speed_kmh / KMH_PER_MS, fresh, inputs_fresh)
 
 
 def replay(

@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit
 
 from service.errors import ConfigError
-from service.model import centripetal_ay
+from service.model import ITH, centripetal_ay
 from service.params import Vehicle
 
 
@@ -53,7 +53,7 @@ class Measurement:
 
     def lateral_acceleration(self, g: float) -> float:
         """The centripetal acceleration a_y [m/s²] recovered from the specific force."""
-        th = self.q[7]
+        th = self.q[ITH]
         if not math.isfinite(th):
             return self.ay_meas
         return float(centripetal_ay(self.ay_meas, th, g))

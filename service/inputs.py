@@ -1,25 +1,18 @@
-"""From the decoded input frames to the estimators' measurement, in SI units.
+"""The service's inputs: which messages and signals of the bus contract feed the
+estimators, in which order, in which units, within which limits of change.
 
-The same code for the onboard service, replayed logs and ``eval``: a
-:class:`~service.can.parser.FrameParser` holds the latest good values and the
-health of every input message; once per 10 ms cycle :func:`measurement` turns
-them into a :class:`~service.estimator.Measurement` (normally through
-:class:`service.cycle.CycleAssembler`). A message that dropped or rejected a
-frame still holds its last values (the estimators predict through them); one
-of the estimator's ``needs`` that is stale or failing its checks persistently
-makes the measurement not ``fresh``.
+Definitions only (no parser, no estimator): the CAN side
+(:class:`~service.can.parser.FrameParser`, :mod:`service.cycle`) and the estimation
+side (the observer's speed preview, the smoother) both read them. The measurement
+of a cycle is read from the parser by :func:`service.cycle.measurement`.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
-
-from service.can.parser import FrameParser
-from service.estimator import MOTION_INPUTS, Measurement
 
 DEG = math.pi / 180.0
 LEVEL_SIGNALS = {
@@ -84,20 +77,3 @@ def fresh_speed(speed: Any, inputs_fresh: Any) -> Any:
     if isinstance(speed, float):
         return speed if inputs_fresh[SPEED_INPUT] else math.nan
     return np.where(np.asarray(inputs_fresh, bool)[:, SPEED_INPUT], speed, np.nan)
-
-
-def measurement(parser: FrameParser, t: float, needs: Iterable[str] = MOTION_INPUTS) -> Measurement:
-    """The measurement of the cycle ending at t [s] (the parser's timebase).
-
-    Timeouts are checked at t first, so a silent bus makes the measurement stale.
-    ``fresh`` is True when every message of ``needs`` is valid; ``inputs_fresh``
-    holds the validity of each of :data:`INPUT_MESSAGES` (False when untracked).
-    """
-    parser.check_timeouts(t)
-    health = parser.health
-    q = np.array([health[msg].values.get(sig, math.nan) * k for msg, sig, k in Q_SIGNALS])
-    ay = health[AY_SIGNAL[0]].values.get(AY_SIGNAL[1], math.nan)
-    speed_kmh = health[SPEED_SIGNAL[0]].values.get(SPEED_SIGNAL[1], math.nan)
-    inputs_fresh = tuple(name in health and health[name].valid for name in INPUT_MESSAGES)
-    fresh = all(health[msg].valid for msg in needs)
-    return Measurement(t, q, ay, speed_kmh / KMH_PER_MS, fresh, inputs_fresh)

@@ -102,6 +102,7 @@ import numpy as np
 import scipy.linalg
 from numba import njit
 
+from service.config import NONNEG, Bounds, Rule, check_fields, table_to_dataclass
 from service.errors import ConfigError, EstimationError
 from service.estimator import (
     MOTION_INPUTS,
@@ -140,15 +141,7 @@ from service.model import (
     wheel_positions,
     wheel_rate,
 )
-from service.params import (
-    N_WHEELS,
-    NONNEG,
-    Bounds,
-    Rule,
-    Vehicle,
-    check_fields,
-    table_to_dataclass,
-)
+from service.params import N_WHEELS, Vehicle
 from service.preview import (
     N_PREVIEW,
     PV_B,
@@ -400,7 +393,7 @@ def smo_cycle(
             s1[j] += ts / g[2, j] * (sat1[j] - s1[j])
             x2t[j] = x2[j] + g[0, j] * s1[j]
         am = am0 + a * (am1 - am0)
-        sth, cth = np.sin(y[7]), np.cos(y[7])
+        sth, cth = np.sin(y[ITH]), np.cos(y[ITH])
         _tyre_springs(y, sth, ur, (am - sc[G] * sth) / cth, on, w, dft)
         assemble_accelerations(y, x2t, dft, sc[MSHR] * am, w, sc, f, fs)
         for j in range(N_DOF):
@@ -454,7 +447,7 @@ def smo_cycle_reference(
         s1 += ts / tau1 * (sat1 - s1)
         x2t = x2 + h1 * s1
         am = am0 + a * (am1 - am0)
-        th = y[7]
+        th = y[ITH]
         jac = jacobian(th, m)
         zw = wheel_positions(y, m)
         zwd = jac @ x2t
@@ -483,7 +476,7 @@ def smo_outputs(
     """F̂n (6,) [N], û (6,) [m] and LTR per group (3,) from the measured q, the road
     model's tyre forces dft (6,) [N] and the equivalent injection v2; returns the
     vehicle LTR [-] (MODEL.md §5)."""
-    th = q[7]
+    th = q[ITH]
     sth, cth = np.sin(th), np.cos(th)
     for i in range(N_WHEELS):
         geo = w[i, S] * w[i, GEO] * ay
@@ -809,7 +802,7 @@ def na_gain_table(
 
 @njit(cache=True)
 def _add_body_accel(qdd: np.ndarray, d: np.ndarray, th: float, w: np.ndarray) -> None:
-    """Unknown heave and roll accelerations d[6], d[7] [m/s², rad/s²] added to q̈ (8,) in
+    """Unknown heave and roll accelerations d[IZ], d[ITH] [m/s², rad/s²] added to q̈ (8,) in
     place: z̈ += d_z, θ̈ += d_θ, and so q̈_i += d_z + y_i·cos θ·d_θ (the wheels do not
     feel them directly, z_w,i = z + y_i·sin θ − q_i)."""
     cth = np.cos(th)
@@ -1104,7 +1097,7 @@ def smo_step(
         out[j] = st[X2, j] + g[0, j] * st[S1, j]
         out[8 + j] = f[j] + st[V2, j]
     out[31:39] = st[YP]
-    th = st[YP, 7]
+    th = st[YP, ITH]
     # the centripetal a_y from the specific force (Measurement.lateral_acceleration)
     ay = centripetal_ay(am_use, th, sc[G])
     dft = np.empty(N_WHEELS)  # the road model's tyre forces at the end of the cycle

@@ -46,7 +46,7 @@ from typing import Any, Protocol
 import can
 import numpy as np
 
-from service.busio import BusLink
+from service.busio import BusLink, bus_factory
 from service.can import CanDatabase, load_database
 from service.can.address_claim import (
     ADDRESS_CLAIM_PGN,
@@ -786,3 +786,10 @@ def _failing(health: MessageHealth) -> bool:
     """The message fails its checks persistently (its window INVALID) while frames
     still arrive (a timeout is the stale case)."""
     return health.window.state is E2EState.INVALID and not health.timed_out
+
+
+def open_link(interface: str, channel: str, bitrate: int | None) -> BusLink:
+    """The service's bus with its receive filters (inputs with the source address
+    masked, J1939 claims and requests)."""
+    filters = [*service_parser().can_filters(), *J1939_MANAGEMENT_FILTERS]
+    return BusLink(bus_factory(interface, channel, bitrate=bitrate, filters=filters))

@@ -104,6 +104,7 @@ import numpy as np
 import scipy.linalg as sla
 from numba import njit
 
+from service.config import POSITIVE, config_number
 from service.errors import ConfigError, EstimationError
 from service.estimator import NOMINAL_CYCLE_S, Measurement
 from service.inputs import INPUT_MESSAGES, fresh_speed
@@ -112,7 +113,9 @@ from service.model import (
     CS_BOUND,
     FC,
     GEO,
+    ITH,
     IX,
+    IZ,
     KS,
     KT,
     MS,
@@ -127,7 +130,7 @@ from service.model import (
     model_arrays,
 )
 from service.observer import filter_riccati, wheel_offsets
-from service.params import N_WHEELS, POSITIVE, Vehicle, config_number
+from service.params import N_WHEELS, Vehicle
 from service.preview import N_PREVIEW, PV_MIN_LOAD, PV_MIN_SPEED_M_S
 
 log = logging.getLogger(__name__)
@@ -261,7 +264,7 @@ def continuous_model(m: ModelArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray
         dft[i, IU + i] = w[i, KT]
         dft[i, i] = w[i, KT]
         dft[i, 6] = -w[i, KT]
-        dft[i, 7] = -w[i, KT] * w[i, Y]
+        dft[i, ITH] = -w[i, KT] * w[i, Y]
     zdd = -fs.sum(axis=0)
     zdd[ID] += 1.0
     zdd /= sc[MS]
@@ -298,13 +301,13 @@ def process_noise(m: ModelArrays, cfg: Mapping[str, Any], speed: float) -> np.nd
     for i in range(N_WHEELS):
         gn[N_DOF + i, i] = -1.0  # wheel force error: z̈_w,i, which q̈_i sees negated
         gn[N_DOF + i, 6] = 1.0
-        gn[N_DOF + i, 7] = w[i, Y]
+        gn[N_DOF + i, ITH] = w[i, Y]
         gn[IU + i, 8 + i] = 1.0
         qn[i] = cfg["wheel_accel_asd"] ** 2
     gn[N_DOF + 6, 6] = 1.0
-    gn[N_DOF + 7, 7] = 1.0
+    gn[N_DOF + ITH, ITH] = 1.0
     qn[6] = cfg["heave_accel_asd"] ** 2
-    qn[7] = cfg["roll_accel_asd"] ** 2
+    qn[ITH] = cfg["roll_accel_asd"] ** 2
     qn[8:14] = (2 * math.pi * ISO_N0) ** 2 * cfg["road_gd0_m3"] * speed / 2.0
     gn[ID, 14] = gn[ID + 1, 15] = 1.0
     qn[14:16] = cfg["offset_force_asd"] ** 2
@@ -651,7 +654,7 @@ def _initial_state(y: np.ndarray, m: ModelArrays) -> np.ndarray:
     w = m.wheel
     part = w[:, PARTNER].astype(int)
     fs = w[:, KS] * q[:N_WHEELS] + w[:, ARB] * (q[:N_WHEELS] - q[part])
-    zw = q[6] + w[:, Y] * q[7] - q[:N_WHEELS]
+    zw = q[IZ] + w[:, Y] * q[ITH] - q[:N_WHEELS]
     x[:N_DOF] = q
     x[IU:ID] = zw - fs / w[:, KT]
     return x
@@ -737,7 +740,7 @@ class Smoother:
             if rows is None:
                 continue
             xs, a_m = rows
-            theta[lo:hi] = xs[:, 7]
+            theta[lo:hi] = xs[:, ITH]
             fn[lo:hi] = np.maximum(self._loads(xs, a_m, slice(None)), 0.0)
             u[lo:hi] = xs[:, IU:ID]
         axles, veh = ltr(fn)
@@ -790,7 +793,7 @@ class Smoother:
         specific force am (m,) [m/s²], before the lift-off clip: Fc + s·ΔFgeo + the
         tyre forces of the road states."""
         w = self.design.arrays.wheel[wheels]
-        th = xs[:, 7]
+        th = xs[:, ITH]
         ay = (am - self.vehicle.g * np.sin(th)) / np.cos(th)
         return w[:, FC] + w[:, S] * w[:, GEO] * ay[:, None] + xs @ self.design.dft[wheels].T
 

@@ -90,6 +90,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from service.config import NONNEG, Bounds, Rule, check_fields, table_to_dataclass
 from service.derived import quasi_static
 from service.errors import ConfigError
 from service.estimator import Estimate
@@ -107,16 +108,7 @@ from service.model import (
     wheel_positions,
     wheel_rate,
 )
-from service.params import (
-    N_GROUPS,
-    N_WHEELS,
-    NONNEG,
-    Bounds,
-    Rule,
-    Vehicle,
-    check_fields,
-    table_to_dataclass,
-)
+from service.params import N_GROUPS, N_WHEELS, Vehicle
 from service.trend import TrendFilter, cv_kalman_step
 
 log = logging.getLogger(__name__)

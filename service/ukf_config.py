@@ -10,16 +10,9 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+from service.config import NONNEG, Bounds, Rule, check_fields, field_defaults, table_to_dataclass
 from service.errors import ConfigError
-from service.params import (
-    NONNEG,
-    Bounds,
-    Rule,
-    Vehicle,
-    check_fields,
-    field_defaults,
-    table_to_dataclass,
-)
+from service.params import Vehicle
 
 
 @dataclass(frozen=True)

@@ -55,17 +55,9 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from service.config import NONNEG, POSITIVE, Bounds, Rule, check_fields, table_to_dataclass
 from service.errors import ConfigError
-from service.params import (
-    N_GROUPS,
-    NONNEG,
-    POSITIVE,
-    Bounds,
-    Rule,
-    Vehicle,
-    check_fields,
-    table_to_dataclass,
-)
+from service.params import N_GROUPS, Vehicle
 
 AXLE_NONE = 3
 """Critical-axle code when there is none (CAN.md ``CriticalAxle``: 0 steer, 1 drive,

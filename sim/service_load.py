@@ -38,7 +38,7 @@ def slots(frames: list[tuple[float, int, bytes]]) -> list[list[tuple[int, bytes]
 
 def run_load(slots: list[list[tuple[int, bytes]]], total_fps: float, record: Path | None) -> dict:
     """One run of the service under ``total_fps`` [frames/s]; its figures."""
-    from service.cli.run_cmd import open_link
+    from service.runtime import open_link
 
     channel = f"bench-{os.getpid()}-{total_fps}-{time.monotonic_ns()}"
     link = open_link("virtual", channel, None)

@@ -15,10 +15,9 @@ from pathlib import Path
 
 import can
 
-from service.cli.run_cmd import open_link
 from service.params import Vehicle, load_vehicle
 from service.recorder import Recorder
-from service.runtime import RolloverService, ServiceConfig
+from service.runtime import RolloverService, ServiceConfig, open_link
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 

@@ -246,7 +246,7 @@ def test_warm_up_leaves_no_kernel_for_the_drive_to_compile():
     code = """
 import sys
 from numba.core.registry import CPUDispatcher
-from service.cli.run_cmd import warm_up
+from service.warmup import warm_up
 warm_up()
 def compiled():
     return {

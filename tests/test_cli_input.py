@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from service.cli.options import SPEEDUP
-from service.params import MAX_NESTING
+from service.config import MAX_NESTING
 
 ROLLOVER = [sys.executable, "-m", "service.cli"]
 TIMEOUT_S = 120.0

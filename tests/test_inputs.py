@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from service.can import FrameEncoder, FrameParser, load_database
-from service.inputs import INPUT_MESSAGES, measurement
+from service.cycle import measurement
+from service.inputs import INPUT_MESSAGES
 
 VALUES = {
     "SuspensionLevelTractor": {

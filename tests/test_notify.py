@@ -226,9 +226,8 @@ def test_the_watchdog_stops_when_the_loop_stalls(path_socket: tuple[str, socket.
     """The pings come from the loop itself: while one turn of the loop hangs (here a
     slow live-view hook, as any stuck call would), no WATCHDOG=1 goes out even though
     other threads run; once it returns, the pings resume."""
-    from service.cli.run_cmd import open_link
     from service.params import load_vehicle
-    from service.runtime import RolloverService, ServiceConfig
+    from service.runtime import RolloverService, ServiceConfig, open_link
 
     address, sock = path_socket
     entered, release, stop = threading.Event(), threading.Event(), threading.Event()

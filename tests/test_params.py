@@ -7,17 +7,11 @@ from pathlib import Path
 
 import pytest
 
+from service.config import MAX_FILE_BYTES, Bounds, check_fields, table_to_dataclass
 from service.derived import derived_figures
 from service.errors import ConfigError
-from service.params import (
-    MAX_FILE_BYTES,
-    Bounds,
-    check_fields,
-    load_vehicle,
-    table_to_dataclass,
-    vehicle_from_dict,
-    vehicle_to_dict,
-)
+from service.params import load_vehicle, vehicle_from_dict, vehicle_to_dict
+from service.vehicle_file import load_vehicle_file
 
 DEFAULT = Path(__file__).parents[1] / "service" / "vehicle.toml"
 
@@ -178,7 +172,8 @@ def test_roll_stiffness_must_exceed_the_overturning_rate():
     ],
 )
 def test_every_table_is_validated_on_load(tmp_path, table, key):
-    """``rollover params`` loads the file only: each owned table fails there already."""
+    """``rollover params`` loads the file only (:func:`service.vehicle_file.
+    load_vehicle_file`, as every command does): each owned table fails there already."""
     text = DEFAULT.read_text(encoding="utf-8")
     name = table.split("]")[0] + "]"
     start = text.index("\n" + name + "\n")
@@ -187,7 +182,7 @@ def test_every_table_is_validated_on_load(tmp_path, table, key):
     p = tmp_path / "v.toml"
     p.write_text(text, encoding="utf-8")
     with pytest.raises(ConfigError, match=re.escape(f"'{key}'")) as e:
-        load_vehicle(p)
+        load_vehicle_file(p)
     _one_line(e, str(p))
 
 

@@ -33,15 +33,15 @@ from service.can import load_database
 from service.can.database import default_dbc_path
 from service.can.dm1 import TP_CM_PGN, TP_DT_PGN
 from service.can.j1939 import pgn_of
-from service.cli.run_cmd import open_link, warm_up
 from service.drivelog import DriveLogReader
 from service.faults import Fault
 from service.notify import SystemdNotifier
 from service.params import load_vehicle
 from service.replay import Replay, is_management, replay_results
-from service.runtime import RolloverService, ServiceConfig
+from service.runtime import RolloverService, ServiceConfig, open_link
 from service.status import ServiceState
 from service.topics import record_to_frame
+from service.warmup import warm_up
 
 DBC = cantools.database.load_file(str(default_dbc_path()))
 DB = load_database()

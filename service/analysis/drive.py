@@ -42,7 +42,7 @@ from service.analysis.summary import DriveTotals, drive_summary
 from service.analysis.weighing import WeightLimits
 from service.drivelog import DriveLogReader
 from service.errors import LogError
-from service.model import model_arrays
+from service.model import ITH, model_arrays
 from service.params import Vehicle
 from service.runtime import ServiceConfig
 from service.smoother import Smoother
@@ -183,7 +183,7 @@ def analyze_drive(
                 "ltr_vehicle": r.ltr_vehicle,
                 "fn": r.fn,
                 "fn_smoothed": fn_s,
-                "roll": c.q[:, 7],
+                "roll": c.q[:, ITH],
                 "road": u_s,
                 "level": r.level,
                 "valid": r.valid,

@@ -4,7 +4,7 @@
 :meth:`FrameSource.frames <service.analysis.readers.FrameSource.frames>` →
 ``Replay._inputs`` → :func:`service.cycle.replay` →
 :class:`~service.cycle.CycleAssembler` / :class:`~service.can.parser.FrameParser` /
-:func:`service.inputs.measurement` for the service's input parser
+:func:`service.cycle.measurement` for the service's input parser
 (:func:`service.replay.service_parser`) and the SMO's needs
 (:data:`service.estimator.MOTION_INPUTS`): the same cycles, measurements and parser
 counters, exactly (``tests/test_fast_cycles.py``), block by block

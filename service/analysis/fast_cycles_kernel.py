@@ -2,7 +2,7 @@
 
 A compiled twin of ``Replay._inputs`` → :func:`service.cycle.replay` →
 :class:`~service.cycle.CycleAssembler` → :class:`~service.can.parser.FrameParser`
-→ :func:`service.inputs.measurement`, rule for rule, over flat arrays. Its tables
+→ :func:`service.cycle.measurement`, rule for rule, over flat arrays. Its tables
 (message layouts, E2E, the E2E_SM window, which messages make a cycle) are filled
 by :mod:`service.analysis.fast_cycles` from the codec and the live parser, never
 written here; the rules themselves (the order of the checks, the state machines)
@@ -29,6 +29,7 @@ import math
 import numpy as np
 from numba import njit
 
+from service.can.e2e import COUNTER_MASK, COUNTER_MODULO
 from service.can.j1939 import ID_MASK, PDU2_MIN_PF, PGN_MASK
 from service.can.parser import (
     TG_AGREED,
@@ -102,7 +103,6 @@ NODATA, INIT, VALID, INVALID = range(4)
 """E2EState, as int."""
 INITIAL = 2
 """P01Status.INITIAL, the last accepted status."""
-COUNTER_MODULO = 15
 
 
 @njit(cache=True, inline="always")
@@ -333,7 +333,7 @@ def _update(
             m_i[i, MS_CRC] += 1
             _fail(m_i, i, window)
             return
-        counter = row[1] & 0x0F
+        counter = row[1] & COUNTER_MASK
         if counter >= COUNTER_MODULO:
             m_i[i, MS_SEQUENCE] += 1
             _fail(m_i, i, window)
@@ -382,7 +382,7 @@ def _close(
     out_fresh: np.ndarray,
     out_by: np.ndarray,
 ) -> int:
-    """``CycleAssembler._close`` and :func:`service.inputs.measurement` at t [s] into
+    """``CycleAssembler._close`` and :func:`service.cycle.measurement` at t [s] into
     output row ``k``; returns k + 1 (k: merged, no row). The opening time is no
     later than t (``CycleAssembler._close``)."""
     opened = min(opened, t)

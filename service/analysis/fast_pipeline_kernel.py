@@ -38,7 +38,7 @@ import numpy as np
 from numba import njit
 
 from service.estimator import gap_rule, substeps_for
-from service.model import N_DOF, centripetal_ay, wheel_height
+from service.model import ITH, N_DOF, centripetal_ay, wheel_height
 from service.observer import (
     UR,
     X1,
@@ -166,7 +166,7 @@ def _observer_step(
         ist[I_RESTARTS] += 1
     finite_am = math.isfinite(am)
     if not ist[I_STARTED] and finite_am and _all_finite(y):
-        sth = np.sin(y[7])
+        sth = np.sin(y[ITH])
         for j in range(N_DOF):
             st[X1, j] = y[j]
             st[YP, j] = y[j]
@@ -492,7 +492,7 @@ def run_block(
             if ist[I_MISSING_RUN] >= missing_cycles:
                 ok = False
         # Measurement.lateral_acceleration
-        th = yk[7]
+        th = yk[ITH]
         ay = amk if not math.isfinite(th) else centripetal_ay(amk, th, ocfg[O_G])
         tk_ttr, ttr_diverged = _ttr_update(
             tk,

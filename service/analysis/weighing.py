@@ -33,8 +33,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from service.config import POSITIVE, config_number
 from service.errors import ConfigError
-from service.params import POSITIVE, config_number
 
 GROUP_NAMES = ("steer", "drive", "trailer")
 

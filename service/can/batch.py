@@ -20,7 +20,7 @@ from service.errors import DecodeError
 
 from . import j1939
 from .database import CanDatabase, MessageLayout
-from .e2e import P01Status, check_batch
+from .e2e import COUNTER_MASK, P01Status, check_batch
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -128,7 +128,7 @@ class BatchDecoder:
                 reset_gap_s=reset_gap_s,
             )
             ok = status <= P01Status.INITIAL
-            counter = frames[:, 1] & 0x0F
+            counter = frames[:, 1] & COUNTER_MASK
         else:
             ok = dlc_ok
         return BatchResult(name, values, ok, ts, status, counter)

@@ -46,14 +46,16 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
+from service.config import Bounds, Rule, check_fields
 from service.errors import ConfigError, DatabaseError, DecodeError
-from service.params import Bounds, Rule, check_fields
 
 CRC8_POLY: Final = 0x1D
 """CRC-8 SAE J1850 polynomial x^8 + x^4 + x^3 + x^2 + 1."""
 
 COUNTER_MODULO: Final = 15
 """The alive counter runs 0..14 and wraps 14 -> 0 (15 is invalid)."""
+COUNTER_MASK: Final = 0x0F
+"""The alive counter's bits in the second payload byte (its low nibble)."""
 
 DEFAULT_MAX_DELTA: Final = 2
 """Largest accepted counter step (a step of 2 means one frame was lost)."""
@@ -234,7 +236,7 @@ class P01Receiver:
         """Check one frame received at ``timestamp_s`` [s] and update the state."""
         if self._crc(data) != data[0]:
             return P01Status.WRONG_CRC
-        counter = data[1] & 0x0F
+        counter = data[1] & COUNTER_MASK
         if counter >= COUNTER_MODULO:
             return P01Status.BAD_COUNTER
         previous = self.last_counter
@@ -276,7 +278,7 @@ def check_batch(
     n = frames.shape[0]
     status = np.empty(n, dtype=np.uint8)
     crc_ok = crc_batch(data_id, frames) == frames[:, 0]
-    counter = (frames[:, 1] & 0x0F).astype(np.int16)
+    counter = (frames[:, 1] & COUNTER_MASK).astype(np.int16)
     counter_ok = counter < COUNTER_MODULO
     status[~crc_ok] = P01Status.WRONG_CRC
     status[crc_ok & ~counter_ok] = P01Status.BAD_COUNTER

@@ -65,7 +65,7 @@ from service.jit import plain
 
 from . import j1939
 from .database import CanDatabase, MessageLayout
-from .e2e import E2EStateMachine, E2EWindowConfig, P01Receiver, P01Status
+from .e2e import COUNTER_MASK, E2EStateMachine, E2EWindowConfig, P01Receiver, P01Status
 from .plausibility import implausible, reanchored
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -626,7 +626,7 @@ class FrameParser:
                     self._fail(rx, "E2E CRC error")
                 else:
                     h.counter_errors += 1
-                    self._fail(rx, "E2E counter %s (%d)", status.name, data[1] & 0x0F)
+                    self._fail(rx, "E2E counter %s (%d)", status.name, data[1] & COUNTER_MASK)
                 return None
         raw = int.from_bytes(data, "little")
         values = {}

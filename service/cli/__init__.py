@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Any
 
 from service import __version__
+from service.config import load_toml
 from service.errors import ConfigError, RolloverError
 from service.jsonsafe import json_safe
-from service.params import load_toml
 
 from . import (
     analyze_cmd,
@@ -98,7 +98,7 @@ def _config_value(action: argparse.Action, key: str, value: Any, path: Path) -> 
 
 def _apply_config(p: argparse.ArgumentParser, path: Path) -> None:
     """Set the defaults of ``p`` from a TOML file (read by the vehicle file's rules:
-    :func:`service.params.load_toml`); unknown keys and bad values are errors
+    :func:`service.config.load_toml`); unknown keys and bad values are errors
     (ConfigError naming the file and the key)."""
     data = load_toml(path, "config file")
     actions = {a.dest: a for a in p._actions}

@@ -12,7 +12,7 @@ from typing import Any
 
 from service.errors import ConfigError
 from service.estimator import ESTIMATORS
-from service.params import load_vehicle
+from service.vehicle_file import load_vehicle_file
 
 from . import options
 from .live_view import figure
@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from service.analysis.summary import fleet_summary
     from service.analysis.weighing import WeightLimits
 
-    vehicle = load_vehicle(args.vehicle)
+    vehicle = load_vehicle_file(args.vehicle)
     limits = WeightLimits.parse(args.weight_limits) if args.weight_limits else WeightLimits()
     paths = find_logs(args.inputs)
     if (args.report or args.export) and len(paths) != 1:

@@ -21,14 +21,14 @@ from pathlib import Path
 from typing import Any
 
 from service.errors import ConfigError
-from service.params import load_vehicle
 from service.recorder import Recorder
-from service.runtime import LiveView, RolloverService, ServiceConfig
+from service.runtime import LiveView, RolloverService, ServiceConfig, open_link
+from service.vehicle_file import load_vehicle_file
+from service.warmup import warm_up
 from service.warning import WarningConfig
 
 from . import options
 from .live_view import PlainView, figure, render
-from .run_cmd import open_link, warm_up
 
 HELP = "the simulator and the service on one CAN bus, with a live view and a summary"
 
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from sim.scenarios import get_scenario
 
     get_scenario(args.scenario).build(args.seed, args.duration)  # bad input: exit 2 first
-    vehicle = load_vehicle()
+    vehicle = load_vehicle_file()
     warm_up()
     bands = WarningConfig.from_vehicle(vehicle)
     channel = VCAN if use_vcan else f"rollover-demo-{os.getpid()}"

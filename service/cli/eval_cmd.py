@@ -7,7 +7,7 @@ from typing import Any
 
 from service.errors import ConfigError
 from service.estimator import ESTIMATORS
-from service.params import load_vehicle
+from service.vehicle_file import load_vehicle_file
 
 from . import options
 
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     estimators = _names(args.estimators, list(ESTIMATORS), "estimator")
     if args.sensor_rates is not None:
         check_rates(args.sensor_rates)
-    vehicle = load_vehicle(args.vehicle)
+    vehicle = load_vehicle_file(args.vehicle)
     common = {"seed": args.seed, "vehicle": vehicle}
     rows = evaluate(scenarios, estimators, quick=args.quick, **common)
     robust = (

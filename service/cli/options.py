@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 
+from service.config import Bounds
 from service.inputs import INPUT_MESSAGES
-from service.params import Bounds
 
 SPEEDUP = Bounds(0.1, 100.0)
 """The range of ``--speedup`` [-] (sensor seconds per wall second). The service waits

@@ -6,7 +6,8 @@ import argparse
 from typing import Any
 
 from service.derived import derived_figures
-from service.params import load_vehicle, vehicle_to_dict
+from service.params import vehicle_to_dict
+from service.vehicle_file import load_vehicle_file
 
 HELP = "the vehicle parameter set and its derived figures (frequencies, roll gain, SRT)"
 
@@ -19,7 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Load, validate and describe the vehicle."""
-    v = load_vehicle(args.vehicle)
+    v = load_vehicle_file(args.vehicle)
     out = vehicle_to_dict(v)
     out["derived"] = derived_figures(v)
     if not args.json:

@@ -10,13 +10,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from service.busio import BusLink, bus_factory
 from service.errors import ConfigError
 from service.estimator import ESTIMATORS
-from service.params import load_vehicle
 from service.recorder import Recorder
-from service.replay import service_parser
-from service.runtime import J1939_MANAGEMENT_FILTERS, RolloverService, ServiceConfig
+from service.runtime import RolloverService, ServiceConfig, open_link
+from service.vehicle_file import load_vehicle_file
+from service.warmup import warm_up
 
 from . import options
 from .live_view import figure
@@ -89,52 +88,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
-def warm_up() -> None:
-    """Compile (or load from numba's cache) every kernel the service runs, before the
-    first cycle needs it: the pipeline's stages on a quiet measurement, then the TTR's
-    model propagation on an estimate near rollover, which a quiet drive never reaches
-    (compiled mid-drive, it once cost the HIL guest the warning), and the road
-    statistics' compiled Sayers loop."""
-    import numpy as np
-
-    from service.estimator import Estimate, Measurement
-    from service.model import model_arrays
-    from service.pipeline import RolloverPipeline
-    from service.roadstats import RoadStats
-
-    vehicle = load_vehicle()
-    pipe = RolloverPipeline(vehicle)
-    for k in range(3):
-        pipe.step(Measurement(0.01 * k, np.zeros(8), 0.0, 20.0, True), 0.01)
-    zeros8 = np.zeros(8)
-    near = Estimate(
-        0.03,
-        zeros8,
-        zeros8,
-        zeros8,
-        model_arrays(vehicle).fc.copy(),
-        np.full(3, 0.8),
-        0.8,
-        np.zeros(6),
-        True,
-    )
-    for _ in range(3):
-        pipe.ttr.update(near, 4.0, 0.01)
-    road = RoadStats()
-    for _ in range(5):  # 1 m: the road profile reaches the compiled Sayers loop
-        road.update(near, 20.0, 0.01)
-    # the warning's entry confirmation (a valid estimate); the frame rules (time gate,
-    # plausibility, the estimator's time) run as plain Python live (service.jit)
-    pipe.warning.update(0.04, np.full(3, 0.8), None, True)
-
-
-def open_link(interface: str, channel: str, bitrate: int | None) -> BusLink:
-    """The service's bus with its receive filters (inputs with the source address
-    masked, J1939 claims and requests)."""
-    filters = [*service_parser().can_filters(), *J1939_MANAGEMENT_FILTERS]
-    return BusLink(bus_factory(interface, channel, bitrate=bitrate, filters=filters))
-
-
 def run(args: argparse.Namespace) -> dict[str, Any] | None:
     """Open the bus, run the service until a signal (or --duration), report."""
     if args.warm_up:
@@ -142,7 +95,7 @@ def run(args: argparse.Namespace) -> dict[str, Any] | None:
         return None
     if not args.interface or not args.channel:
         raise ConfigError("--interface IF and --channel CH are required")
-    vehicle = load_vehicle(args.vehicle)
+    vehicle = load_vehicle_file(args.vehicle)
     publisher = None
     if args.foxglove is not None:
         from service.foxglove_live import (

@@ -19,7 +19,7 @@ from typing import Any
 
 from service.busio import bus_factory
 from service.errors import ConfigError
-from service.params import load_vehicle
+from service.vehicle_file import load_vehicle_file
 
 from . import options
 
@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from sim.sensors import SensorSpec
 
     scenario = get_scenario(args.scenario)
-    vehicle = load_vehicle(args.vehicle)
+    vehicle = load_vehicle_file(args.vehicle)
     built = scenario.build(args.seed, args.duration)
     summary = write_drive(
         built,
@@ -121,7 +121,7 @@ def _run_live(args: argparse.Namespace) -> dict[str, Any]:
     from sim.sensors import SensorSpec
 
     get_scenario(args.scenario)  # an unknown name fails before the bus is opened
-    vehicle = load_vehicle(args.vehicle)
+    vehicle = load_vehicle_file(args.vehicle)
     bus = bus_factory(args.interface, args.channel)()
     stop = threading.Event()
     try:

@@ -192,15 +192,19 @@ class GuestRun:
         # the proxies left after deselection (-k, -m, ...), in order
         self.nodeids = [i.nodeid for i in session.items if isinstance(i, GuestProxy)]
         cache = cache_dir()
-        reports = cache / "reports"
-        reports.mkdir(parents=True, exist_ok=True)
-        report = reports / f"report-{os.getpid()}-{int(time.time())}.json"
-        report.unlink(missing_ok=True)
+        # a folder of this run's own: two suites started at once on one machine share
+        # nothing but the numba cache (a fresh clone's run once lost its link-down test
+        # to a second suite's files in a shared "last-run")
+        run_dir = cache / "runs" / f"{os.getpid()}-{time.time_ns()}"
+        run_dir.mkdir(parents=True)
+        for old in sorted(run_dir.parent.iterdir(), key=lambda d: d.stat().st_mtime)[:-20]:
+            shutil.rmtree(old, ignore_errors=True)  # the latest 20 runs' outputs are kept
+        report = run_dir / "report.json"
         limit = float(os.environ.get("ROLLOVER_HIL_TIMEOUT", "570"))
         rootdir = self.config.rootpath
         numba = cache / "numba-guest"
         numba.mkdir(parents=True, exist_ok=True)
-        self.prewarm_s = prewarm_guest_cache(numba, cache / "prewarm", limit / 2)
+        self.prewarm_s = prewarm_guest_cache(numba, run_dir / "prewarm", limit / 2)
         cmd = [
             str(RUNNER),
             "--guest",
@@ -226,7 +230,7 @@ class GuestRun:
             "addopts=",
             "--inside-guest",
             f"--hil-report={report}",
-            f"--basetemp={cache / 'last-run'}",
+            f"--basetemp={run_dir / 'tmp'}",
             *self.nodeids,
         ]
         t0 = time.monotonic()
@@ -240,13 +244,15 @@ class GuestRun:
             self.output = str(exc.stdout or "") + str(exc.stderr or "")
             rc = 124
         self.wall_s = time.monotonic() - t0
-        (cache / "last-guest-output.txt").write_text(self.output)
+        (run_dir / "guest-output.txt").write_text(self.output)
+        (cache / "last-guest-output.txt").write_text(self.output)  # for a person to read
         self.results = {}
         if report.exists():
             data = json.loads(report.read_text())
             self.results = data.get("tests", {})
             self.boot_s = data.get("guest_started_after_s")
-            report.unlink()
+        shutil.rmtree(run_dir / "tmp", ignore_errors=True)
+        shutil.rmtree(run_dir / "prewarm", ignore_errors=True)
         if not self.results:
             self.error = f"the guest run gave no results (exit {rc}); its output ends:\n" + (
                 "\n".join(self.output.splitlines()[-40:])

@@ -74,7 +74,7 @@ def warm_up(tmp: Path) -> float:
     t0 = time.monotonic()
     if not _WARM:
         from service.cli import main
-        from service.cli.run_cmd import warm_up as service_warm_up
+        from service.warmup import warm_up as service_warm_up
 
         service_warm_up()
         t1 = time.monotonic()
@@ -82,7 +82,7 @@ def warm_up(tmp: Path) -> float:
         rc = main(["sim", "--scenario", "j-turn", "--candump", str(log)])
         assert rc == 0, "offline sim of the warm-up failed"
         t2 = time.monotonic()
-        # the whole j-turn through the service's chain: run_cmd.warm_up leaves the model-
+        # the whole j-turn through the service's chain: service.warmup.warm_up leaves the model-
         # based TTR (service.ttr.predict_ttr) uncompiled, and its first use near rollover
         # would otherwise compile it in the middle of a drive (minutes in the guest)
         from service.params import load_vehicle
