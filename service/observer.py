@@ -52,9 +52,9 @@ stalled) restarts the observer from the measurement (not valid again until
 pipeline counts as a divergence and answers with a reset. A non-finite wheel load
 stays NaN (never clipped to a number) and makes the estimate invalid.
 
-The whole cycle runs in one compiled call (:func:`smo_cycle`); the plain
-reference :func:`smo_cycle_reference` (numpy, one operation per line of the
-equations) is kept, and the tests hold the two to 1e-12.
+The whole cycle runs in one compiled call (:func:`smo_cycle`); the tests hold it
+to a plain numpy reference (``tests/observer_reference.py``, one operation per line
+of the equations) to 1e-12.
 
 **The noise-aware form** (``[observer] form = "noise-aware"``, :func:`na_cycle`;
 issue 11). Inside its boundary layer the form above is a fixed-gain second-order
@@ -88,8 +88,8 @@ its design model. The wheel loads are the model's, F̂n_i = max(0, Fc_i + s_i·�
 + kt_i·(û_r,i − ẑ_w,i)) at the corrected state, and û = û_r. ρ is kept small (0.25
 ε): a discrete sign injection as large as the layer makes the levels chatter beyond
 it (worst-wheel Fn 38 % on straight-iso-c with ρ = ε, in a first version with one
-design). The numpy reference :func:`na_cycle_reference` is held equal to the
-compiled cycle to 1e-9.
+design). A numpy reference in ``tests/observer_reference.py`` holds the compiled
+cycle to 1e-9.
 """
 
 from __future__ import annotations
@@ -133,7 +133,6 @@ from service.model import (
     assemble_accelerations,
     centripetal_ay,
     derivatives,
-    jacobian,
     ltr_into,
     model_arrays,
     tyre_force,
@@ -404,62 +403,6 @@ def smo_cycle(
         if on:  # the road follows the wheel's unexplained acceleration, mu·v/kt
             for i in range(N_WHEELS):
                 ur[i] += ts * road_bw * w[i, MU] / w[i, KT] * wheel_rate(w, i, v2, cth)
-
-
-def smo_cycle_reference(
-    x1: np.ndarray,
-    x2: np.ndarray,
-    s1: np.ndarray,
-    v2: np.ndarray,
-    ur: np.ndarray,
-    y0: np.ndarray,
-    y1: np.ndarray,
-    am0: float,
-    am1: float,
-    dt: float,
-    n_sub: int,
-    g: np.ndarray,
-    road_bw: float,
-    m: ModelArrays,
-) -> np.ndarray:
-    """:func:`smo_cycle` written with numpy vectors and the M(θ) reference solve.
-
-    f comes from :func:`service.model.accelerations_reference` with the road under
-    the wheels at the road states û_r and the a_y whose specific force is the
-    measured one; without the road model (road_bw = 0) the tyre terms are
-    neutralised instead: a road that follows the wheel (u = z_w, u̇ = ż_w, so
-    ΔFt = 0) and no geometric transfer. Returns f at the last sub-step; updates the
-    state in place.
-    """
-    h1, eps1, tau1, h2, eps2, tau2 = g
-    on = road_bw > 0.0
-    arrays = m
-    if not on:
-        arrays = ModelArrays(m.wheel.copy(), m.scalar.copy())
-        arrays.wheel[:, GEO] = 0.0
-    w = m.wheel
-    ts = dt / n_sub
-    f = np.zeros(N_DOF)
-    for k in range(n_sub):
-        a = (k + 1.0) / n_sub
-        y = y0 + a * (y1 - y0)
-        sat1 = np.clip((y - x1) / eps1, -1, 1)
-        s1 += ts / tau1 * (sat1 - s1)
-        x2t = x2 + h1 * s1
-        am = am0 + a * (am1 - am0)
-        th = y[ITH]
-        jac = jacobian(th, m)
-        zw = wheel_positions(y, m)
-        zwd = jac @ x2t
-        ay = centripetal_ay(am, th, m.scalar[G])
-        f, _ = accelerations_reference(y, x2t, ur[:N_WHEELS] if on else zw, zwd, ay, arrays)
-        inj = h2 * np.clip((x2t - x2) / eps2, -1, 1)
-        v2 += ts / tau2 * (inj - v2)
-        x1 += ts * (x2 + h1 * sat1)
-        x2 += ts * (f + inj)
-        if on:
-            ur[:N_WHEELS] += ts * road_bw * w[:, MU] / w[:, KT] * (jac @ v2)
-    return f
 
 
 @njit(cache=True)
@@ -955,69 +898,6 @@ def na_cycle(
             b[r - N_NA] += dx
     _na_accel(x1, x2, ur, sr, centripetal_ay(am1, x1[ITH], sc[G]), d, w, sc, f, fn)
     return sq / n_sq if n_sq > 0 else np.nan
-
-
-def na_cycle_reference(
-    x: np.ndarray,
-    y: np.ndarray,
-    yp: np.ndarray,
-    start: bool,
-    am0: float,
-    am1: float,
-    dt: float,
-    n_sub: int,
-    g: np.ndarray,
-    m: ModelArrays,
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """:func:`na_cycle` with numpy vectors, on the stacked state x = [q̂, q̂̇, û_r, u̇_r,
-    d_z, d_θ, b] (34,), the preview yp (4,) and whether it starts, which it returns
-    updated with the wheel loads F̂n (6,) [N] and the mean square steer level
-    innovation [m²]: the
-    accelerations from :func:`service.model.accelerations_reference` (the M(θ) solve)
-    plus M(θ)-consistent body accelerations, RK4 written out."""
-    ts = dt / n_sub
-    wc = g[NA_WC, 0]
-    q, qd = x[:N_DOF], x[N_DOF:_NA_U]
-    u, s, d, b = x[_NA_U:_NA_S], x[_NA_S:_NA_D], x[_NA_D:N_NA], x[N_NA:]
-    g_acc, y_i = m.scalar[G], m.wheel[:, Y]
-
-    def acc(qq: np.ndarray, vv: np.ndarray, r: tuple[np.ndarray, np.ndarray, float]) -> np.ndarray:
-        body = np.r_[d[0] + y_i * np.cos(qq[ITH]) * d[1], d]
-        return accelerations_reference(qq, vv, r[0], r[1], r[2], m)[0] + body
-
-    for k in range(n_sub):
-        th = q[ITH]
-        r = []
-        for frac in (0.0, 0.5, 1.0):
-            ay = centripetal_ay(am0 + (k + frac) / n_sub * (am1 - am0), th, g_acc)
-            decay = math.exp(-wc * frac * ts)
-            r.append((u + s * (1 - decay) / wc, s * decay, ay))
-        k1 = acc(q, qd, r[0])
-        v2 = qd + ts / 2 * k1
-        k2 = acc(q + ts / 2 * qd, v2, r[1])
-        v3 = qd + ts / 2 * k2
-        k3 = acc(q + ts / 2 * v2, v3, r[1])
-        v4 = qd + ts * k3
-        k4 = acc(q + ts * v3, v4, r[2])
-        q = q + ts / 6 * (qd + 2 * v2 + 2 * v3 + v4)
-        qd = qd + ts / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        u, s = r[2][0], r[2][1]
-    xs = np.concatenate([q, qd, u, s, d, b])
-    e = y - q
-    eps, rho = g[NA_EPS, :N_DOF], g[NA_RHO, :N_DOF]
-    phi = np.where(np.abs(e) <= eps, e, e + rho * np.sign(e))
-    phi = np.where(np.isfinite(y), phi, 0.0)
-    if np.isfinite(yp).all():
-        if start:
-            xs[N_NA:] = u[2:] - yp
-        xs = xs + g[:N_NA_PV] @ np.r_[phi, yp - (u[2:] - xs[N_NA:])]
-    else:
-        xs[:N_NA] += g[NA_KNP : NA_KNP + N_NA, :N_DOF] @ phi
-    inside = np.isfinite(y[_STEER]) & (np.abs(e[_STEER]) <= eps[_STEER])
-    ms = float(np.mean(e[_STEER][inside] ** 2)) if inside.any() else math.nan
-    q, u = xs[:N_DOF], xs[_NA_U:_NA_S]
-    ay = centripetal_ay(am1, q[ITH], g_acc)
-    return xs, accelerations_reference(q, xs[N_DOF:_NA_U], u, xs[_NA_S:_NA_D], ay, m)[1], ms
 
 
 # Rows of the packed observer state and slices of the packed outputs.

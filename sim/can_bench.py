@@ -22,7 +22,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from service.can import BatchDecoder, CanDatabase, FrameEncoder, FrameParser, load_database
+from service.can import CanDatabase, FrameEncoder, FrameParser, load_database
+from sim.can_batch import BatchDecoder
 
 INPUT_NODE = "RolloverSvc"
 

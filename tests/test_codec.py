@@ -17,7 +17,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.can import (
-    BatchDecoder,
     FrameEncoder,
     FrameParser,
     MessageLayout,
@@ -27,6 +26,7 @@ from service.can import (
 )
 from service.can import e2e as p01
 from service.errors import ConfigError, DecodeError, EncodeError
+from sim.can_batch import BatchDecoder
 from sim.can_bench import bench_decode, make_recording, sample_values
 
 DB = load_database()

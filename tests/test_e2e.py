@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from service.can import e2e as p01
 from service.can.e2e import P01Receiver, P01Status
 from service.errors import CanError, ConfigError, DatabaseError, DecodeError, EncodeError
+from sim.can_batch import check_batch
 
 frames8 = st.binary(min_size=8, max_size=8)
 data_ids = st.integers(0, 0xFFFF)
@@ -263,7 +264,7 @@ def test_batch_check_equals_receiver(evs, data_id, start):
     rx = P01Receiver(data_id, reset_gap_s=0.035)
     expected = [rx.check(f, ts) for f, ts in zip(frames, times, strict=True)]
     array = np.frombuffer(b"".join(frames), dtype=np.uint8).reshape(-1, 8)
-    got = p01.check_batch(data_id, array, np.array(times), reset_gap_s=0.035)
+    got = check_batch(data_id, array, np.array(times), reset_gap_s=0.035)
     assert [P01Status(s) for s in got] == expected
     assert np.array_equal(
         p01.crc_batch(data_id, array), [reference_crc(f, data_id) for f in frames]
@@ -282,7 +283,7 @@ def test_bad_arguments_raise_the_projects_errors():
         (ConfigError, lambda: p01.sequence_table(0)),
         (ConfigError, lambda: p01.sequence_table(15)),
         (DecodeError, lambda: p01.crc_batch(0x1234, np.zeros((3, 1), np.uint8))),
-        (DecodeError, lambda: p01.check_batch(0x1234, good, reset_gap_s=1.0)),
+        (DecodeError, lambda: check_batch(0x1234, good, reset_gap_s=1.0)),
     ]
     for error, call in cases:
         with pytest.raises(error) as e:

@@ -10,6 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import scipy.linalg
+from observer_reference import na_cycle_reference, smo_cycle_reference
 from vehicles import noise_aware, with_observer
 
 from service.analysis.fast_pipeline import FastPipeline
@@ -37,12 +38,10 @@ from service.observer import (
     _onboard_table,
     corner_frequency,
     na_cycle,
-    na_cycle_reference,
     na_gain_table,
     noise_aware_design,
     road_inputs,
     smo_cycle,
-    smo_cycle_reference,
     start_gains,
 )
 from service.pipeline import RolloverPipeline

@@ -10,9 +10,8 @@ AUTOSAR's ``Crc_CalculateCRC8`` (start 0xFF, final XOR 0xFF) so that the two
 cancel. This agrees with the ``autosar-e2e`` package (``e2e.p01``); a
 textbook CRC-8/SAE-J1850 (start 0xFF, final XOR 0xFF) gives other values.
 
-The receiver (:class:`P01Receiver` one frame at a time, :func:`check_batch`
-over arrays) classifies every frame with a :class:`P01Status`; the two share
-these rules:
+The receiver (:class:`P01Receiver`, one frame at a time) classifies every frame
+with a :class:`P01Status` by these rules:
 
 * a frame whose CRC fails (``WRONG_CRC``) or whose counter is 15
   (``BAD_COUNTER``) is not authentic and leaves the state alone;
@@ -257,51 +256,6 @@ def crc_batch(data_id: int, frames: npt.NDArray[np.uint8]) -> npt.NDArray[np.uin
     for column in range(1, frames.shape[1]):
         crc = CRC8_TABLE_NP[crc ^ frames[:, column]]
     return crc
-
-
-def check_batch(
-    data_id: int,
-    frames: npt.NDArray[np.uint8],
-    timestamps_s: npt.NDArray[np.float64] | None = None,
-    *,
-    max_delta: int = DEFAULT_MAX_DELTA,
-    reset_gap_s: float | None = None,
-) -> npt.NDArray[np.uint8]:
-    """Vectorised :class:`P01Receiver` over a whole recording of one message.
-
-    ``frames`` is (n, length) uint8 in reception order, ``timestamps_s`` [s]
-    their reception times (needed only with ``reset_gap_s``). Returns the
-    :class:`P01Status` of every frame as uint8, the same as a fresh
-    :class:`P01Receiver` fed the frames in order would give.
-    """
-    frames = np.asarray(frames, dtype=np.uint8)
-    n = frames.shape[0]
-    status = np.empty(n, dtype=np.uint8)
-    crc_ok = crc_batch(data_id, frames) == frames[:, 0]
-    counter = (frames[:, 1] & COUNTER_MASK).astype(np.int16)
-    counter_ok = counter < COUNTER_MODULO
-    status[~crc_ok] = P01Status.WRONG_CRC
-    status[crc_ok & ~counter_ok] = P01Status.BAD_COUNTER
-    authentic = crc_ok & counter_ok
-    index = np.flatnonzero(authentic)
-    if index.size == 0:
-        return status
-    c = counter[index]
-    delta = np.empty(index.size, dtype=np.int16)
-    delta[0] = -1
-    delta[1:] = (c[1:] - c[:-1]) % COUNTER_MODULO
-    initial = np.zeros(index.size, dtype=bool)
-    initial[0] = True
-    if reset_gap_s is not None:
-        if timestamps_s is None:
-            raise DecodeError("check_batch needs timestamps_s when reset_gap_s is set")
-        t = np.asarray(timestamps_s, dtype=np.float64)[index]
-        initial[1:] |= (t[1:] - t[:-1]) > reset_gap_s
-    table = np.array(sequence_table(max_delta), dtype=np.uint8)
-    s = table[delta % COUNTER_MODULO]
-    s[initial] = P01Status.INITIAL
-    status[index] = s
-    return status
 
 
 class E2EState(enum.IntEnum):

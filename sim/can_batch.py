@@ -1,11 +1,12 @@
-"""The batch decode path: numpy over all frames of one message at once.
+"""A numpy batch decoder: all frames of one message at once, the baseline that
+``rollover bench`` measures the live parser against (:mod:`sim.can_bench`).
 
-For offline analysis of recorded drives. The layouts are the same compiled
-tables the live path uses, the "missing" rules are the same (raw outside the
-valid range -> NaN), and the E2E check is the vectorised twin of the live
-one (:func:`service.can.e2e.check_batch`), so that for every frame
-``BatchResult.held()`` equals what :class:`~service.can.parser.FrameParser`
-shows in ``values`` after that frame.
+Nothing on the truck or in ``analyze`` runs it (``analyze`` runs the service's own
+chain, compiled). The layouts are the same compiled tables the live path uses, the
+"missing" rules are the same (raw outside the valid range -> NaN), and the E2E check
+is a vectorised :class:`~service.can.e2e.P01Receiver` (:func:`check_batch`); the
+tests hold ``BatchResult.held()`` equal to what
+:class:`~service.can.parser.FrameParser` shows in ``values`` after each frame.
 """
 
 from __future__ import annotations
@@ -16,13 +17,64 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from service.can import j1939
+from service.can.database import CanDatabase, MessageLayout
+from service.can.e2e import (
+    COUNTER_MASK,
+    COUNTER_MODULO,
+    DEFAULT_MAX_DELTA,
+    P01Status,
+    crc_batch,
+    sequence_table,
+)
 from service.errors import DecodeError
 
-from . import j1939
-from .database import CanDatabase, MessageLayout
-from .e2e import COUNTER_MASK, P01Status, check_batch
-
 FloatArray = npt.NDArray[np.float64]
+
+
+def check_batch(
+    data_id: int,
+    frames: npt.NDArray[np.uint8],
+    timestamps_s: npt.NDArray[np.float64] | None = None,
+    *,
+    max_delta: int = DEFAULT_MAX_DELTA,
+    reset_gap_s: float | None = None,
+) -> npt.NDArray[np.uint8]:
+    """Vectorised :class:`P01Receiver` over a whole recording of one message.
+
+    ``frames`` is (n, length) uint8 in reception order, ``timestamps_s`` [s]
+    their reception times (needed only with ``reset_gap_s``). Returns the
+    :class:`P01Status` of every frame as uint8, the same as a fresh
+    :class:`P01Receiver` fed the frames in order would give.
+    """
+    frames = np.asarray(frames, dtype=np.uint8)
+    n = frames.shape[0]
+    status = np.empty(n, dtype=np.uint8)
+    crc_ok = crc_batch(data_id, frames) == frames[:, 0]
+    counter = (frames[:, 1] & COUNTER_MASK).astype(np.int16)
+    counter_ok = counter < COUNTER_MODULO
+    status[~crc_ok] = P01Status.WRONG_CRC
+    status[crc_ok & ~counter_ok] = P01Status.BAD_COUNTER
+    authentic = crc_ok & counter_ok
+    index = np.flatnonzero(authentic)
+    if index.size == 0:
+        return status
+    c = counter[index]
+    delta = np.empty(index.size, dtype=np.int16)
+    delta[0] = -1
+    delta[1:] = (c[1:] - c[:-1]) % COUNTER_MODULO
+    initial = np.zeros(index.size, dtype=bool)
+    initial[0] = True
+    if reset_gap_s is not None:
+        if timestamps_s is None:
+            raise DecodeError("check_batch needs timestamps_s when reset_gap_s is set")
+        t = np.asarray(timestamps_s, dtype=np.float64)[index]
+        initial[1:] |= (t[1:] - t[:-1]) > reset_gap_s
+    table = np.array(sequence_table(max_delta), dtype=np.uint8)
+    s = table[delta % COUNTER_MODULO]
+    s[initial] = P01Status.INITIAL
+    status[index] = s
+    return status
 
 
 @dataclass(frozen=True, slots=True, eq=False)
