@@ -239,7 +239,8 @@ class CycleAssembler:
         self.closed[closed_by] += 1
         if dt == 0.0:
             self.merged += 1
-            _log.warning("merged", "cycles opened within half a cycle of the last: merged")
+            # a sender's burst merges a cycle or two (counted; a flood raises its DTC)
+            _log.log(logging.INFO, "merged", "cycles within half a cycle of the last: merged")
             return None
         return Cycle(measurement(self._parser, t, self.needs), dt, closed_by, opened)
 

@@ -28,7 +28,7 @@ from service.warmup import warm_up
 from service.warning import WarningConfig
 
 from . import options
-from .live_view import PlainView, figure, render
+from .live_view import PlainView, figure, logs_through, render
 
 HELP = "the simulator and the service on one CAN bus, with a live view and a summary"
 
@@ -234,7 +234,9 @@ def _show(latest: list[LiveView], running: Any, bands: WarningConfig, header: st
         from rich.console import Console
         from rich.live import Live
 
-        with Live(render(latest[0], bands, header), console=Console(), refresh_per_second=10) as lv:
+        console = Console()
+        view = render(latest[0], bands, header)
+        with logs_through(console), Live(view, console=console, refresh_per_second=10) as lv:
             while running():
                 lv.update(render(latest[0], bands, header))
                 time.sleep(0.1)

@@ -7,10 +7,14 @@ holds the service's loop.
 
 from __future__ import annotations
 
+import logging
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import TextIO
 
-from rich.console import Group
+from rich.console import Console, Group
+from rich.logging import RichHandler
 from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
@@ -127,3 +131,20 @@ class PlainView:
                 f"rx {view.frames_rx} tx {view.frames_tx}\n"
             )
         self.stream.flush()
+
+
+@contextmanager
+def logs_through(console: Console) -> Iterator[None]:
+    """Route every log record through ``console`` while a rich ``Live`` view owns it:
+    rich prints the record above the panel and redraws the panel below, so that a log
+    line never tears it (a plain stderr handler wrote into the middle of the frame).
+    The root logger's handlers are restored on exit."""
+    root = logging.getLogger()
+    saved = root.handlers[:]
+    handler = RichHandler(console=console, show_path=False, log_time_format="%H:%M:%S")
+    handler.setLevel(min((h.level for h in saved), default=logging.NOTSET))
+    root.handlers = [handler]
+    try:
+        yield
+    finally:
+        root.handlers = saved
