@@ -11,11 +11,12 @@ after the last close (its timestamp is the cycle's *opening time*) and closes it
 * ``"complete"``: when every one of them has delivered a frame since the last
   close (a good frame or one the parser rejected: a rejected frame is a lost
   frame, it still marks its message as heard from in this cycle); the
-  measurement is read after that frame was taken, at its timestamp;
+  measurement is read after that frame was taken, at its time (frame time,
+  below);
 * ``"next"``: when a message delivers a second frame before the others have
   delivered one: the open cycle is closed first, its measurement read at the
-  new frame's timestamp *before* the frame is taken; the frame then opens the
-  next cycle;
+  new frame's time *before* the frame is taken; the frame then opens the next
+  cycle;
 * ``"deadline"``: by :meth:`CycleAssembler.expire` once ``now`` is past the
   opening time + ``deadline_s``; the measurement is read at exactly opening
   time + ``deadline_s``, whatever ``now`` is.
@@ -29,30 +30,34 @@ the code runs.
 
 **Clock policy.** There are two clocks, never mixed:
 
-* *frame time*: the receive timestamps of the frames. The parser's timeouts run
-  on it, measurements are stamped with it, and the estimator's dt comes from it
-  through the sensor cycle (:func:`estimator_step`): the estimator keeps its own
-  time c_k, which moves in whole sensor cycles, ``dt = cycle_s × round((o_k −
-  c_{k−1}) / cycle_s)`` with o_k the opening time of cycle k (the timestamp of its
-  first frame; the first cycle has dt = ``cycle_s``), and then follows o_k when it
-  is within a quarter cycle of the new time (jitter, the drift of the sensors'
-  clocks). Jitter below half a cycle gives exactly 0.01 s, a lost cycle 0.02 s,
-  a gap its length in whole cycles, and a replay of the same frames at another
-  wall time gives identical results. A cycle that opens no more than half a
-  cycle after the estimator's time gets no step (dt 0): it is *merged*, counted and not
-  returned, its frames' values read by the next cycle. So no input, however fast
-  it comes (a babbling sender, a flood of copies, a sender's burst after a
-  stall), makes the estimator's time run ahead of the frames': it stays within
-  half a cycle of them. Opening times, not closing times, so that a cycle closed
-  by its deadline does not look a cycle longer than one closed complete. After a
-  confirmed step of the frame time back (:func:`~service.can.parser.time_gate`)
-  the estimator's time starts again at the next cycle.
+* *frame time*: the receive timestamps of the frames, each as
+  :meth:`~service.can.parser.FrameParser.frame_time` gives it (at most 20 ms after
+  the latest stamp before it: one frame stamped ahead moves no clock alone). The
+  parser's timeouts run on it, measurements are stamped with it, and the
+  estimator's dt comes from it through the sensor cycle (:func:`estimator_step`):
+  the estimator keeps its own time c_k, which moves in whole sensor cycles,
+  ``dt = cycle_s × round((o_k − c_{k−1}) / cycle_s)`` with o_k the opening time of
+  cycle k (its first frame's stamp, but no later than the cycle closes; the first
+  cycle has dt = ``cycle_s``), and then moves a tenth of the way to o_k
+  (:data:`FOLLOW_GAIN`: it follows the sensors' phase and the drift of their
+  clocks, not their jitter). Jitter below half a cycle gives exactly 0.01 s, a
+  lost cycle 0.02 s, a gap its length in whole cycles, and a replay of the same
+  frames at another wall time gives identical results. A cycle that opens no more
+  than half a cycle after the estimator's time gets no step (dt 0): it is
+  *merged*, counted and not returned, its frames' values read by the next cycle.
+  So no input, however fast it comes (a babbling sender, a flood of copies, a
+  sender's burst after a stall), makes the estimator's time run ahead of the
+  frames'. A cycle that opens more than a cycle *before* the estimator's time
+  (which no flood or burst does) means the frames' clock went back, by a step of
+  any size: the estimator's time starts again there, with one cycle's step.
+  Opening times, not closing times, so that a cycle closed by its deadline does
+  not look a cycle longer than one closed complete.
 * *monotonic time*: the live service's deadlines (``time.monotonic``). The
   service converts a monotonic deadline to frame time (offset of the last
   frame's timestamp against its monotonic arrival) and calls
   :meth:`CycleAssembler.expire` with it; offline, :func:`replay` calls
-  ``expire(t)`` with the next frame's timestamp before feeding it. Both give the
-  same cycles.
+  ``expire`` at the next frame's time before feeding it. Both give the same
+  cycles.
 """
 
 from __future__ import annotations
@@ -66,7 +71,7 @@ from typing import Final, Literal
 import numpy as np
 from numba import njit
 
-from service.can.parser import TIME_FAR, TIME_GATE_S, FrameParser, RateLimitedLog
+from service.can.parser import TIME_FAR, FrameParser, RateLimitedLog
 from service.errors import ConfigError
 from service.estimator import MOTION_INPUTS, NOMINAL_CYCLE_S, Measurement
 from service.inputs import (
@@ -96,11 +101,11 @@ few cycles, while a flood that opens a cycle with every frame gains it at most 5
 @njit(cache=True)
 def estimator_step(opened_s: float, clock_s: float, cycle_s: float) -> tuple[float, float]:
     """The estimator's (dt [s], new time [s]) for a cycle opened at ``opened_s`` [s],
-    given its time ``clock_s`` [s] (NaN: no cycle yet, or the frame time stepped
-    back); dt 0: the cycle is merged and the time stays (the module docstring). An
-    opening time more than the time gate and a cycle before the estimator's time comes
-    only after a confirmed step back (the gate takes no frame further back)."""
-    if math.isnan(clock_s) or opened_s < clock_s - (TIME_GATE_S + cycle_s):
+    given its time ``clock_s`` [s] (NaN: no cycle yet); dt 0: the cycle is merged
+    and the time stays. An opening more than a cycle before the estimator's time (the
+    frames' clock went back: a flood or a burst opens no cycle that far back) starts
+    the time anew there (the module docstring)."""
+    if math.isnan(clock_s) or opened_s < clock_s - cycle_s:
         return cycle_s, opened_s
     n = round((opened_s - clock_s) / cycle_s)  # half to even, compiled or not
     if n < 1:
@@ -119,7 +124,8 @@ class Cycle:
     measurement: read at the cycle's time (``measurement.t`` [s], frame time);
     dt: the estimator's step [s], from the sensor cycle (clock policy);
     closed_by: ``"complete"``, ``"next"`` or ``"deadline"`` (module docstring);
-    opened_s: the cycle's opening time, its first frame's timestamp [s].
+    opened_s: the cycle's opening time, its first frame's stamp but no later than
+    it closed [s].
     """
 
     measurement: Measurement

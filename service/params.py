@@ -249,7 +249,9 @@ def _check_physics(v: Vehicle) -> None:
 
 
 def load_vehicle(path: str | Path | None = None) -> Vehicle:
-    """Load and validate a vehicle TOML file (default: the packaged 40 t vehicle)."""
+    """Load and validate the parameter set of a vehicle TOML file (default: the
+    packaged 40 t vehicle); the tables other modules own are checked by
+    :func:`service.vehicle_file.load_vehicle_file`, which the commands use."""
     if path is None:
         ref = resources.files("service") / DEFAULT_VEHICLE
         return vehicle_from_dict(parse_toml(ref.read_bytes(), str(ref)), str(ref))

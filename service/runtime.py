@@ -397,6 +397,7 @@ class RolloverService:
 
     def _run_cycle(self, cycle: Cycle) -> None:
         m = cycle.measurement
+        self._merged_seen = self.assembler.merged  # the outputs run in this cycle
         self.closed_by[cycle.closed_by] += 1
         t0 = time.perf_counter()
         result = self.pipeline.step(m, cycle.dt)

@@ -85,8 +85,9 @@ def test_dt_comes_from_the_sensor_cycle():
         assert dt == 0.01
     assert abs(clock - 0.304) < 2e-4
     assert estimator_step(5.0, np.nan, 0.01) == (0.01, 5.0)  # the first cycle
-    assert estimator_step(-0.5, 0.0, 0.01) == (0.0, 0.0)  # stamped back, within the gate
-    assert estimator_step(-5.0, 0.0, 0.01) == (0.01, -5.0)  # after a step back: anew
+    assert step(-0.004, 0.0, 0.01) == (0.0, 0.0)  # jittered back: merged
+    assert step(-0.011, 0.0, 0.01) == (0.01, -0.011)  # the clock went back: anew
+    assert step(-5.0, 0.0, 0.01) == (0.01, -5.0)  # after a confirmed step back: anew
     jittery = frames(np.arange(100) * 0.01, jitter=0.003)
     assert {c.dt for c in replay(jittery, assembler())} == {0.01}
 
@@ -128,6 +129,20 @@ def test_no_input_makes_the_estimators_time_run_ahead_of_the_frames():
     assert sum(c.dt for c in cycles) == pytest.approx(1.0) and a.merged == 4
     steps = [c.dt for c in cycles if 0.3 <= c.opened_s <= 0.37]
     assert steps == pytest.approx([0.01, 0.05, 0.01, 0.01])
+
+
+@pytest.mark.parametrize("back_s", [0.3, 0.9, 1.012, 1.5])
+def test_a_step_of_the_stamps_back_keeps_the_estimator_stepping(back_s):
+    """Review finding: stamps stepped back by less than the time gate (an NTP step of
+    the wall clock that stamps SocketCAN frames), or by just more, merged every cycle
+    until the frames caught up with the estimator's time: no step for up to a second.
+    The estimator's time starts anew at the first cycle a cycle or more behind it."""
+    times = np.arange(300) * 0.01
+    stepped = frames(times[:100]) + frames(times[100:] - back_s)  # in bus order
+    a = assembler()
+    cycles = list(replay(stepped, a))
+    assert a.merged == 0 and len(cycles) == 300
+    assert {c.dt for c in cycles} == {0.01}
 
 
 def test_replay_at_another_wall_time_gives_identical_cycles():

@@ -309,6 +309,15 @@ def test_timeouts_are_checked_every_half_cycle(frames: Frames, vehicle: Vehicle)
     assert chain.parser.health["CCVS1"].good_frames == len(speed) - 3
 
 
+@pytest.mark.parametrize("back_s", [0.3, 1.012, 5.0])
+def test_a_step_of_the_stamps_back(frames: Frames, vehicle: Vehicle, back_s: float) -> None:
+    """The stamps step back at 10 s by less than the time gate, just more, and far more
+    (confirmed): both chains alike keep the estimator stepping (no merged cycles)."""
+    rows = [(t - back_s if t >= 10.0 else t, *rest) for t, *rest in frames.rows()]
+    chain, got = check(Frames.of(rows), vehicle)
+    assert chain.assembler.merged == 0 and set(got.dt.tolist()) == {0.01}
+
+
 def test_bad_and_backwards_timestamps(frames: Frames, vehicle: Vehicle) -> None:
     rng = np.random.default_rng(10)
     rows = rng.choice(len(frames.t), 40, replace=False).tolist()
