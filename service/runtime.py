@@ -255,8 +255,6 @@ class RolloverService:
         """Frame time of the cycle that saw the latest implausible frame [s]."""
         self._merged = 0
         """Cycles the assembler had merged at the latest stepped cycle [-]."""
-        self._merged_seen = 0
-        """Cycles merged that the outputs have seen (:meth:`_merged_cycle`) [-]."""
         self._flood_run = 0
         """Stepped cycles in a row each after merged ones (an input faster than its
         period: a babbling sender, a flood) [-]."""
@@ -345,13 +343,14 @@ class RolloverService:
         if is_management(msg.arbitration_id, msg.is_extended_id):
             self._on_management(msg.arbitration_id, data)
             return
+        merged = self.assembler.merged
         closed = self.assembler.expire(now) if verdict != TIME_FAR else None
         if closed is not None:
             self._run_cycle(closed)
         closed = self.assembler.feed(t, msg.arbitration_id, data, msg.is_extended_id)
         if closed is not None:
             self._run_cycle(closed)
-        elif self.assembler.merged != self._merged_seen:
+        elif self.assembler.merged != merged:
             self._merged_cycle()
 
     def _gated(self, msg: can.Message) -> bool:
@@ -397,7 +396,6 @@ class RolloverService:
 
     def _run_cycle(self, cycle: Cycle) -> None:
         m = cycle.measurement
-        self._merged_seen = self.assembler.merged  # the outputs run in this cycle
         self.closed_by[cycle.closed_by] += 1
         t0 = time.perf_counter()
         result = self.pipeline.step(m, cycle.dt)
@@ -421,7 +419,6 @@ class RolloverService:
         """A cycle merged into the next (no estimator step: frames faster than the
         sensor cycle, or stamps jittered back): the outputs keep their schedule, with
         the last cycle's result (no new warning event, nothing recorded)."""
-        self._merged_seen = self.assembler.merged
         last = self._last_result
         now = self._schedule_now()
         if last is None or not (self._claim_ok and self.claimer.ready(now)):
@@ -733,10 +730,11 @@ class RolloverService:
         now = self.clock()
         opened = self.assembler.opened_s
         if opened is not None and now > opened + self.config.deadline_s:
+            merged = self.assembler.merged
             closed = self.assembler.expire(now)
             if closed is not None:
                 self._run_cycle(closed)
-            elif self.assembler.merged != self._merged_seen:
+            elif self.assembler.merged != merged:
                 self._merged_cycle()
         if now - self._last_cycle_t > self.config.silence_s:
             self._silent_cycle(now)

@@ -539,8 +539,11 @@ def test_a_forward_clock_step_is_a_restart_not_an_hour_of_integration() -> None:
     """Issue 18 item 4: the frames' stamps (the wall clock) step forward an hour. The
     gate takes the new time after three frames, the observer restarts in one poll well
     under 50 ms (it integrated the hour, 0.64 s, before), and RolloverWarning carries on
-    every 20 ms with a valid estimate again."""
+    every 20 ms with a valid estimate again. The kernels are compiled first, as
+    ``rollover run`` does before it opens the bus (loading one mid-test is not the
+    step's cost)."""
     frames = _straight(3.0)
+    warm_up()
     h = Harness()
     h.play([f for f in frames if f[0] < 1.5])
     h.received()
