@@ -113,6 +113,7 @@ from service.estimator import (
     substeps_for,
 )
 from service.inputs import fresh_speed
+from service.jit import all_finite
 from service.model import (
     FC,
     GEO,
@@ -1206,8 +1207,136 @@ def sane(st: np.ndarray, bounds: np.ndarray) -> bool:
     return True
 
 
+OB_STARTED, OB_MISSING, OB_RESTARTS, OB_AM, OB_T_START = range(5)
+"""Fields of the observer's scalar state (N_OB,) float64: started (1: from a complete
+measurement), measurement entries missing since the reset, restarts after a gap since
+construction, the last finite lateral specific force [m/s²], the time of the first
+started cycle [s] (NaN: none)."""
+N_OB = 5
+OC_FORM, OC_ROAD_BW, OC_MAX_GAP, OC_CONVERGE, OC_SUBSTEPS = range(5)
+"""Fields of the packed settings (N_OC,) float64 (:func:`observer_settings`): the form
+(0 the model form, :func:`smo_step`; 1 the noise-aware form, :func:`na_step`),
+``road_bw`` [rad/s], ``max_gap_s`` [s], ``converge_s`` [s], sub-steps per cycle."""
+N_OC = 5
+FAILED_DT, FAILED_DIVERGED = 1, 2
+""":func:`observer_cycle`'s failures: a dt that is not a positive number, a diverged
+state (the service raises :class:`~service.errors.EstimationError` for either)."""
+
+
+def failure_message(failed: int, t: float, dt: float, x1: np.ndarray) -> str:
+    """The message of a failure of :func:`observer_cycle` (FAILED_*) at t [s] in a cycle
+    of dt [s], with q̂ (8,) at the divergence."""
+    if failed == FAILED_DT:
+        return f"smo: dt must be a positive number of seconds, got {dt!r}"
+    return f"smo: state diverged at t = {t:.3f} s (q̂ = {np.array2string(x1, precision=3)})"
+
+
+def observer_settings(gains: ObserverGains) -> np.ndarray:
+    """The settings of ``gains`` packed for :func:`observer_cycle` (fields OC_*)."""
+    out = np.empty(N_OC)
+    out[OC_FORM] = 1.0 if gains.noise_aware else 0.0
+    out[OC_ROAD_BW] = gains.road_bw
+    out[OC_MAX_GAP] = gains.max_gap_s
+    out[OC_CONVERGE] = gains.converge_s
+    out[OC_SUBSTEPS] = gains.cycle_substeps
+    return out
+
+
+@njit(cache=True)
+def observer_reset(st: np.ndarray, pv: np.ndarray, ob: np.ndarray, keep_vehicle: bool) -> None:
+    """Start over from the next complete measurement. keep_vehicle: the restart after a
+    gap, which keeps the onboard weighing and the spring rate's identification
+    (:func:`restart_keeping_vehicle`); else the whole state is zeroed. The restart
+    count is kept either way."""
+    if keep_vehicle:
+        restart_keeping_vehicle(st)
+    else:
+        st[:] = 0.0
+    pv[:] = 0.0
+    ob[OB_STARTED] = 0.0
+    ob[OB_MISSING] = 0.0
+    ob[OB_AM] = 0.0
+    ob[OB_T_START] = np.nan
+
+
+@njit(cache=True)
+def observer_cycle(
+    t: float,
+    y: np.ndarray,
+    am: float,
+    speed: float,
+    fresh: bool,
+    dt: float,
+    st: np.ndarray,
+    pv: np.ndarray,
+    ob: np.ndarray,
+    g: np.ndarray,
+    w: np.ndarray,
+    sc: np.ndarray,
+    oc: np.ndarray,
+    out: np.ndarray,
+) -> tuple[int, float, bool]:
+    """One sensor cycle of dt [s] of :class:`SlidingModeObserver` (its ``step``): the
+    restart after a gap (:func:`~service.estimator.gap_rule`), the start from the first
+    complete measurement (the road under a static tyre), the sub-stepped form of
+    ``oc``, the divergence check (:func:`sane` on :data:`Q_BOUNDS`), the missing count
+    and the validity.
+
+    t [s]; y (8,) the measurement [m, m, rad] (NaN: missing, held); am: the IMU's
+    lateral specific force [m/s²] (NaN: missing); speed: the vehicle speed [m/s] (NaN:
+    none or stale; the noise-aware form's preview); fresh: the inputs the estimate
+    needs are valid; st, pv, ob: the packed state, preview state and scalar state
+    (OB_*); g, w, sc: the gain table and the model; oc: :func:`observer_settings`;
+    out (N_OUT,): the packed estimate, written.
+
+    Returns (0 or FAILED_*, the vehicle LTR [-], valid).
+    """
+    if not (dt > 0 and math.isfinite(dt)):
+        return FAILED_DT, np.nan, False
+    gap, dt = gap_rule(dt, oc[OC_MAX_GAP])  # a gap: one nominal cycle
+    if gap and ob[OB_STARTED]:
+        observer_reset(st, pv, ob, True)
+        ob[OB_RESTARTS] += 1
+    finite_am = math.isfinite(am)
+    if not ob[OB_STARTED] and finite_am and all_finite(y):
+        sth = np.sin(y[ITH])
+        for j in range(N_DOF):
+            st[X1, j] = y[j]
+            st[YP, j] = y[j]
+        for i in range(N_WHEELS):  # the road under a static tyre
+            st[UR, i] = wheel_height(w, i, y, sth)
+        ob[OB_AM] = am
+        ob[OB_STARTED] = 1.0
+    if ob[OB_STARTED] and math.isnan(ob[OB_T_START]):
+        ob[OB_T_START] = t
+    n_sub = substeps_for(dt, int(oc[OC_SUBSTEPS])) if ob[OB_STARTED] else 0
+    if oc[OC_FORM] == 1.0:
+        veh, complete = na_step(st, pv, y, ob[OB_AM], am, speed, dt, n_sub, g, w, sc, out)
+    else:
+        veh, complete = smo_step(st, y, ob[OB_AM], am, dt, n_sub, g, oc[OC_ROAD_BW], w, sc, out)
+    if not sane(st, Q_BOUNDS):
+        return FAILED_DIVERGED, veh, False
+    if ob[OB_STARTED] and finite_am:
+        ob[OB_AM] = am
+    if not complete:
+        n_missing = 0 if finite_am else 1
+        for j in range(N_DOF):
+            if not np.isfinite(y[j]):
+                n_missing += 1
+        ob[OB_MISSING] += n_missing
+    t_start = ob[OB_T_START]
+    valid = (
+        fresh
+        and not math.isnan(t_start)
+        and t - t_start >= oc[OC_CONVERGE]
+        and all_finite(out[_FN])
+    )
+    return 0, veh, valid
+
+
 class SlidingModeObserver:
-    """The onboard estimator (protocol :class:`service.estimator.Estimator`)."""
+    """The onboard estimator (protocol :class:`service.estimator.Estimator`): the
+    holder of :func:`observer_cycle`'s state, gain table and settings."""
 
     name = "smo"
     needs = MOTION_INPUTS
@@ -1236,12 +1365,29 @@ class SlidingModeObserver:
             if gains.noise_aware
             else np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
         )
-        self._wheel, self._scalar = self.m.wheel, self.m.scalar
-        self._converge_s = gains.converge_s
-        self._road_bw = gains.road_bw
-        self.restarts = 0
-        """Restarts from the measurement after a gap longer than ``max_gap_s``."""
+        self.settings = observer_settings(gains)
+        """The packed settings (:func:`observer_settings`)."""
+        self._st = np.zeros((N_ST, N_DOF))
+        self._pv = preview_state()
+        self.scalars = np.zeros(N_OB)
+        """The scalar state (fields OB_*), updated in place by :func:`observer_cycle`."""
         self.reset()
+
+    @property
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """:func:`observer_cycle`'s state, gain and model arguments, in its order
+        (st … sc)."""
+        return (self._st, self._pv, self.scalars, self.gain_table, self.m.wheel, self.m.scalar)
+
+    @property
+    def restarts(self) -> int:
+        """Restarts from the measurement after a gap longer than ``max_gap_s``."""
+        return int(self.scalars[OB_RESTARTS])
+
+    @property
+    def missing(self) -> int:
+        """Measurement entries missing (NaN, held) since the reset, as the baselines count."""
+        return int(self.scalars[OB_MISSING])
 
     @property
     def x1(self) -> np.ndarray:
@@ -1269,104 +1415,44 @@ class SlidingModeObserver:
         and in the model form)."""
         return float(spring_cubic(_identifier(self._st)))
 
-    def _wheel_heights(self, q: np.ndarray) -> np.ndarray:
-        """z_w,i = z + y_i·sin θ − q_i (6,) [m] (MODEL.md §1)."""
-        return wheel_positions(q, self.m)
-
     def reset(self, x0: np.ndarray | None = None) -> None:
         """Start over; x0 = [q̂, q̂̇] (16,) or None: initialised from the first measurement."""
-        self._st = np.zeros((N_ST, N_DOF))
-        self._pv = preview_state()
-        self._started = x0 is not None
-        self._am = 0.0
-        self._t_start: float | None = None
-        self.missing = 0
-        """Measurement entries missing (NaN, held) since the reset, as the baselines count."""
+        observer_reset(self._st, self._pv, self.scalars, False)
         if x0 is not None:
             x0 = np.asarray(x0, float)
             if x0.shape != (2 * N_DOF,) or not np.isfinite(x0).all():
                 raise EstimationError(f"smo: x0 must be 16 finite numbers, got {x0!r}")
             self._st[X1] = self._st[YP] = x0[:N_DOF]
-            self._st[UR, :N_WHEELS] = self._wheel_heights(x0[:N_DOF])
+            self._st[UR, :N_WHEELS] = wheel_positions(x0[:N_DOF], self.m)
             self._st[X2] = x0[N_DOF:]
+            self.scalars[OB_STARTED] = 1.0
 
     def step(self, m: Measurement, dt: float) -> Estimate:
-        """One sensor cycle of dt [s]: sub-stepped SMO (the configured form), then F̂n,
-        LTR and û.
+        """One sensor cycle of dt [s] (:func:`observer_cycle`): sub-stepped SMO (the
+        configured form), then F̂n, LTR and û.
 
         Raises :class:`~service.errors.EstimationError` for a dt that is not a
         positive number and when the state diverged (non-finite or beyond
         :data:`Q_BOUNDS`); restarts from the measurement after a gap (dt >
         ``max_gap_s``), keeping the onboard weighing and the spring rate's
-        identification (rows from WM: the vehicle's mass and springs have not changed
-        in a gap; a reset, or a divergence, starts them over too), and integrates
-        one nominal cycle after it, never the gap (:func:`~service.estimator.gap_rule`).
+        identification (the vehicle's mass and springs have not changed in a gap; a
+        reset, or a divergence, starts them over too), and integrates one nominal
+        cycle after it, never the gap (:func:`~service.estimator.gap_rule`).
         """
-        if not (dt > 0 and math.isfinite(dt)):
-            raise EstimationError(f"smo: dt must be a positive number of seconds, got {dt!r}")
-        gap, dt = gap_rule(dt, self.gains.max_gap_s)  # a gap: one nominal cycle
-        if gap and self._started:
-            kept = self._st  # reset() puts a new array in its place
-            self.reset()
-            self._st = kept
-            restart_keeping_vehicle(kept)
-            self.restarts += 1
-        st, am = self._st, m.ay_meas
-        finite_am = math.isfinite(am)
-        if not self._started and finite_am and np.isfinite(m.q).all():
-            st[X1] = st[YP] = m.q
-            st[UR, :N_WHEELS] = self._wheel_heights(m.q)  # the road under a static tyre
-            self._am = am
-            self._started = True
-        if self._started and self._t_start is None:
-            self._t_start = m.t
         out = np.empty(N_OUT)
-        n_sub = self.gains.substeps_for(dt) if self._started else 0
-        if self.gains.noise_aware:
-            veh, complete = na_step(
-                st,
-                self._pv,
-                m.q,
-                self._am,
-                am,
-                fresh_speed(m.speed, m.inputs_fresh),
-                dt,
-                n_sub,
-                self.gain_table,
-                self._wheel,
-                self._scalar,
-                out,
-            )
-        else:
-            veh, complete = smo_step(
-                st,
-                m.q,
-                self._am,
-                am,
-                dt,
-                n_sub,
-                self.gain_table,
-                self._road_bw,
-                self._wheel,
-                self._scalar,
-                out,
-            )
-        if not sane(st, Q_BOUNDS):
-            raise EstimationError(
-                f"smo: state diverged at t = {m.t:.3f} s"
-                f" (q̂ = {np.array2string(st[X1], precision=3)})"
-            )
-        if self._started and finite_am:
-            self._am = am
-        if not complete:
-            self.missing += int(np.count_nonzero(~np.isfinite(m.q))) + (not finite_am)
-        fn = out[_FN]
-        valid = bool(
-            m.fresh
-            and self._t_start is not None
-            and m.t - self._t_start >= self._converge_s
-            and np.isfinite(fn).all()
+        failed, veh, valid = observer_cycle(
+            m.t,
+            np.ascontiguousarray(m.q, dtype=float),
+            m.ay_meas,
+            fresh_speed(m.speed, m.inputs_fresh),
+            m.fresh,
+            dt,
+            *self.arrays,
+            self.settings,
+            out,
         )
+        if failed:
+            raise EstimationError(failure_message(failed, m.t, dt, self.x1))
         # positional, in Estimate's field order (t, q, qd, qdd, fn, ltr_axles, ltr_vehicle, u,
         # valid)
-        return Estimate(m.t, out[_Q], out[_QD], out[_QDD], fn, out[_LTR], veh, out[_U], valid)
+        return Estimate(m.t, out[_Q], out[_QD], out[_QDD], out[_FN], out[_LTR], veh, out[_U], valid)

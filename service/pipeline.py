@@ -1,8 +1,14 @@
 """The per-cycle chain of the service: estimator → time-to-rollover → warning level.
 
 One object, one call per closed sensor cycle (:class:`service.cycle.Cycle`: its
-measurement and dt); the onboard service, ``eval`` and
-``analyze`` all run this same chain, with any registered estimator.
+measurement and dt); the onboard service, ``eval`` and ``analyze`` all run this same
+chain, with any registered estimator. Its rules are compiled functions of the modules
+that own them (:func:`service.observer.observer_cycle`, :func:`service.ttr.ttr_update`,
+:func:`service.warning.warning_update`) joined here by :func:`decide` and, for the
+sliding mode observer over a block of cycles, :func:`run_block`: filterpy's
+``batch_filter`` looping over its own ``predict``/``update``. :meth:`RolloverPipeline.step`
+calls them one cycle at a time, :meth:`RolloverPipeline.run` over a block (``analyze``):
+the same functions on the same state, so a block equals its cycles.
 """
 
 from __future__ import annotations
@@ -14,12 +20,30 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from service.errors import EstimationError
 from service.estimator import Estimate, Estimator, Measurement, make_estimator
-from service.params import Vehicle
-from service.ttr import TtrPredictor
-from service.warning import WarningEvent, WarningState, WarningStateMachine
+from service.jit import all_finite, as_vector
+from service.model import ITH, N_DOF, centripetal_ay
+from service.observer import (
+    FAILED_DIVERGED,
+    N_OUT,
+    X1,
+    SlidingModeObserver,
+    failure_message,
+    observer_cycle,
+    observer_reset,
+)
+from service.params import N_GROUPS, N_WHEELS, Vehicle
+from service.ttr import TtrPredictor, ttr_update
+from service.warning import (
+    WS_LEVEL,
+    WarningEvent,
+    WarningState,
+    WarningStateMachine,
+    warning_update,
+)
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +53,16 @@ MISSING_CYCLES = 3
 available" or "error", held by the estimators at its last value)."""
 ERROR_LOG_EVERY_S = 10.0
 """Rate limit of the estimator-failure log in the real-time loop [s]."""
+PS_MISSING_RUN, PS_DIVERGENCES = range(2)
+"""Fields of the pipeline's own state (N_PS,) float64: cycles in a row with a measured
+signal missing (NaN in q or the IMU's a_y), cycles whose estimator step failed."""
+N_PS = 2
+OUT_QD, OUT_QDD, OUT_FN, OUT_U, OUT_LTR, OUT_Q = 0, 8, 16, 22, 28, 31
+"""Offsets of the packed estimate (N_OUT,) the observer writes: q̂̇, q̂̈ (8), F̂n (6),
+û (6), LTR per group (3), q (8)."""
+FLAG_BAD_DT, FLAG_DIVERGED, FLAG_TTR_DIVERGED = 1, 2, 4
+""":func:`run_block`'s per-cycle flags: the observer's failures (FAILED_*), the model
+TTR's divergence."""
 
 
 @dataclass
@@ -44,11 +78,195 @@ class CycleResult:
     diverged: bool = False
 
 
+@dataclass
+class PipelineArrays:
+    """Per-cycle results of n cycles, as :meth:`RolloverPipeline.step`'s CycleResults
+    give them.
+
+    q, qd, qdd (n, 8) [m, m/s, m/s² / rad, rad/s, rad/s²] (Estimate fields; q is the
+    measurement the observer held, or the raw one on a divergence); fn (n, 6) [N];
+    ltr_axles (n, 3), ltr_vehicle (n,) [-]; u (n, 6) [m]; valid (n,) (after the
+    MISSING_CYCLES rule, as ``CycleResult.estimate.valid``); ttr (n,) [s], NaN where
+    ``CycleResult.ttr`` is None; level, axle (n,) int8 (``WarningState``); diverged
+    (n,) ``CycleResult.diverged``. The estimate columns are views of one (n, 39) array.
+    """
+
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    fn: np.ndarray
+    ltr_axles: np.ndarray
+    ltr_vehicle: np.ndarray
+    u: np.ndarray
+    valid: np.ndarray
+    ttr: np.ndarray
+    level: np.ndarray
+    axle: np.ndarray
+    diverged: np.ndarray
+
+
+@njit(cache=True)
+def failed_estimate(ps: np.ndarray, y: np.ndarray, out: np.ndarray) -> None:
+    """The rule for a cycle whose estimator failed (diverged, or a dt that is not a
+    number): counted, and the estimate of a cycle with none written into out (N_OUT,):
+    every figure NaN, q the measurement y (8,). The caller resets the estimator."""
+    ps[PS_DIVERGENCES] += 1
+    out[:] = np.nan
+    out[OUT_Q : OUT_Q + N_DOF] = y
+
+
+@njit(cache=True)
+def decide(
+    t: float,
+    y: np.ndarray,
+    am: float,
+    dt: float,
+    q: np.ndarray,
+    qd: np.ndarray,
+    u: np.ndarray,
+    fn: np.ndarray,
+    ltr: np.ndarray,
+    valid: bool,
+    ps: np.ndarray,
+    tt: np.ndarray,
+    trend_x: np.ndarray,
+    trend_p: np.ndarray,
+    trend_on: np.ndarray,
+    ay_x: np.ndarray,
+    ay_p: np.ndarray,
+    ay_on: np.ndarray,
+    w: np.ndarray,
+    sc: np.ndarray,
+    tc: np.ndarray,
+    ws: np.ndarray,
+    wc: np.ndarray,
+    g: float,
+) -> tuple[bool, float, int, int, bool]:
+    """What follows the estimator in one cycle: the MISSING_CYCLES rule, the TTR
+    (:func:`~service.ttr.ttr_update`) and the warning (:func:`~service.warning.warning_update`).
+
+    t [s]; y (8,), am: the measurement [m, m, rad] and the IMU's lateral specific force
+    [m/s²] (NaN: missing); dt [s]; q, qd (8,), u, fn (6,), ltr (3,), valid: the
+    estimate; ps: the pipeline's state (PS_*); tt … tc: the TTR predictor's state,
+    model and settings (``TtrPredictor.arrays``, ``.settings``); ws, wc: the warning
+    state machine's state and settings; g [m/s²].
+
+    Returns (the estimate's validity after the missing rule, the TTR [s] (inf: none in
+    the horizon), the critical axle, what answered the TTR (RAN_*), whether the model
+    TTR diverged).
+    """
+    # a needed signal "not available" (SNA in a fresh frame) is held by the
+    # estimators; held for long, the estimate no longer measures the vehicle
+    if all_finite(y) and math.isfinite(am):
+        ps[PS_MISSING_RUN] = 0.0
+    else:
+        ps[PS_MISSING_RUN] += 1
+        if ps[PS_MISSING_RUN] >= MISSING_CYCLES:
+            valid = False
+    # the centripetal a_y (Measurement.lateral_acceleration); NaN when the IMU sample is
+    # missing: the TTR's a_y filter predicts through it
+    th = y[ITH]
+    ay = am if not math.isfinite(th) else centripetal_ay(am, th, g)
+    ttr, ran, ttr_diverged = ttr_update(
+        t, q, qd, u, fn, ltr, valid, ay, dt, tt,
+        trend_x, trend_p, trend_on, ay_x, ay_p, ay_on, w, sc, tc,
+    )  # fmt: skip
+    axle = warning_update(t, ltr, ttr, valid, ws, wc)
+    return valid, ttr, axle, ran, ttr_diverged
+
+
+@njit(cache=True)
+def run_block(
+    t: np.ndarray,
+    q: np.ndarray,
+    ay_meas: np.ndarray,
+    speed: np.ndarray,
+    fresh: np.ndarray,
+    dt: np.ndarray,
+    st: np.ndarray,
+    pv: np.ndarray,
+    ob: np.ndarray,
+    gt: np.ndarray,
+    w_obs: np.ndarray,
+    sc_obs: np.ndarray,
+    oc: np.ndarray,
+    ps: np.ndarray,
+    tt: np.ndarray,
+    trend_x: np.ndarray,
+    trend_p: np.ndarray,
+    trend_on: np.ndarray,
+    ay_x: np.ndarray,
+    ay_p: np.ndarray,
+    ay_on: np.ndarray,
+    w_ttr: np.ndarray,
+    sc_ttr: np.ndarray,
+    tc: np.ndarray,
+    ws: np.ndarray,
+    wc: np.ndarray,
+    g: float,
+    est: np.ndarray,
+    veh: np.ndarray,
+    valid: np.ndarray,
+    ttr: np.ndarray,
+    level: np.ndarray,
+    axle: np.ndarray,
+    flags: np.ndarray,
+    div_x1: np.ndarray,
+) -> None:
+    """:meth:`RolloverPipeline.step` with the sliding mode observer for each of n cycles:
+    :func:`~service.observer.observer_cycle`, on a failure :func:`failed_estimate` and
+    the observer's reset, then :func:`decide`; state carried in place.
+
+    Inputs (n,): t [s], ay_meas [m/s²], speed [m/s] (NaN: none or stale), fresh, dt [s];
+    q (n, 8) [m, m, rad]. State and settings: the observer's (st … oc:
+    ``SlidingModeObserver.arrays``, ``.settings``), the pipeline's ps, then
+    :func:`decide`'s. Out (n rows): est (n, N_OUT) the packed estimate, veh the vehicle
+    LTR, valid, ttr [s] (NaN: none), level, axle, flags (FLAG_*), div_x1 (n, 8) q̂ at a
+    divergence (other rows untouched).
+    """
+    for k in range(t.shape[0]):
+        yk, row = q[k], est[k]
+        failed, vk, ok = observer_cycle(
+            t[k], yk, ay_meas[k], speed[k], fresh[k], dt[k], st, pv, ob, gt, w_obs, sc_obs, oc, row
+        )
+        if failed:
+            if failed == FAILED_DIVERGED:
+                div_x1[k] = st[X1]
+            failed_estimate(ps, yk, row)
+            observer_reset(st, pv, ob, False)
+            vk, ok = np.nan, False
+        ok, tk, ak, _, ttr_diverged = decide(
+            t[k], yk, ay_meas[k], dt[k],
+            row[OUT_Q : OUT_Q + N_DOF], row[OUT_QD : OUT_QD + N_DOF],
+            row[OUT_U : OUT_U + N_WHEELS], row[OUT_FN : OUT_FN + N_WHEELS],
+            row[OUT_LTR : OUT_LTR + N_GROUPS], ok,
+            ps, tt, trend_x, trend_p, trend_on, ay_x, ay_p, ay_on, w_ttr, sc_ttr, tc, ws, wc, g,
+        )  # fmt: skip
+        level[k] = ws[WS_LEVEL]
+        axle[k] = ak
+        veh[k] = vk
+        valid[k] = ok
+        ttr[k] = tk if math.isfinite(tk) else np.nan
+        flags[k] = failed | (FLAG_TTR_DIVERGED if ttr_diverged else 0)
+
+
+def _column(name: str, x: object, n: int, dtype: type, width: int = 0) -> np.ndarray:
+    """x as a C-contiguous (n,) or (n, width) array; EstimationError naming it otherwise."""
+    a = np.ascontiguousarray(x, dtype=dtype)
+    shape = (n, width) if width else (n,)
+    if a.shape != shape:
+        raise EstimationError(f"pipeline block: {name} must have shape {shape}, got {a.shape}")
+    return a
+
+
 class RolloverPipeline:
     """Estimator, TTR predictor and warning state machine of one vehicle.
 
     vehicle: the nominal parameter set; estimator: a registered name (``smo``,
-    ``ukf``, ``naive``) or an instance; on_event: called on each level change.
+    ``ukf``, ``naive``) or an instance; on_event: called on each level change;
+    ttr_horizon_s: the TTR predictor's horizon [s] (default: ``[warning.ttr]``'s;
+    ``analyze``, which reports no TTR, predicts only as far as the levels need:
+    :func:`service.ttr.warning_horizon_s`).
     """
 
     def __init__(
@@ -57,21 +275,32 @@ class RolloverPipeline:
         estimator: str | Estimator = "smo",
         *,
         on_event: Callable[[WarningEvent], None] | None = None,
+        ttr_horizon_s: float | None = None,
     ) -> None:
         self.vehicle = vehicle
         self.estimator = (
             make_estimator(estimator, vehicle) if isinstance(estimator, str) else estimator
         )
-        self.ttr = TtrPredictor(vehicle)
+        self.ttr = TtrPredictor(vehicle, ttr_horizon_s)
         self.warning = WarningStateMachine.from_vehicle(vehicle, on_event=on_event)
         self.cycles = 0
-        self.missing_run = 0
-        """Cycles in a row with a measured signal missing (NaN in q or the IMU's a_y)."""
-        self.divergences = 0
-        """Cycles whose estimator step raised EstimationError (diverged, and was reset)."""
+        self.state = np.zeros(N_PS)
+        """The pipeline's own state (fields PS_*)."""
         self._error_logged_t = -math.inf
-        self.busy_s = {"estimator": 0.0, "ttr": 0.0, "warning": 0.0}
-        """Wall time spent in each stage since construction [s] (cost per cycle)."""
+        self.busy_s = {"estimator": 0.0, "decision": 0.0}
+        """Wall time spent in each stage since construction [s] (cost per cycle): the
+        estimator's step and what follows it (:func:`decide`: TTR and warning) in
+        :meth:`step`; ``block``, once :meth:`run` has run, the whole chain there."""
+
+    @property
+    def missing_run(self) -> int:
+        """Cycles in a row with a measured signal missing (NaN in q or the IMU's a_y)."""
+        return int(self.state[PS_MISSING_RUN])
+
+    @property
+    def divergences(self) -> int:
+        """Cycles whose estimator step raised EstimationError (diverged, and was reset)."""
+        return int(self.state[PS_DIVERGENCES])
 
     @property
     def errors(self) -> int:
@@ -80,10 +309,21 @@ class RolloverPipeline:
 
     def reset(self) -> None:
         """Start over (estimator state, filters, warning level)."""
-        self.missing_run = 0
+        self.state[PS_MISSING_RUN] = 0.0
         self.estimator.reset()
         self.ttr.reset()
         self.warning.reset()
+
+    def _failed(self, t: float, why: str) -> None:
+        """Log an estimator failure at t [s], rate-limited."""
+        if t >= self._error_logged_t + ERROR_LOG_EVERY_S:
+            self._error_logged_t = t
+            log.error(
+                "%s: %s; estimator reset (repeats silenced for %.0f s)",
+                self.estimator.name,
+                why,
+                ERROR_LOG_EVERY_S,
+            )
 
     def step(self, m: Measurement, dt: float) -> CycleResult:
         """One sensor cycle of length dt [s] (:attr:`service.cycle.Cycle.dt`)."""
@@ -92,38 +332,105 @@ class RolloverPipeline:
         try:
             est = self.estimator.step(m, dt)
         except EstimationError as exc:  # e.g. a diverged filter: start over, report invalid
-            if m.t >= self._error_logged_t + ERROR_LOG_EVERY_S:
-                self._error_logged_t = m.t
-                log.error(
-                    "%s: %s; estimator reset (repeats silenced for %.0f s)",
-                    self.estimator.name,
-                    exc,
-                    ERROR_LOG_EVERY_S,
-                )
-            self.divergences += 1
+            self._failed(m.t, str(exc))
             diverged = True
             self.estimator.reset()
-            est = Estimate.invalid(m)
-        # a needed signal "not available" (SNA in a fresh frame) is held by the
-        # estimators; held for long, the estimate no longer measures the vehicle
-        if np.isfinite(m.q).all() and math.isfinite(m.ay_meas):
-            self.missing_run = 0
-        else:
-            self.missing_run += 1
-            if self.missing_run >= MISSING_CYCLES:
-                est.valid = False
+            out = np.empty(N_OUT)
+            y = np.ascontiguousarray(m.q, dtype=float)
+            failed_estimate(self.state, y, out)
+            est = Estimate(
+                m.t, out[OUT_Q : OUT_Q + N_DOF], out[OUT_QD : OUT_QD + N_DOF],
+                out[OUT_QDD : OUT_QDD + N_DOF], out[OUT_FN : OUT_FN + N_WHEELS],
+                out[OUT_LTR : OUT_LTR + N_GROUPS], math.nan, out[OUT_U : OUT_U + N_WHEELS], False,
+            )  # fmt: skip
         t1 = time.perf_counter()
-        # NaN when the IMU sample is missing: the TTR's a_y filter predicts through it
-        ay = m.lateral_acceleration(self.vehicle.g)
-        ttr = self.ttr.update(est, ay, dt)  # every cycle: its filters must not freeze
+        prev = self.warning.level
+        ltr = as_vector(est.ltr_axles, N_GROUPS)
+        est.valid, ttr, axle, ran, ttr_diverged = decide(
+            m.t, as_vector(m.q, N_DOF), m.ay_meas, dt,
+            as_vector(est.q, N_DOF), as_vector(est.qd, N_DOF), as_vector(est.u, N_WHEELS),
+            as_vector(est.fn, N_WHEELS), ltr, est.valid,
+            self.state, *self.ttr.arrays, self.ttr.settings,
+            self.warning.state, self.warning.settings, self.vehicle.g,
+        )  # fmt: skip
         t2 = time.perf_counter()
-        state = self.warning.update(m.t, est.ltr_axles, ttr, est.valid, ltr_vehicle=est.ltr_vehicle)
+        self.ttr.noted(m.t, ran, ttr_diverged, t2 - t1)
+        ttr_out = ttr if math.isfinite(ttr) else None
+        state = self.warning.state_of(m.t, prev, ltr, ttr_out, axle, est.ltr_vehicle)
         busy = self.busy_s
         busy["estimator"] += t1 - t0
-        busy["ttr"] += t2 - t1
-        busy["warning"] += time.perf_counter() - t2
+        busy["decision"] += time.perf_counter() - t1
         self.cycles += 1
-        return CycleResult(est, ttr, state, diverged)
+        return CycleResult(est, ttr_out, state, diverged)
+
+    def run(
+        self,
+        t: np.ndarray,
+        q: np.ndarray,
+        ay_meas: np.ndarray,
+        speed: np.ndarray,
+        fresh: np.ndarray,
+        dt: np.ndarray,
+    ) -> PipelineArrays:
+        """:meth:`step` over a block of n cycles in one compiled call (:func:`run_block`),
+        on this pipeline's own state: a drive may be cut into blocks anywhere, and
+        blocks and single steps may follow one another. Only with the sliding mode
+        observer.
+
+        t (n,) [s]; q (n, 8) [m, m, rad] (NaN: missing); ay_meas (n,) the IMU's lateral
+        specific force [m/s²]; speed (n,) [m/s] (the noise-aware form's wheelbase
+        preview reads it; NaN: none, or stale: ``service.inputs.fresh_speed``); fresh
+        (n,) bool; dt (n,) [s]. Raises :class:`EstimationError` for arrays of the
+        wrong shape or another estimator; a failure of the observer is counted, reset
+        and logged (rate-limited) as :meth:`step` does.
+        """
+        obs = self.estimator
+        if not isinstance(obs, SlidingModeObserver):
+            raise EstimationError(f"pipeline block: only the smo runs in blocks, not {obs.name}")
+        t0 = time.perf_counter()
+        t = np.ascontiguousarray(t, dtype=float)
+        if t.ndim != 1:
+            raise EstimationError(f"pipeline block: t must be one-dimensional, got {t.shape}")
+        n = t.shape[0]
+        q = _column("q", q, n, float, N_DOF)
+        ay_meas = _column("ay_meas", ay_meas, n, float)
+        speed = _column("speed", speed, n, float)
+        fresh = _column("fresh", fresh, n, bool)
+        dt = _column("dt", dt, n, float)
+        est = np.empty((n, N_OUT))
+        veh, ttr = np.empty(n), np.empty(n)
+        valid = np.empty(n, bool)
+        level, axle, flags = np.empty(n, np.int8), np.empty(n, np.int8), np.empty(n, np.int8)
+        div_x1 = np.empty((n, N_DOF))
+        run_block(
+            t, q, ay_meas, speed, fresh, dt,
+            *obs.arrays, obs.settings, self.state,
+            *self.ttr.arrays, self.ttr.settings, self.warning.state, self.warning.settings,
+            self.vehicle.g, est, veh, valid, ttr, level, axle, flags, div_x1,
+        )  # fmt: skip
+        for i in np.flatnonzero(flags).tolist():  # the logs step writes, rate-limited
+            ti, f = float(t[i]), int(flags[i])
+            failed = f & (FLAG_BAD_DT | FLAG_DIVERGED)
+            if failed:
+                self._failed(ti, failure_message(failed, ti, float(dt[i]), div_x1[i]))
+            if f & FLAG_TTR_DIVERGED:
+                self.ttr.diverged_at(ti)
+        self.cycles += n
+        self.busy_s["block"] = self.busy_s.get("block", 0.0) + time.perf_counter() - t0
+        return PipelineArrays(
+            q=est[:, OUT_Q : OUT_Q + N_DOF],
+            qd=est[:, OUT_QD : OUT_QD + N_DOF],
+            qdd=est[:, OUT_QDD : OUT_QDD + N_DOF],
+            fn=est[:, OUT_FN : OUT_FN + N_WHEELS],
+            ltr_axles=est[:, OUT_LTR : OUT_LTR + N_GROUPS],
+            ltr_vehicle=veh,
+            u=est[:, OUT_U : OUT_U + N_WHEELS],
+            valid=valid,
+            ttr=ttr,
+            level=level,
+            axle=axle,
+            diverged=(flags & (FLAG_BAD_DT | FLAG_DIVERGED)) != 0,
+        )
 
     def cost_us(self) -> dict[str, float]:
         """Mean wall time per cycle of each stage so far [µs]."""

@@ -55,15 +55,37 @@ def cv_kalman_step(
         p[k, 0, 0], p[k, 0, 1], p[k, 1, 0], p[k, 1, 1] = a00, a01, a10, a11
 
 
+@njit(cache=True)
+def trend_update(
+    x: np.ndarray, p: np.ndarray, on: np.ndarray, z: np.ndarray, dt: float, psd: float, r: float
+) -> None:
+    """One cycle of n filters, in place: the first call with a finite entry only sets
+    the values (a missing signal starts at 0, every rate at 0) and marks the filters
+    started (``on[0]`` 1); after that :func:`cv_kalman_step`. x (n, 2), p (n, 2, 2):
+    the filters' state and covariances; on (1,): started; z (n,) (NaN: missing); dt
+    [s]; psd [unit²/s³]; r [unit²]."""
+    if not on[0]:
+        any_ok = False
+        for k in range(z.shape[0]):
+            ok = np.isfinite(z[k])
+            any_ok = any_ok or ok
+            x[k, 0] = z[k] if ok else 0.0
+        if any_ok:
+            on[0] = 1.0
+        return
+    cv_kalman_step(x, p, z, dt, psd, r)
+
+
 class TrendFilter:
-    """Constant-velocity Kalman filters on n independent signals.
+    """Constant-velocity Kalman filters on n independent signals: the holder of
+    :func:`trend_update`'s state.
 
     Per signal, state [s, ṡ]; Q is filterpy's discretised continuous
     white-acceleration model with spectral density ``psd`` [unit²/s³]; R = noise²
     [unit²]. A non-finite entry of a measurement is left out of that update (the
     filter predicts through it). The step is :func:`cv_kalman_step` (filterpy's
-    ``KalmanFilter`` equations, compiled: filterpy's own object costs about 20 µs a
-    step, which made these two filters most of the warning chain's cost).
+    ``KalmanFilter`` equations, compiled: filterpy's own object is far slower per
+    step than the rest of the warning chain).
     """
 
     def __init__(
@@ -80,26 +102,29 @@ class TrendFilter:
         self.r = noise**2
         """Measurement variance [unit²]."""
         self._p0 = np.diag([value_sigma0**2, rate_sigma0**2])
-        self.started = False
+        self.x = np.zeros((n, 2))
+        """[value, rate] per signal."""
+        self.p = np.tile(self._p0, (n, 1, 1))
+        """Their covariances."""
+        self.on = np.zeros(1)
+        """1 once a finite measurement has started the filters."""
         self.reset()
+
+    @property
+    def started(self) -> bool:
+        """A finite measurement has initialised the values."""
+        return bool(self.on[0])
 
     def reset(self) -> None:
         """Forget the trend: the next finite measurement initialises the values."""
-        self.x = np.zeros((self.n, 2))
-        self.p = np.tile(self._p0, (self.n, 1, 1))
-        self.started = False
+        self.x[:] = 0.0
+        self.p[:] = self._p0
+        self.on[0] = 0.0
 
     def update(self, z: np.ndarray, dt: float) -> None:
         """One cycle: predict over dt [s], then update with z (n,) (NaN: missing)."""
         z = np.asarray(z, float).reshape(self.n)
-        if not self.started:
-            ok = np.isfinite(z)
-            if not ok.any():
-                return
-            self.x[:, 0] = np.where(ok, z, 0.0)
-            self.started = True
-            return
-        cv_kalman_step(self.x, self.p, z, dt, self.psd, self.r)
+        trend_update(self.x, self.p, self.on, z, dt, self.psd, self.r)
 
     def value(self, k: int) -> float:
         """Filtered value of signal k."""
@@ -114,4 +139,4 @@ class TrendFilter:
         return math.sqrt(float(self.p[k, 1, 1]))
 
 
-__all__ = ["TrendFilter", "cv_kalman_step"]
+__all__ = ["TrendFilter", "cv_kalman_step", "trend_update"]

@@ -25,7 +25,7 @@ Two predictors, the first preferred:
   under 1 ms of TTR (tests/test_ttr.py compares against the 0.5 ms plant). That
   is 175 RK4 steps (700 kernel evaluations) for a 3 s horizon instead of 300.
 
-* **Trend fallback** (:class:`LtrTrend`): a constant-velocity Kalman filter per
+* **Trend fallback** (:func:`trend_ttr`): a constant-velocity Kalman filter per
   axle group on [LTR_j, dLTR_j/dt] (:mod:`service.trend`, filterpy's
   ``KalmanFilter`` equations compiled);
   TTR_j = (1 − |LTR_j|)/(d|LTR_j|/dt) when |LTR_j| is rising significantly (rate
@@ -94,6 +94,7 @@ from service.config import NONNEG, Bounds, Rule, check_fields, table_to_dataclas
 from service.derived import quasi_static
 from service.errors import ConfigError
 from service.estimator import Estimate
+from service.jit import all_finite, as_vector
 from service.model import (
     FC,
     GEO,
@@ -105,11 +106,11 @@ from service.model import (
     rk4_advance,
     tyre_force,
     wheel_height,
-    wheel_positions,
     wheel_rate,
 )
 from service.params import N_GROUPS, N_WHEELS, Vehicle
-from service.trend import TrendFilter, cv_kalman_step
+from service.trend import TrendFilter, trend_update
+from service.warning import WarningConfig, WarningLevel
 
 log = logging.getLogger(__name__)
 
@@ -310,54 +311,219 @@ class TtrConfig:
         return cls.from_table(vehicle.sections.get("warning", {}).get("ttr", {}), vehicle.source)
 
 
-# --------------------------------------------------------------------------- trend
-
-
-class LtrTrend:
-    """The fallback TTR: a CV Kalman filter on [LTR_j, dLTR_j/dt] per axle group."""
-
-    def __init__(self, config: TtrConfig) -> None:
-        self.config = config
-        self.filter = TrendFilter(
-            N_GROUPS,
-            config.trend_noise,
-            config.trend_psd,
-            value_sigma0=config.trend_noise,
-            rate_sigma0=1.0,
-        )
-
-    def reset(self) -> None:
-        """Forget the trend."""
-        self.filter.reset()
-
-    def update(self, ltr_axles: np.ndarray, dt: float) -> None:
-        """Consume one cycle of LTR per axle group (3,) [-] over dt [s]."""
-        self.filter.update(ltr_axles, dt)
-
-    def ttr(self) -> float:
-        """TTR from the trend [s]; ``inf`` when no significant rise reaches 1 in time."""
-        cfg = self.config
-        if not self.filter.started:
-            return math.inf
-        best = math.inf
-        for j in range(N_GROUPS):
-            lv = self.filter.value(j)
-            mag = abs(lv)
-            if mag >= 1.0:
-                return 0.0
-            if mag < cfg.trend_min_ltr:
-                continue
-            rise = math.copysign(1.0, lv) * self.filter.rate(j)
-            if rise > max(cfg.trend_sigmas * self.filter.rate_sigma(j), cfg.trend_min_rate):
-                best = min(best, (1.0 - mag) / rise)
-        return best if best < cfg.horizon_s else math.inf
-
-
 # --------------------------------------------------------------------------- predictor
+
+TT_CYCLE, TT_MODEL_TTR, TT_MODEL_T = range(3)
+"""Fields of the predictor's state (N_TT,) float64: cycles since the reset, the last
+model-based TTR [s] and its time [s] (NaN: none to age)."""
+N_TT = 3
+(
+    TC_HORIZON,
+    TC_STEP,
+    TC_FINE,
+    TC_COARSE,
+    TC_MODEL_EVERY,
+    TC_AY_RATE_HOLD,
+    TC_AY_RATE_MAX,
+    TC_AY_EXTRAP,
+    TC_AY_LIMIT,
+    TC_TREND_SIGMAS,
+    TC_TREND_MIN_RATE,
+    TC_TREND_MIN_LTR,
+    TC_SCREEN_OVERSHOOT,
+    TC_LTR_PER_AY,
+    TC_TREND_PSD,
+    TC_TREND_R,
+    TC_AY_PSD,
+    TC_AY_R,
+) = range(18)
+"""Fields of the packed settings (N_TC,) float64 (:meth:`TtrPredictor.settings`): the
+:class:`TtrConfig` numbers, the quasi-static LTR per m/s² of a_y [s²/m] and the two
+filters' spectral densities and measurement variances."""
+N_TC = 18
+RAN_NONE, RAN_TREND, RAN_MODEL, RAN_MODEL_RUN = range(4)
+"""What answered a cycle (:func:`ttr_update`'s second return): nothing, the trend, the
+model (screened far from rollover, or aged), the model run this cycle."""
+SOURCES = (SOURCE_NONE, SOURCE_TREND, SOURCE_MODEL, SOURCE_MODEL)
+"""``TtrPredictor.source`` of each RAN_* code."""
+
+
+@njit(cache=True)
+def extrapolation_rate(ay: float, ay_x: np.ndarray, ay_on: np.ndarray, tc: np.ndarray) -> float:
+    """The a_y rate [m/s³] used for the prediction: the a_y filter's (ay_x (1, 2),
+    started ay_on[0]), zero unless |a_y| is rising, clipped to ``ay_rate_max``."""
+    if not tc[TC_AY_RATE_HOLD] or not ay_on[0]:
+        return 0.0
+    rate = ay_x[0, 1]
+    if ay * rate <= 0.0:
+        return 0.0
+    return max(-tc[TC_AY_RATE_MAX], min(tc[TC_AY_RATE_MAX], rate))
+
+
+@njit(cache=True)
+def far_from_rollover(
+    ltr: np.ndarray, ay: float, ay_x: np.ndarray, ay_on: np.ndarray, tc: np.ndarray
+) -> bool:
+    """True when no rollover is possible within the horizon (``screen_overshoot``).
+
+    Conservative: the present load transfer (whatever its cause: turn, crossfall,
+    payload offset, road) plus the whole quasi-static LTR of the largest reachable
+    a_y — the part of the present LTR that a_y explains is counted twice — amplified
+    by the overshoot factor, must stay below 1; and every |LTR_j| below SCREEN_LTR.
+    """
+    if tc[TC_SCREEN_OVERSHOOT] <= 0.0:
+        return False
+    top = -np.inf
+    for j in range(N_GROUPS):
+        mag = abs(ltr[j])
+        if not mag < SCREEN_LTR:
+            return False
+        top = max(top, mag)
+    rate = abs(extrapolation_rate(ay, ay_x, ay_on, tc))
+    reach = min(tc[TC_AY_LIMIT], abs(ay) + rate * tc[TC_AY_EXTRAP])
+    return tc[TC_SCREEN_OVERSHOOT] * (top + reach * tc[TC_LTR_PER_AY]) < 1.0
+
+
+@njit(cache=True)
+def trend_ttr(x: np.ndarray, p: np.ndarray, on: np.ndarray, tc: np.ndarray) -> float:
+    """The trend fallback's TTR [s] (inf: no significant rise reaches 1 in the horizon)
+    from the LTR trend filters x (3, 2), p (3, 2, 2), started on[0]: per axle group with
+    |LTR_j| ≥ ``trend_min_ltr`` rising faster than ``trend_sigmas`` σ of its rate and
+    ``trend_min_rate``, (1 − |LTR_j|)/rise; 0 once some |LTR_j| ≥ 1."""
+    if not on[0]:
+        return np.inf
+    best = np.inf
+    for j in range(N_GROUPS):
+        lv = x[j, 0]
+        mag = abs(lv)
+        if mag >= 1.0:
+            return 0.0
+        if mag < tc[TC_TREND_MIN_LTR]:
+            continue
+        rise = math.copysign(1.0, lv) * x[j, 1]
+        if rise > max(tc[TC_TREND_SIGMAS] * math.sqrt(p[j, 1, 1]), tc[TC_TREND_MIN_RATE]):
+            best = min(best, (1.0 - mag) / rise)
+    return best if best < tc[TC_HORIZON] else np.inf
+
+
+@njit(cache=True)
+def held_road(
+    q: np.ndarray, u: np.ndarray, fn: np.ndarray, ay: float, w: np.ndarray, out: np.ndarray
+) -> bool:
+    """û (6,) [m] to hold during the prediction, into out: the estimate's u when finite,
+    else rebuilt from F̂n (MODEL.md §5: û_i = z_w,i + (F̂n_i − Fc_i − s_i·ΔFgeo_i)/kt_i,
+    so that the model starts from the estimated tyre loads); False when neither is."""
+    if all_finite(u):
+        out[:] = u
+        return True
+    if not all_finite(fn):
+        return False
+    sth = np.sin(q[N_DOF - 1])
+    for i in range(N_WHEELS):
+        zw = wheel_height(w, i, q, sth)
+        out[i] = zw + (fn[i] - w[i, FC] - w[i, S] * w[i, GEO] * ay) / w[i, KT]
+    return True
+
+
+@njit(cache=True)
+def ttr_update(
+    t: float,
+    q: np.ndarray,
+    qd: np.ndarray,
+    u: np.ndarray,
+    fn: np.ndarray,
+    ltr: np.ndarray,
+    valid: bool,
+    ay: float,
+    dt: float,
+    tt: np.ndarray,
+    trend_x: np.ndarray,
+    trend_p: np.ndarray,
+    trend_on: np.ndarray,
+    ay_x: np.ndarray,
+    ay_p: np.ndarray,
+    ay_on: np.ndarray,
+    w: np.ndarray,
+    sc: np.ndarray,
+    tc: np.ndarray,
+) -> tuple[float, int, bool]:
+    """One cycle of the predictor (the module docstring's rules), state updated in place.
+
+    t [s]; q, qd (8,), u, fn (6,), ltr (3,), valid: this cycle's estimate; ay: the
+    centripetal a_y [m/s²] (NaN: missing, the filter predicts through); dt [s]; tt:
+    the state (fields TT_*); the LTR trend filters and the a_y filter (x, p, started:
+    :class:`~service.trend.TrendFilter`'s arrays); w, sc: the nominal model; tc: the
+    settings (fields TC_*). Every filter runs every cycle (they must not freeze).
+
+    Returns (the TTR [s], inf when none within the horizon; what answered, RAN_*;
+    whether the model run diverged, the caller logs it).
+    """
+    trend_update(trend_x, trend_p, trend_on, ltr, dt, tc[TC_TREND_PSD], tc[TC_TREND_R])
+    z = np.empty(1)
+    z[0] = ay
+    trend_update(ay_x, ay_p, ay_on, z, dt, tc[TC_AY_PSD], tc[TC_AY_R])
+    # the filtered a_y (the raw one carries the IMU noise into the hold; a missing
+    # sample, NaN, is predicted through by the filter)
+    ay_now = ay_x[0, 0] if ay_on[0] else ay
+    road = np.empty(N_WHEELS)
+    usable = (
+        valid
+        and math.isfinite(ay_now)
+        and all_finite(q)
+        and all_finite(qd)
+        and held_road(q, u, fn, ay_now, w, road)
+    )
+    result = np.nan
+    ran = RAN_MODEL
+    diverged = False
+    if usable and far_from_rollover(ltr, ay_now, ay_x, ay_on, tc):
+        result = np.inf
+        tt[TT_MODEL_TTR], tt[TT_MODEL_T] = result, t
+    elif usable:
+        if tt[TT_CYCLE] % tc[TC_MODEL_EVERY] == 0 or not math.isfinite(tt[TT_MODEL_T]):
+            ran = RAN_MODEL_RUN
+            result = predict_ttr(
+                q,
+                qd,
+                road,
+                ay_now,
+                extrapolation_rate(ay_now, ay_x, ay_on, tc),
+                tc[TC_AY_EXTRAP],
+                tc[TC_AY_LIMIT],
+                tc[TC_HORIZON],
+                tc[TC_STEP],
+                tc[TC_FINE],
+                tc[TC_COARSE],
+                w,
+                sc,
+            )
+            if math.isfinite(result) or math.isinf(result):
+                tt[TT_MODEL_TTR], tt[TT_MODEL_T] = result, t
+            else:
+                tt[TT_MODEL_T] = np.nan
+                diverged = True
+        elif math.isfinite(tt[TT_MODEL_T]):
+            result = max(0.0, tt[TT_MODEL_TTR] - (t - tt[TT_MODEL_T]))
+    else:
+        tt[TT_MODEL_T] = np.nan
+    tt[TT_CYCLE] += 1
+    if math.isnan(result):
+        result = trend_ttr(trend_x, trend_p, trend_on, tc)
+        ran = RAN_TREND if trend_on[0] else RAN_NONE
+    return (result if result < tc[TC_HORIZON] else np.inf), ran, diverged
+
+
+@njit(cache=True)
+def ttr_reset(tt: np.ndarray) -> None:
+    """No model prediction to age, the cycle count at 0 (the filters reset apart)."""
+    tt[TT_CYCLE] = 0.0
+    tt[TT_MODEL_TTR] = np.inf
+    tt[TT_MODEL_T] = np.nan
 
 
 class TtrPredictor:
-    """Time-to-rollover for the service and ``eval``: model-based, trend fallback.
+    """Time-to-rollover for the service and ``eval``, model-based with the trend
+    fallback: the holder of :func:`ttr_update`'s state and settings.
 
     vehicle: the nominal parameter set (the observer's); horizon_s: overrides
     ``config.horizon_s`` [s]; config: the settings (default: the vehicle's
@@ -365,7 +531,8 @@ class TtrPredictor:
 
     Call :meth:`update` once per estimator cycle. After each call ``source`` says
     which predictor answered (``"model"``, ``"trend"``, ``"none"``), ``ay_rate`` is
-    the filtered a_y rate [m/s³] and ``model_us`` the cost of the last model run [µs].
+    the filtered a_y rate [m/s³] and ``model_us`` the cost of the last update that ran
+    the model [µs] (NaN: none has).
     """
 
     def __init__(
@@ -377,99 +544,106 @@ class TtrPredictor:
         self.config = cfg
         self.vehicle = vehicle
         arrays = model_arrays(vehicle)  # nominal: refinements off
-        self._arrays = arrays
         self.wheel_table = np.ascontiguousarray(arrays.wheel)
         self.scalar_table = np.ascontiguousarray(arrays.scalar)
-        self._fc = arrays.wheel[:, FC].copy()
-        self._geo = arrays.wheel[:, S] * arrays.wheel[:, GEO]
-        self._kt = arrays.wheel[:, KT].copy()
         self.ltr_per_ay = float(np.max(np.abs(quasi_static(vehicle, 1.0)[1])))
         """Quasi-static |LTR| of the worst group per m/s² of a_y [s²/m] (MODEL.md §4)."""
-        self.trend = LtrTrend(cfg)
+        self.trend = TrendFilter(
+            N_GROUPS, cfg.trend_noise, cfg.trend_psd, value_sigma0=cfg.trend_noise, rate_sigma0=1.0
+        )
+        """The fallback's CV Kalman filters on [LTR_j, dLTR_j/dt]."""
         self.ay_filter = TrendFilter(
             1, cfg.ay_noise, cfg.ay_psd, value_sigma0=cfg.ay_noise, rate_sigma0=1.0
         )
+        self.settings = self._settings()
+        """The packed settings (fields TC_*)."""
+        self.state = np.empty(N_TT)
+        """The state (fields TT_*), updated in place by :func:`ttr_update`."""
+        ttr_reset(self.state)
         self.source = SOURCE_NONE
-        self.ay_rate = 0.0
         self.model_us = math.nan
-        self._cycle = 0
-        self._model_ttr = math.inf
-        self._model_t = math.nan
         self._warned_t = -math.inf
+
+    def _settings(self) -> np.ndarray:
+        cfg = self.config
+        out = np.empty(N_TC)
+        out[TC_HORIZON] = cfg.horizon_s
+        out[TC_STEP] = cfg.step_s
+        out[TC_FINE] = cfg.fine_s
+        out[TC_COARSE] = cfg.coarse_step_s
+        out[TC_MODEL_EVERY] = cfg.model_every
+        out[TC_AY_RATE_HOLD] = cfg.ay_rate_hold
+        out[TC_AY_RATE_MAX] = cfg.ay_rate_max
+        out[TC_AY_EXTRAP] = cfg.ay_extrapolate_s
+        out[TC_AY_LIMIT] = cfg.ay_limit
+        out[TC_TREND_SIGMAS] = cfg.trend_sigmas
+        out[TC_TREND_MIN_RATE] = cfg.trend_min_rate
+        out[TC_TREND_MIN_LTR] = cfg.trend_min_ltr
+        out[TC_SCREEN_OVERSHOOT] = cfg.screen_overshoot
+        out[TC_LTR_PER_AY] = self.ltr_per_ay
+        out[TC_TREND_PSD] = self.trend.psd
+        out[TC_TREND_R] = self.trend.r
+        out[TC_AY_PSD] = self.ay_filter.psd
+        out[TC_AY_R] = self.ay_filter.r
+        return out
+
+    @property
+    def ay_rate(self) -> float:
+        """The filtered a_y rate [m/s³] (0 before the filter started)."""
+        return float(self.ay_filter.x[0, 1])
+
+    @property
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """:func:`ttr_update`'s state and model arguments, in its order (tt … sc)."""
+        return (
+            self.state,
+            self.trend.x,
+            self.trend.p,
+            self.trend.on,
+            self.ay_filter.x,
+            self.ay_filter.p,
+            self.ay_filter.on,
+            self.wheel_table,
+            self.scalar_table,
+        )
 
     def reset(self) -> None:
         """Forget the filters and the last model prediction."""
         self.trend.reset()
         self.ay_filter.reset()
+        ttr_reset(self.state)
         self.source = SOURCE_NONE
-        self.ay_rate = 0.0
-        self._cycle = 0
-        self._model_ttr = math.inf
-        self._model_t = math.nan
-
-    def _road(self, e: Estimate, ay: float) -> np.ndarray | None:
-        """û (6,) [m] to hold: the estimate's, else rebuilt from F̂n, else None.
-
-        The rebuild is MODEL.md §5, û_i = z_w,i + (F̂n_i − Fc_i − s_i·ΔFgeo_j)/kt_i, so
-        that the model starts from the estimated tyre loads.
-        """
-        u = np.asarray(e.u, float)
-        if u.shape == (N_WHEELS,) and np.isfinite(u).all():
-            return u
-        fn = np.asarray(e.fn, float)
-        if fn.shape != (N_WHEELS,) or not np.isfinite(fn).all():
-            return None
-        return wheel_positions(e.q, self._arrays) + (fn - self._fc - self._geo * ay) / self._kt
 
     def extrapolation_rate(self, ay: float) -> float:
         """The a_y rate [m/s³] used for the prediction: zero unless |a_y| is rising."""
-        cfg = self.config
-        if not cfg.ay_rate_hold or not self.ay_filter.started:
-            return 0.0
-        rate = self.ay_rate
-        if ay * rate <= 0.0:
-            return 0.0
-        return max(-cfg.ay_rate_max, min(cfg.ay_rate_max, rate))
+        return float(extrapolation_rate(ay, self.ay_filter.x, self.ay_filter.on, self.settings))
 
-    def _far_from_rollover(self, e: Estimate, ay: float) -> bool:
-        """True when no rollover is possible within the horizon (``screen_overshoot``).
-
-        Conservative: the present load transfer (whatever its cause: turn,
-        crossfall, payload offset, road) plus the whole quasi-static LTR of the
-        largest reachable a_y — the part of the present LTR that a_y explains is
-        counted twice — amplified by the overshoot factor, must stay below 1.
-        """
-        cfg = self.config
-        mags = np.abs(e.ltr_axles)
-        if cfg.screen_overshoot <= 0.0 or not np.all(mags < SCREEN_LTR):
-            return False
-        rate = abs(self.extrapolation_rate(ay))
-        reach = min(cfg.ay_limit, abs(ay) + rate * cfg.ay_extrapolate_s)
-        return cfg.screen_overshoot * (float(mags.max()) + reach * self.ltr_per_ay) < 1.0
+    def trend_ttr(self) -> float:
+        """The trend fallback's TTR now [s] (inf: none in the horizon)."""
+        return float(trend_ttr(self.trend.x, self.trend.p, self.trend.on, self.settings))
 
     def predict_model(
         self, q: np.ndarray, qd: np.ndarray, u: np.ndarray, ay: float, ay_rate: float = 0.0
     ) -> float:
         """One model-based prediction [s] (``inf``: none in the horizon, ``nan``: diverged)."""
         cfg = self.config
-        t0 = time.perf_counter()
-        out = predict_ttr(
-            np.ascontiguousarray(q, dtype=float),
-            np.ascontiguousarray(qd, dtype=float),
-            np.ascontiguousarray(u, dtype=float),
-            float(ay),
-            float(ay_rate),
-            cfg.ay_extrapolate_s,
-            cfg.ay_limit,
-            cfg.horizon_s,
-            cfg.step_s,
-            cfg.fine_s,
-            cfg.coarse_step_s,
-            self.wheel_table,
-            self.scalar_table,
+        return float(
+            predict_ttr(
+                np.ascontiguousarray(q, dtype=float),
+                np.ascontiguousarray(qd, dtype=float),
+                np.ascontiguousarray(u, dtype=float),
+                float(ay),
+                float(ay_rate),
+                cfg.ay_extrapolate_s,
+                cfg.ay_limit,
+                cfg.horizon_s,
+                cfg.step_s,
+                cfg.fine_s,
+                cfg.coarse_step_s,
+                self.wheel_table,
+                self.scalar_table,
+            )
         )
-        self.model_us = (time.perf_counter() - t0) * 1e6
-        return float(out)
 
     def update(self, estimate: Estimate, ay: float, dt: float) -> float | None:
         """Consume one cycle and return the TTR [s], or None (none within the horizon).
@@ -478,62 +652,64 @@ class TtrPredictor:
         a_y [m/s²] (``Measurement.lateral_acceleration``, positive to the left);
         dt: cycle length [s].
         """
-        cfg = self.config
-        self.trend.update(np.asarray(estimate.ltr_axles, float), dt)
-        self.ay_filter.update(np.array([ay]), dt)
-        if self.ay_filter.started:
-            self.ay_rate = self.ay_filter.rate(0)
-        q = np.asarray(estimate.q, float)
-        qd = np.asarray(estimate.qd, float)
-        # the filtered a_y (the raw one carries the IMU noise into the hold; a missing
-        # sample, NaN, is predicted through by the filter)
-        ay_now = self.ay_filter.value(0) if self.ay_filter.started else ay
-        usable = (
-            estimate.valid
-            and math.isfinite(ay_now)
-            and q.shape == (N_DOF,)
-            and qd.shape == (N_DOF,)
-            and bool(np.isfinite(q).all())
-            and bool(np.isfinite(qd).all())
+        t0 = time.perf_counter()
+        e = estimate
+        result, ran, diverged = ttr_update(
+            e.t,
+            as_vector(e.q, N_DOF),
+            as_vector(e.qd, N_DOF),
+            as_vector(e.u, N_WHEELS),
+            as_vector(e.fn, N_WHEELS),
+            as_vector(e.ltr_axles, N_GROUPS),
+            e.valid,
+            ay,
+            dt,
+            *self.arrays,
+            self.settings,
         )
-        u = self._road(estimate, ay_now) if usable else None
-        result = math.nan
-        if u is not None and self._far_from_rollover(estimate, ay_now):
-            result = math.inf
-            self._model_ttr, self._model_t = result, estimate.t
-        elif u is not None:
-            if self._cycle % cfg.model_every == 0 or not math.isfinite(self._model_t):
-                result = self.predict_model(q, qd, u, ay_now, self.extrapolation_rate(ay_now))
-                if math.isfinite(result) or math.isinf(result):
-                    self._model_ttr, self._model_t = result, estimate.t
-                else:
-                    self._model_t = math.nan
-                    if not estimate.t < self._warned_t + WARN_EVERY_S:
-                        self._warned_t = estimate.t
-                        log.warning(
-                            "model-based TTR diverged at t = %.3f s; using the trend"
-                            " (repeats silenced for %.0f s)",
-                            estimate.t,
-                            WARN_EVERY_S,
-                        )
-            elif math.isfinite(self._model_t):
-                result = max(0.0, self._model_ttr - (estimate.t - self._model_t))
-        else:
-            self._model_t = math.nan
-        self._cycle += 1
-        if not math.isnan(result):
-            self.source = SOURCE_MODEL
-        else:
-            result = self.trend.ttr()
-            self.source = SOURCE_TREND if self.trend.filter.started else SOURCE_NONE
-        return result if result < cfg.horizon_s else None
+        self.noted(e.t, ran, diverged, time.perf_counter() - t0)
+        return result if math.isfinite(result) else None
+
+    def noted(self, t: float, ran: int, diverged: bool, busy_s: float) -> None:
+        """Book-keeping of a cycle :func:`ttr_update` ran (its ``ran`` and ``diverged``
+        returns; busy_s: the wall time of the call [s]): ``source``, ``model_us`` and the
+        divergence warning (rate-limited)."""
+        self.source = SOURCES[ran]
+        if ran == RAN_MODEL_RUN:
+            self.model_us = busy_s * 1e6
+        if diverged:
+            self.diverged_at(t)
+
+    def diverged_at(self, t: float) -> None:
+        """Log the model run's divergence at t [s] (rate-limited)."""
+        if not t < self._warned_t + WARN_EVERY_S:
+            self._warned_t = t
+            log.warning(
+                "model-based TTR diverged at t = %.3f s; using the trend"
+                " (repeats silenced for %.0f s)",
+                t,
+                WARN_EVERY_S,
+            )
+
+
+def warning_horizon_s(ttr: TtrConfig, warning: WarningConfig) -> float:
+    """The TTR horizon the warning levels need [s]: the largest TTR that can raise or
+    hold a level (the Warning entry threshold × (1 + TTR hysteresis)) plus one coarse
+    step, when the model runs every cycle; else (an aged TTR may fall into that range
+    from beyond it) the configured horizon."""
+    if ttr.model_every != 1:
+        return ttr.horizon_s
+    largest = max(
+        warning.ttr_threshold(lv) for lv in WarningLevel if math.isfinite(warning.ttr_threshold(lv))
+    )
+    return min(ttr.horizon_s, largest * (1.0 + warning.ttr_hysteresis) + ttr.coarse_step_s)
 
 
 __all__ = [
-    "LtrTrend",
-    "TrendFilter",
     "TtrConfig",
     "TtrPredictor",
-    "cv_kalman_step",
     "predict_ttr",
+    "trend_ttr",
+    "ttr_update",
+    "warning_horizon_s",
 ]

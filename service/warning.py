@@ -285,8 +285,107 @@ class WarningState:
         return WarningEvent(self.t, self.level, self.ltr_critical, self.ttr, self.axle)
 
 
+WS_LEVEL, WS_T_ENTERED, WS_UNSUPPORTED, WS_FAULT = range(4)
+WS_CONFIRM = 4
+"""Fields of the state machine's state (N_WS,) float64: the level (0..3), when it was
+entered [s] (−inf: never), since when it has been unsupported [s] (inf: it is
+supported), the sensor-fault flag (1: the estimate was invalid), then the entry
+confirmation's N_LEVELS entries (:func:`confirmed_level`)."""
+N_WS = WS_CONFIRM + N_LEVELS
+WC_LTR, WC_TTR = 0, N_LEVELS
+WC_LTR_HYST, WC_TTR_HYST, WC_MIN_HOLD, WC_RELEASE, WC_CONFIRM = range(
+    2 * N_LEVELS, 2 * N_LEVELS + 5
+)
+"""Fields of the packed thresholds (N_WC,) float64 (:func:`warning_settings`): the
+entry |LTR| and TTR thresholds of levels 0..3 (:meth:`WarningConfig.ltr_threshold`,
+:meth:`~WarningConfig.ttr_threshold`), then the hystereses, hold, release and
+confirmation times of :class:`WarningConfig`."""
+N_WC = WC_CONFIRM + 1
+
+
+def warning_settings(config: WarningConfig) -> np.ndarray:
+    """The thresholds of ``config`` packed for :func:`warning_update` (fields WC_*)."""
+    out = np.empty(N_WC)
+    for lv in WarningLevel:
+        out[WC_LTR + lv] = config.ltr_threshold(lv)
+        out[WC_TTR + lv] = config.ttr_threshold(lv)
+    out[WC_LTR_HYST] = config.ltr_hysteresis
+    out[WC_TTR_HYST] = config.ttr_hysteresis
+    out[WC_MIN_HOLD] = config.min_hold_s
+    out[WC_RELEASE] = config.release_s
+    out[WC_CONFIRM] = config.confirm_s
+    return out
+
+
+@njit(cache=True)
+def warning_reset(ws: np.ndarray) -> None:
+    """Level None, no hold running, no credit (``ws``: the state, fields WS_*)."""
+    ws[WS_LEVEL] = 0.0
+    ws[WS_T_ENTERED] = -np.inf
+    ws[WS_UNSUPPORTED] = np.inf
+    ws[WS_FAULT] = 0.0
+    reset_confirmation(ws[WS_CONFIRM : WS_CONFIRM + N_LEVELS])
+
+
+@njit(cache=True)
+def _level_of(mag: float, ttr: float, wc: np.ndarray, ltr_off: float, ttr_gain: float) -> int:
+    """Highest level L (3..1) with |LTR| ≥ λ_L − ltr_off or TTR ≤ τ_L·ttr_gain, else 0:
+    the demanded level (0, 1) and the supported one (the hystereses: h, 1 + h_τ)."""
+    for lv in range(N_LEVELS - 1, 0, -1):
+        if mag >= wc[WC_LTR + lv] - ltr_off or ttr <= wc[WC_TTR + lv] * ttr_gain:
+            return lv
+    return 0
+
+
+@njit(cache=True)
+def warning_update(
+    t: float, ltr: np.ndarray, ttr: float, valid: bool, ws: np.ndarray, wc: np.ndarray
+) -> int:
+    """One cycle of the state machine (the module docstring's rules), state ``ws`` updated
+    in place (the new level at WS_LEVEL); returns the critical axle group (AXLE_NONE
+    under a sensor fault).
+
+    t [s], monotonic; ltr (3,): signed LTR per axle group [-]; ttr: the TTR [s] (inf:
+    none within the horizon; a negative one counts as 0); valid: the estimate can be
+    trusted; wc: :func:`warning_settings`.
+    """
+    finite_any = False
+    for j in range(N_GROUPS):
+        finite_any = finite_any or np.isfinite(ltr[j])
+    if not valid or not finite_any:
+        warning_reset(ws)
+        ws[WS_FAULT] = 1.0
+        return AXLE_NONE
+    ws[WS_FAULT] = 0.0
+    axle = 0
+    mag = -np.inf
+    for j in range(N_GROUPS):  # an airborne group (NaN) in a valid estimate: |LTR| 1
+        m = abs(ltr[j]) if np.isfinite(ltr[j]) else 1.0
+        if m > mag:  # the first of equal maxima
+            mag, axle = m, j
+    tt = max(0.0, ttr) if math.isfinite(ttr) else np.inf
+    confirmation = ws[WS_CONFIRM : WS_CONFIRM + N_LEVELS]
+    up = confirmed_level(t, _level_of(mag, tt, wc, 0.0, 1.0), confirmation, wc[WC_CONFIRM])
+    down = _level_of(mag, tt, wc, wc[WC_LTR_HYST], 1.0 + wc[WC_TTR_HYST])
+    level = int(ws[WS_LEVEL])
+    if up > level:
+        ws[WS_LEVEL] = up
+        ws[WS_T_ENTERED] = t
+        ws[WS_UNSUPPORTED] = np.inf
+    elif down >= level:
+        ws[WS_UNSUPPORTED] = np.inf
+    else:
+        ws[WS_UNSUPPORTED] = min(ws[WS_UNSUPPORTED], t)
+        if t - ws[WS_T_ENTERED] >= wc[WC_MIN_HOLD] and t - ws[WS_UNSUPPORTED] >= wc[WC_RELEASE]:
+            ws[WS_LEVEL] = max(down, up)
+            ws[WS_T_ENTERED] = t
+            ws[WS_UNSUPPORTED] = np.inf
+    return axle
+
+
 class WarningStateMachine:
-    """The warning levels with hysteresis and minimum hold (see the module docstring).
+    """The warning levels with hysteresis and minimum hold (see the module docstring):
+    a holder of the state and thresholds of :func:`warning_update`, which it calls.
 
     config: the thresholds (default: :class:`WarningConfig` defaults; use
     :meth:`WarningConfig.from_vehicle` for the vehicle file's); on_event: called
@@ -301,14 +400,11 @@ class WarningStateMachine:
     ) -> None:
         self.config = config if config is not None else WarningConfig()
         self.on_event = on_event
-        self.level = WarningLevel.NONE
-        self.t_entered = -math.inf
-        self.sensor_fault = False
-        self.unsupported_since = math.inf
-        """Frame time since when the current level has been unsupported [s] (inf: it is)."""
-        self.confirmation = np.empty(N_LEVELS)
-        """The entry confirmation's state (:func:`confirmed_level`)."""
-        reset_confirmation(self.confirmation)
+        self.settings = warning_settings(self.config)
+        """The packed thresholds (:func:`warning_settings`)."""
+        self.state = np.empty(N_WS)
+        """The state (fields WS_*), updated in place by :func:`warning_update`."""
+        warning_reset(self.state)
 
     @classmethod
     def from_vehicle(
@@ -317,31 +413,19 @@ class WarningStateMachine:
         """A machine configured by the vehicle file's ``[warning]`` table."""
         return cls(WarningConfig.from_vehicle(vehicle), on_event=on_event)
 
+    @property
+    def level(self) -> WarningLevel:
+        """The current output level."""
+        return WarningLevel(int(self.state[WS_LEVEL]))
+
+    @property
+    def sensor_fault(self) -> bool:
+        """The last cycle's estimate was invalid: the warning is suppressed."""
+        return bool(self.state[WS_FAULT])
+
     def reset(self) -> None:
         """Back to level None, no hold running (no event is emitted)."""
-        self.level = WarningLevel.NONE
-        self.t_entered = -math.inf
-        self.sensor_fault = False
-        self.unsupported_since = math.inf
-        reset_confirmation(self.confirmation)
-
-    def _demanded(self, mag: float, ttr: float) -> WarningLevel:
-        """Highest level whose entry condition holds."""
-        c = self.config
-        for lv in (WarningLevel.CRITICAL, WarningLevel.WARNING, WarningLevel.CAUTION):
-            if mag >= c.ltr_threshold(lv) or ttr <= c.ttr_threshold(lv):
-                return lv
-        return WarningLevel.NONE
-
-    def _supported(self, mag: float, ttr: float) -> WarningLevel:
-        """Highest level whose stay (hysteresis) condition holds."""
-        c = self.config
-        for lv in (WarningLevel.CRITICAL, WarningLevel.WARNING, WarningLevel.CAUTION):
-            if mag >= c.ltr_threshold(lv) - c.ltr_hysteresis or ttr <= c.ttr_threshold(lv) * (
-                1.0 + c.ttr_hysteresis
-            ):
-                return lv
-        return WarningLevel.NONE
+        warning_reset(self.state)
 
     def update(
         self,
@@ -361,53 +445,31 @@ class WarningStateMachine:
         """
         prev = self.level
         la = np.asarray(ltr_axles, float).reshape(N_GROUPS)
-        finite = np.isfinite(la)
-        ttr_out = None if ttr is None or not math.isfinite(ttr) else max(0.0, float(ttr))
-        if not valid or not finite.any():
-            self.level = WarningLevel.NONE
-            self.t_entered = -math.inf
-            self.unsupported_since = math.inf
-            reset_confirmation(self.confirmation)
-            self.sensor_fault = True
-            return self._emit(t, prev, math.nan, ltr_vehicle, ttr_out, AXLE_NONE)
-        self.sensor_fault = False
-        # a group with no load at all (NaN LTR) in a valid estimate is airborne: |LTR| 1
-        mags = np.where(finite, np.abs(la), 1.0)
-        axle = int(np.argmax(mags))
-        mag = float(mags[axle])
-        tt = math.inf if ttr_out is None else ttr_out
-        up = WarningLevel(
-            confirmed_level(
-                t, int(self._demanded(mag, tt)), self.confirmation, self.config.confirm_s
-            )
-        )
-        down = self._supported(mag, tt)
-        if up > self.level:
-            self.level = up
-            self.t_entered = t
-            self.unsupported_since = math.inf
-        elif down >= self.level:
-            self.unsupported_since = math.inf
-        else:
-            self.unsupported_since = min(self.unsupported_since, t)
-            c = self.config
-            if t - self.t_entered >= c.min_hold_s and t - self.unsupported_since >= c.release_s:
-                self.level = max(down, up)
-                self.t_entered = t
-                self.unsupported_since = math.inf
-        return self._emit(t, prev, float(la[axle]), ltr_vehicle, ttr_out, axle)
+        tt = math.inf if ttr is None else ttr
+        axle = warning_update(t, la, tt, valid, self.state, self.settings)
+        return self.state_of(t, prev, la, ttr, axle, ltr_vehicle)
 
-    def _emit(
-        self, t: float, prev: WarningLevel, ltr_c: float, ltr_v: float, ttr: float | None, axle: int
+    def state_of(
+        self,
+        t: float,
+        prev: WarningLevel,
+        ltr_axles: np.ndarray,
+        ttr: float | None,
+        axle: int,
+        ltr_vehicle: float,
     ) -> WarningState:
+        """The :class:`WarningState` of a cycle that :func:`warning_update` has just run
+        (prev: the level before it; axle: its return), and its event passed to
+        ``on_event``."""
         level = self.level
+        ttr_out = None if ttr is None or not math.isfinite(ttr) else max(0.0, float(ttr))
         state = WarningState(
             t=t,
             level=level,
             name=level.label,
-            ltr_critical=ltr_c,
-            ltr_vehicle=float(ltr_v),
-            ttr=ttr,
+            ltr_critical=math.nan if axle == AXLE_NONE else float(ltr_axles[axle]),
+            ltr_vehicle=float(ltr_vehicle),
+            ttr=ttr_out,
             axle=axle,
             sensor_fault=self.sensor_fault,
             changed=level != prev,
@@ -429,4 +491,7 @@ __all__ = [
     "WarningStateMachine",
     "confirmed_level",
     "reset_confirmation",
+    "warning_reset",
+    "warning_settings",
+    "warning_update",
 ]

@@ -115,7 +115,7 @@ def bench_estimators(quick: bool = False) -> dict[str, float]:
     sensed lane change, same run: the median of interleaved passes (after a warm-up
     pass that compiles), so that a busy spell hits every estimator alike, and
     observer_noise_aware_step_us, the observer's other form (wheelbase preview
-    included: the speeds are the drive's); ttr_update_us and pipeline_us: the TTR stage
+    included: the speeds are the drive's); decision_us and pipeline_us: the TTR and warning stage
     and the whole chain behind the SMO (also after a warm-up pass)."""
     vehicle = load_vehicle()
     data = simulate("lane-change", 1, 10.0 if quick else 20.0, vehicle=vehicle).measurements
@@ -139,7 +139,7 @@ def bench_estimators(quick: bool = False) -> dict[str, float]:
         for m in data[:50] if warm_up else data:
             pipe.step(m, 0.01)
     cost = pipe.cost_us()
-    out["ttr_update_us"] = cost["ttr"]
+    out["decision_us"] = cost["decision"]
     out["pipeline_us"] = sum(cost.values())
     out["ukf_vs_observer"] = out["ukf_step_us"] / out["observer_step_us"]
     return out

@@ -434,7 +434,7 @@ def test_the_compiled_chain_gives_what_the_service_objects_give(
     fast = analyze_drive(path, vehicle=vehicle)
     slow = analyze_drive(path, vehicle=vehicle, compiled=False)
     assert set(fast.summary["chain_us_per_cycle"]) == {"parse", "pipeline"}
-    assert set(slow.summary["chain_us_per_cycle"]) == {"estimator", "ttr", "warning"}
+    assert set(slow.summary["chain_us_per_cycle"]) == {"estimator", "decision"}
     _same(fast.summary, slow.summary, name)
     for f in dataclasses.fields(fast.series):
         a, b = getattr(fast.series, f.name), getattr(slow.series, f.name)

@@ -39,7 +39,7 @@ def test_bench_json_reports_the_figures_with_their_baselines():
         "observer_noise_aware_step_us",
         "ukf_step_us",
         "naive_step_us",
-        "ttr_update_us",
+        "decision_us",
         "pipeline_us",
         "decode_frames_per_s",
         "batch_decode_frames_per_s",

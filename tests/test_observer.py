@@ -13,7 +13,6 @@ import scipy.linalg
 from observer_reference import na_cycle_reference, smo_cycle_reference
 from vehicles import noise_aware, with_observer
 
-from service.analysis.fast_pipeline import FastPipeline
 from service.errors import ConfigError, EstimationError
 from service.estimator import Measurement, make_estimator
 from service.model import GEO, Q0, ltr, model_arrays
@@ -434,7 +433,7 @@ def test_the_design_follows_the_road(vehicle):
 
 
 def test_the_compiled_pipeline_runs_the_noise_aware_form(vehicle):
-    """FastPipeline equals the live chain bit for bit with form = "noise-aware", through
+    """The pipeline over a block equals its steps bit for bit with form = "noise-aware", through
     missing entries, a stale stretch and a gap (restart)."""
     other = noise_aware(vehicle)
     data = simulate("lane-change", seed=1)
@@ -456,15 +455,15 @@ def test_the_compiled_pipeline_runs_the_noise_aware_form(vehicle):
         pipe.step(Measurement(t[i], q[i], am[i], speed[i], bool(fresh[i])), dt[i]).estimate
         for i in range(len(ms))
     ]
-    fast = FastPipeline(other)
+    fast = RolloverPipeline(other)
     got = fast.run(t, q, am, speed, fresh, dt)
-    assert pipe.estimator.restarts == fast.restarts == 1
+    assert pipe.estimator.restarts == fast.estimator.restarts == 1
     for name in ("qd", "qdd", "fn", "u", "ltr_axles", "q"):
         np.testing.assert_array_equal(
             getattr(got, name), np.array([getattr(e, name) for e in want])
         )
     np.testing.assert_array_equal(got.valid, [e.valid for e in want])
-    model = FastPipeline(vehicle).run(t, q, am, speed, fresh, dt)
+    model = RolloverPipeline(vehicle).run(t, q, am, speed, fresh, dt)
     assert not np.array_equal(model.fn, got.fn), "the form matters"
 
 

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from vehicles import noise_aware
 
-from service.analysis.fast_pipeline import FastPipeline
 from service.estimator import Measurement
 from service.model import GEO, K3, KS, Q0
 from service.observer import (
@@ -343,7 +342,7 @@ def test_with_the_prior_the_cubic_moves_towards_the_law_and_a_held_one_refits_th
 
 
 def test_the_compiled_chain_keeps_and_restarts_the_identification_as_the_live_one(vehicle):
-    """FastPipeline against the live chain, bit for bit, with the file's springs 20 %
+    """The pipeline over a block against its steps, bit for bit, with the file's springs 20 %
     soft (so the identified rate is in use), through a gap whose first cycle lacks a
     level (the observer cannot start on it) and a divergence-free run after it."""
     true = noise_aware(vehicle)
@@ -366,5 +365,5 @@ def test_the_compiled_chain_keeps_and_restarts_the_identification_as_the_live_on
         for i in range(len(ms))
     ]
     assert pipe.estimator.spring_scale > 1.1 and pipe.estimator.restarts == 1
-    got = FastPipeline(wrong).run(t, q, am, speed, fresh, dt)
+    got = RolloverPipeline(wrong).run(t, q, am, speed, fresh, dt)
     np.testing.assert_array_equal(got.fn, np.array([e.fn for e in want]))

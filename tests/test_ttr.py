@@ -16,7 +16,6 @@ from service.params import load_vehicle
 from service.ttr import (
     SOURCE_MODEL,
     SOURCE_TREND,
-    LtrTrend,
     TrendFilter,
     TtrConfig,
     TtrPredictor,
@@ -161,11 +160,12 @@ def test_rising_ay_rate_hold_predicts_earlier_than_pure_hold(vehicle, srt):
 
 def test_falling_ay_is_held_not_extrapolated(vehicle):
     pred = TtrPredictor(vehicle)
-    pred.ay_rate = -1.0
-    pred.ay_filter.started = True
+    pred.ay_filter.x[0, 1] = -1.0
+    assert pred.extrapolation_rate(-2.0) == 0.0, "the filter has not started"
+    pred.ay_filter.on[0] = 1.0
     assert pred.extrapolation_rate(2.0) == 0.0
     assert pred.extrapolation_rate(-2.0) == pytest.approx(-1.0)
-    pred.ay_rate = 9.0
+    pred.ay_filter.x[0, 1] = 9.0
     assert pred.extrapolation_rate(2.0) == pytest.approx(pred.config.ay_rate_max)
 
 
@@ -233,14 +233,14 @@ def test_kf_trend_recovers_a_noisy_linear_ramp(vehicle):
     slopes = np.array([0.25, 0.3, -0.4])  # the trailer loads the left wheels
     l0 = np.array([0.05, 0.1, -0.1])
     t, trace = ramp_trace(slopes, l0, 151, rng, noise=0.01)
-    trend = LtrTrend(TtrConfig())
+    pred = TtrPredictor(vehicle, config=TtrConfig())
     for z in trace:
-        trend.update(z, DT)
+        pred.trend.update(z, DT)
     for j in range(3):
-        assert trend.filter.rate(j) == pytest.approx(slopes[j], rel=0.10)
+        assert pred.trend.rate(j) == pytest.approx(slopes[j], rel=0.10)
     lt = l0 + slopes * t[-1]
     true_ttr = np.min((1.0 - np.abs(lt)) / np.abs(slopes))
-    assert trend.ttr() == pytest.approx(true_ttr, rel=0.10)
+    assert pred.trend_ttr() == pytest.approx(true_ttr, rel=0.10)
 
 
 def test_invalid_estimate_falls_back_to_the_trend(vehicle):
@@ -271,16 +271,16 @@ def test_invalid_estimate_falls_back_to_the_trend(vehicle):
 
 
 @pytest.mark.parametrize("level", [0.0, 0.3, -0.5, 0.8])
-def test_kf_trend_ignores_a_flat_noisy_trace(level):
+def test_kf_trend_ignores_a_flat_noisy_trace(vehicle, level):
     rng = np.random.default_rng(11)
-    trend = LtrTrend(TtrConfig())
+    pred = TtrPredictor(vehicle, config=TtrConfig())
     n = 6000  # 60 s
     trace = level + rng.normal(0.0, 0.02, (n, 3))
     seen = []
     for k, z in enumerate(trace):
-        trend.update(z, DT)
+        pred.trend.update(z, DT)
         if k >= 50:
-            seen.append(trend.ttr())
+            seen.append(pred.trend_ttr())
     assert all(math.isinf(x) for x in seen)
 
 

@@ -4,9 +4,9 @@ Two implementations of one chain (parser with its E2E, counter and timeout
 checks, cycle assembler, estimator, TTR, warning state machine):
 
 * :class:`CompiledChain`, for the onboard estimator (``smo``): the compiled
-  stages :class:`~service.analysis.fast_cycles.FastCycles` and
-  :class:`~service.analysis.fast_pipeline.FastPipeline`, each tested equal to the
-  Python code it mirrors; what ``analyze`` runs by default;
+  stage :class:`~service.analysis.fast_cycles.FastCycles`, tested equal to the
+  Python code it mirrors, and the pipeline's own block loop
+  (:meth:`service.pipeline.RolloverPipeline.run`); what ``analyze`` runs by default;
 * :class:`PythonChain`, any registered estimator: the live service's own objects
   (:class:`service.replay.Replay`), one frame and one cycle at a time.
 
@@ -27,13 +27,14 @@ from typing import Any, Protocol, TypeVar
 import numpy as np
 
 from service.analysis.fast_cycles import CLOSED_BY, CycleArrays, FastCycles
-from service.analysis.fast_pipeline import FastPipeline, PipelineArrays
 from service.analysis.readers import FrameSource
 from service.can.parser import ParserStats
 from service.cycle import Cycle
 from service.params import Vehicle
-from service.pipeline import CycleResult
+from service.pipeline import CycleResult, PipelineArrays, RolloverPipeline
 from service.replay import Replay
+from service.ttr import TtrConfig, warning_horizon_s
+from service.warning import WarningConfig
 
 BLOCK_CYCLES = 4096
 """Cycles handed out at a time (41 s of drive) [-]."""
@@ -213,7 +214,10 @@ class CompiledChain:
         input_addresses: Mapping[str, int] | None = None,
     ) -> None:
         self._cycles = FastCycles(deadline_s=deadline_s, input_addresses=input_addresses)
-        self._pipeline = FastPipeline(vehicle, warning_horizon=True)  # analyze reports no TTR
+        horizon = warning_horizon_s(  # analyze reports no TTR
+            TtrConfig.from_vehicle(vehicle), WarningConfig.from_vehicle(vehicle)
+        )
+        self._pipeline = RolloverPipeline(vehicle, "smo", ttr_horizon_s=horizon)
         self.frames = 0
         self.times = FrameTimes()
         self._parse_s = 0.0
@@ -263,7 +267,8 @@ class CompiledChain:
     def cost_us(self) -> dict[str, float]:
         """See :class:`Chain`: ``parse`` (frames → cycles) and ``pipeline``."""
         n = max(self.cycles, 1)
-        return {"parse": self._parse_s / n * 1e6, "pipeline": self._pipeline.cost_us()}
+        pipeline = sum(self._pipeline.cost_us().values())
+        return {"parse": self._parse_s / n * 1e6, "pipeline": pipeline}
 
 
 class PythonChain:
@@ -334,7 +339,7 @@ class PythonChain:
         return self._replay.assembler.merged
 
     def cost_us(self) -> dict[str, float]:
-        """See :class:`Chain`: the pipeline's ``estimator``, ``ttr`` and ``warning``."""
+        """See :class:`Chain`: the pipeline's stages (``RolloverPipeline.cost_us``)."""
         return self._replay.pipeline.cost_us()
 
 

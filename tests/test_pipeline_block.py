@@ -1,8 +1,10 @@
-"""The compiled cycles → results stage of ``analyze`` (service/analysis/fast_pipeline.py)
-against the live Python chain, RolloverPipeline("smo").step, on simulated drives and on
-their measurements edited: missing signals, stale inputs, a gap, divergences, and any
-cut into blocks. Every column must be equal bit for bit (NaN positions included): both
-run the same compiled kernels on the same numbers in the same order."""
+"""The pipeline over blocks of cycles (``RolloverPipeline.run``, what ``analyze`` runs)
+against the same pipeline one cycle at a time (``step``, what the service runs), on
+simulated drives and on their measurements edited: missing signals, stale inputs, a gap,
+divergences, and any cut into blocks. Every column must be equal bit for bit (NaN
+positions included): both call the same compiled rules on the same numbers in the same
+order; what differs is the loop and the Python around it (the failure's reset and log,
+the estimate's and the warning's objects)."""
 
 from __future__ import annotations
 
@@ -15,16 +17,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.analysis.fast_pipeline import FastPipeline, PipelineArrays, warning_horizon_s
 from service.analysis.readers import FrameSource
 from service.errors import EstimationError
 from service.estimator import Measurement
 from service.inputs import fresh_speed
 from service.observer import ObserverGains
-from service.pipeline import MISSING_CYCLES, CycleResult, RolloverPipeline
+from service.pipeline import MISSING_CYCLES, CycleResult, PipelineArrays, RolloverPipeline
 from service.replay import Replay
 from service.runtime import ServiceConfig
-from service.ttr import TtrConfig
+from service.ttr import TtrConfig, warning_horizon_s
 from service.warning import WarningConfig
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
@@ -41,7 +42,7 @@ DRIVES = {
 
 @dataclass
 class Cycles:
-    """The measurement and dt of n cycles as arrays (FastPipeline.run's arguments)."""
+    """The measurement and dt of n cycles as arrays (RolloverPipeline.run's arguments)."""
 
     t: np.ndarray
     q: np.ndarray
@@ -124,8 +125,8 @@ def assert_same(got: PipelineArrays, want: PipelineArrays) -> None:
 
 
 def run_fast(vehicle, cycles: Cycles, cuts: list[int] | None = None):
-    """FastPipeline over the cycles, in blocks ending at cuts (one block by default)."""
-    fast = FastPipeline(vehicle)
+    """RolloverPipeline.run over the cycles, in blocks ending at cuts (one block by default)."""
+    fast = RolloverPipeline(vehicle)
     bounds = [0, *(cuts or []), cycles.t.size]
     parts = [fast.run(*cycles.args(a, b)) for a, b in itertools.pairwise(bounds)]
     joined = PipelineArrays(
@@ -140,8 +141,8 @@ def test_equal_to_the_live_chain_on_simulated_drives(vehicle, drives, name):
     fast, got = run_fast(vehicle, cycles)
     want = expected(results)
     assert_same(got, want)
-    assert fast.cycles == cycles.t.size and fast.divergences == 0 and fast.restarts == 0
-    assert fast.cost_us() > 0.0
+    assert fast.cycles == cycles.t.size and fast.divergences == 0 and fast.estimator.restarts == 0
+    assert fast.cost_us()["block"] > 0.0 and fast.cost_us()["estimator"] == 0.0
     if name in ("ramp-turn", "double-lane-change"):  # the warning rules were exercised
         assert set(want.level.tolist()) == {0, 1, 2, 3}
         assert np.isfinite(want.ttr).any()
@@ -176,7 +177,7 @@ def test_missing_signals_and_the_missing_cycles_rule(vehicle, drives):
     assert want.q[3, 0] == 0.0 and want.q[4, 0] == cycles.q[4, 0]  # held zeros, then started
     fast, got = run_fast(vehicle, cycles)
     assert_same(got, want)
-    assert fast.missing == pipe.estimator.missing > 0
+    assert fast.estimator.missing == pipe.estimator.missing > 0
 
 
 def test_stale_inputs_make_the_estimate_invalid(vehicle, drives):
@@ -223,9 +224,8 @@ def test_the_trend_answers_while_the_estimate_is_invalid(vehicle, drives, sigmas
 
 @pytest.mark.parametrize("gap", [ObserverGains().max_gap_s + 0.15, 3600.0])
 def test_a_gap_restarts_the_observer(vehicle, drives, gap):
-    """A gap restarts the observer in both chains; a clock step of an hour (issue 18
-    item 4) is a restart and one nominal cycle in the kernel as in the live observer,
-    never 360 000 cycles of integration."""
+    """A gap restarts the observer in blocks as in steps; a clock step of an hour is a
+    restart and one nominal cycle, never 360 000 cycles of integration."""
 
     def edit(c: Cycles) -> None:
         c.t[600:] += gap - c.dt[600]
@@ -237,7 +237,7 @@ def test_a_gap_restarts_the_observer(vehicle, drives, gap):
     assert pipe.estimator.restarts == 1 and not want.valid[600:640].any()
     fast, got = run_fast(vehicle, cycles)
     assert_same(got, want)
-    assert fast.restarts == 1
+    assert fast.estimator.restarts == 1
 
 
 def test_divergences_reset_and_are_logged_like_the_live_chain(vehicle, drives, caplog):
@@ -326,12 +326,12 @@ def test_results_do_not_depend_on_the_block_cuts(vehicle, drives):
         cuts = sorted([*rng.integers(0, n, size=12).tolist(), 5, 5, 6])  # and empty blocks
         fast, got = run_fast(vehicle, cycles, cuts)
         assert_same(got, want)
-        assert (fast.cycles, fast.divergences, fast.restarts) == (n, 1, 1)
+        assert (fast.cycles, fast.divergences, fast.estimator.restarts) == (n, 1, 1)
 
 
 def test_arrays_of_the_wrong_shape_are_refused(vehicle, drives):
     cycles = drives["pothole"][0]
-    fast = FastPipeline(vehicle)
+    fast = RolloverPipeline(vehicle)
     bad = replace(cycles, q=cycles.q[:, :7])
     with pytest.raises(EstimationError, match="q must have shape"):
         fast.run(*bad.args())
@@ -345,13 +345,13 @@ def test_the_warning_horizon_keeps_every_level(vehicle, drives, name):
     """Predicting only as far as the levels need: the same levels and axles, the same TTR
     wherever it is inside that horizon, none beyond."""
     cycles, results = drives[name]
-    fast = FastPipeline(vehicle, warning_horizon=True)
+    ttr_cfg, warning_cfg = TtrConfig.from_vehicle(vehicle), WarningConfig.from_vehicle(vehicle)
+    horizon = warning_horizon_s(ttr_cfg, warning_cfg)
+    fast = RolloverPipeline(vehicle, ttr_horizon_s=horizon)
     got = fast.run(*cycles.args(0, cycles.t.size))
     want = expected(results)
     np.testing.assert_array_equal(got.level, want.level)
     np.testing.assert_array_equal(got.axle, want.axle)
-    ttr_cfg, warning_cfg = TtrConfig.from_vehicle(vehicle), WarningConfig.from_vehicle(vehicle)
-    horizon = warning_horizon_s(ttr_cfg, warning_cfg)
     assert horizon < ttr_cfg.horizon_s
     assert horizon > warning_cfg.warning_ttr_s * (1 + warning_cfg.ttr_hysteresis)
     inside = want.ttr < horizon
