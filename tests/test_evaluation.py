@@ -64,8 +64,8 @@ def test_j_turn_warns_before_lift_off(vehicle, j_turn):
     assert s.fn_floor is None and s.fn_floor_max is None and s.floor_ratio is None
 
 
-def test_ordinary_driving_gives_no_false_alarm(vehicle):
-    data = simulate("lane-change", seed=2)
+def test_ordinary_driving_gives_no_false_alarm(vehicle, sensed):
+    data = sensed("lane-change", 2)
     s = score(vehicle, "smo", data, convergence=False)
     assert s.false_alarm_run and s.false_alarms == 0 and s.max_level < WarningLevel.WARNING
     assert s.lead_time_s is None

@@ -91,8 +91,8 @@ def test_compiled_cycle_matches_the_reference(vehicle, road_bw):
         assert (fast[4] != state[4]).any() == (road_bw > 0)
 
 
-def test_velocities_converge_in_finite_time_without_noise(vehicle):
-    data = simulate("lane-change", seed=2, spec=NOISELESS)
+def test_velocities_converge_in_finite_time_without_noise(vehicle, sensed):
+    data = sensed("lane-change", 2, noiseless=True)
     obs = SlidingModeObserver(vehicle)
     x0 = np.concatenate([data.measurements[0].q, np.full(8, 0.05)])  # 5 cm/s wrong everywhere
     obs.reset(x0)
@@ -335,11 +335,11 @@ def test_noise_aware_gains_come_from_the_sensor_figures_and_the_vehicle(vehicle)
     assert (np.diff(table[NA_S2, :N_GRID]) > 0).all()
 
 
-def test_noise_aware_converges_in_finite_time_from_a_wrong_start(vehicle):
+def test_noise_aware_converges_in_finite_time_from_a_wrong_start(vehicle, sensed):
     """Velocities 5 cm/s wrong and levels 2 cm wrong (far outside the layer): by
     converge_s the rates and the wheel loads are those of a run started right (the
     eval's criterion: loads within 1 % of Fc), and the rates track the plant's."""
-    data = simulate("lane-change", seed=2, spec=NOISELESS)
+    data = sensed("lane-change", 2, noiseless=True)
     right = run_estimator(SlidingModeObserver(vehicle, NOISE_AWARE), data)
     obs = SlidingModeObserver(vehicle, NOISE_AWARE)
     q0 = data.measurements[0].q + np.r_[np.full(6, 0.02), 0.0, 0.0]
@@ -432,11 +432,11 @@ def test_the_design_follows_the_road(vehicle):
             assert np.abs(np.linalg.eigvals(loop)).max() < 1.0
 
 
-def test_the_compiled_pipeline_runs_the_noise_aware_form(vehicle):
+def test_a_block_runs_the_noise_aware_form_as_its_steps(vehicle, sensed):
     """The pipeline over a block equals its steps bit for bit with form = "noise-aware", through
     missing entries, a stale stretch and a gap (restart)."""
     other = noise_aware(vehicle)
-    data = simulate("lane-change", seed=1)
+    data = sensed("lane-change", 1)
     ms = data.measurements[:900]
     t = np.array([m.t for m in ms])
     q = np.array([m.q for m in ms])
@@ -498,12 +498,12 @@ def test_the_start_up_gains_are_the_kalman_transient(vehicle):
 
 
 @pytest.mark.parametrize(("factor", "fast"), [(10.0, True), (1.0, False)])
-def test_a_wrong_start_converges_as_fast_as_the_model_form(vehicle, factor, fast):
+def test_a_wrong_start_converges_as_fast_as_the_model_form(vehicle, sensed, factor, fast):
     """eval's criterion (loads within 1 % of Fc of a run started right, from eval's
     wrong start): the start-up gains bring the noise-aware form there within the model
     form's 0.10 s (measured 0.08 s); with the steady-state gain from the first cycle
     (start_sigma_factor = 1) it takes longer (0.15 s)."""
-    data = simulate("lane-change", seed=1, duration_s=3.0)
+    data = sensed("lane-change", 1, 3.0)
     gains = replace(NOISE_AWARE, start_sigma_factor=factor)
     right = run_estimator(SlidingModeObserver(vehicle, gains), data)
     obs = SlidingModeObserver(vehicle, gains)

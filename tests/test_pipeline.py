@@ -85,8 +85,8 @@ def _measurements(data, dts):
 
 
 @pytest.fixture(scope="module")
-def lane_change():
-    return simulate("lane-change", seed=1, duration_s=4.0)
+def lane_change(sensed):
+    return sensed("lane-change", 1, 4.0)
 
 
 def test_jittered_cycles_keep_the_observer_finite_and_valid(vehicle, lane_change):
