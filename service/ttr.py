@@ -561,6 +561,9 @@ class TtrPredictor:
         """The state (fields TT_*), updated in place by :func:`ttr_update`."""
         ttr_reset(self.state)
         self.source = SOURCE_NONE
+        self.ran = RAN_NONE
+        self.ran = RAN_NONE
+        """What answered the last cycle (RAN_*: RAN_MODEL_RUN when the model ran)."""
         self.model_us = math.nan
         self._warned_t = -math.inf
 
@@ -613,6 +616,7 @@ class TtrPredictor:
         self.ay_filter.reset()
         ttr_reset(self.state)
         self.source = SOURCE_NONE
+        self.ran = RAN_NONE
 
     def extrapolation_rate(self, ay: float) -> float:
         """The a_y rate [m/s³] used for the prediction: zero unless |a_y| is rising."""
@@ -675,6 +679,7 @@ class TtrPredictor:
         returns; busy_s: the wall time of the call [s]): ``source``, ``model_us`` and the
         divergence warning (rate-limited)."""
         self.source = SOURCES[ran]
+        self.ran = ran
         if ran == RAN_MODEL_RUN:
             self.model_us = busy_s * 1e6
         if diverged:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import os
 import platform
 import shutil
@@ -34,7 +35,10 @@ from service.estimator import (
 from service.observer import ObserverGains, SlidingModeObserver
 from service.params import load_vehicle
 from service.pipeline import RolloverPipeline
+from service.replay import Replay
+from service.runtime import ServiceConfig
 from service.topics import TOPICS
+from service.ttr import RAN_MODEL_RUN
 from sim.can_bench import bench_decode
 from sim.offline import simulate_scenario, write_drive
 from sim.scenarios import get_scenario
@@ -99,6 +103,44 @@ def bench_sim(quick: bool = False) -> dict[str, float]:
 def bench_can(quick: bool = False) -> dict[str, float]:
     """The live and batch decoders against plain cantools, same frames, same run."""
     return bench_decode(n_frames=20_000 if quick else 50_000, repeat=3 if quick else 5)
+
+
+def bench_chain(quick: bool = False) -> dict[str, float]:
+    """The service's whole chain for one cycle, frames in → warning decided
+    (:class:`service.replay.Replay`: the service's parser, cycle assembler and pipeline,
+    fed the frames of a simulated ramp turn, 30 s; quick: 15 s; read into memory first),
+    timed from one cycle's result to the next, after a warm-up pass.
+
+    ``chain_cycle_us`` [µs]: the median over the cycles in which the TTR model was not
+    propagated (screened far from rollover, aged, or the trend's); ``ttr_model_cycle_us``
+    [µs]: the median over those in which it was (the propagation included);
+    ``ttr_model_share`` [-]: their fraction of the cycles.
+    """
+    vehicle = load_vehicle()
+    duration = 15.0 if quick else 30.0
+    with tempfile.TemporaryDirectory(prefix="rollover-bench-") as tmp:
+        path = Path(tmp) / "ramp-turn.log"
+        write_drive(get_scenario("ramp-turn").build(0, duration), vehicle, None, candump=path)
+        frames = [
+            (m.timestamp, m.arbitration_id, bytes(m.data), m.is_extended_id)
+            for m in can.LogReader(path)
+        ]
+    plain: list[float] = []
+    model: list[float] = []
+    for warm_up in (True, False):  # the first pass loads the compiled kernels
+        replay = Replay(vehicle, "smo", deadline_s=ServiceConfig().deadline_s)
+        ttr = replay.pipeline.ttr
+        plain, model = [], []
+        t0 = time.perf_counter()
+        for _ in replay.cycles(frames[: len(frames) // 10] if warm_up else frames):
+            elapsed = time.perf_counter() - t0
+            (model if ttr.ran == RAN_MODEL_RUN else plain).append(elapsed * 1e6)
+            t0 = time.perf_counter()
+    return {
+        "chain_cycle_us": statistics.median(plain),
+        "ttr_model_cycle_us": statistics.median(model) if model else math.nan,
+        "ttr_model_share": len(model) / (len(model) + len(plain)),
+    }
 
 
 def _pass_us(estimator: Estimator, data: list[Measurement]) -> float:
@@ -276,7 +318,8 @@ def bench_analyze(quick: bool = False) -> dict[str, float]:
 def run_all(quick: bool = False) -> dict[str, Any]:
     """Every benchmark, in one dict."""
     out: dict[str, Any] = {"machine": machine()}
-    for bench in (bench_estimators, bench_can, bench_sim, bench_service, bench_analyze):
+    benches = (bench_estimators, bench_chain, bench_can, bench_sim, bench_service, bench_analyze)
+    for bench in benches:
         log.info("bench: %s", bench.__name__)
         out.update(bench(quick))
     return out

@@ -17,6 +17,11 @@ The service runs its own loop in a second thread (:meth:`RolloverService.poll`).
 * ``processing_ms_p50``/``p99``: the service's own share of that: the trigger frame
   taken from the bus → the warning frame handed to it (``perf_counter``); the rest is
   the virtual bus and the other thread holding the interpreter lock.
+* ``latency_ms_p99_contended``: ``latency_ms_p99`` with a CPU-bound process on every
+  core (a gateway also runs telematics), the service's loop thread at the unit's
+  ``Nice=`` (``contended_scheduling`` says what it got);
+  ``latency_ms_p99_contended_normal`` and ``_fifo``: the same at nice 0 and under
+  SCHED_FIFO (:mod:`service.scheduling` says why the unit does not use it).
 * ``service_rss_mb``: the peak resident memory (VmHWM) of a separate process that
   runs the service for a few seconds on replayed frames (imports, compiled kernels,
   drive log writer included; no simulator loaded).
@@ -26,6 +31,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import subprocess
 import sys
 import tempfile
@@ -35,6 +41,7 @@ from typing import Any
 import can
 
 from service.params import load_vehicle
+from service.scheduling import POLICIES
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 from sim.service_load import run_load, slots
@@ -91,6 +98,7 @@ def bench_service(quick: bool = False) -> dict[str, Any]:
             timeout=300,
         )
     rss = json.loads(out.stdout.strip().splitlines()[-1])["service_rss_mb"]
+    contended = {policy: _contended(ladder_slots, policy) for policy in POLICIES}
     return {
         "max_sustained_fps": best,
         "dropped": dropped,
@@ -100,4 +108,25 @@ def bench_service(quick: bool = False) -> dict[str, Any]:
         "processing_ms_p99": nominal["own_p99"],
         "latency_ms_p99_at_max_fps": next((r["p99"] for r in runs if r["fps"] == best), None),
         "service_rss_mb": rss,
+        "latency_ms_p99_contended": contended["nice"][0],
+        "contended_scheduling": contended["nice"][1],
+        "latency_ms_p99_contended_normal": contended["normal"][0],
+        "latency_ms_p99_contended_fifo": contended["fifo"][0],
     }
+
+
+def _contended(ladder_slots: list[list[tuple[int, bytes]]], policy: str) -> tuple[float, str]:
+    """latency_ms_p99 at the nominal load with a CPU-bound process on every core, the
+    service's loop thread under ``policy`` (:func:`service.scheduling.apply`). Returns the
+    p99 [ms] and what the loop ran under (or why not the policy)."""
+    hogs = [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        for _ in range(os.cpu_count() or 1)
+    ]
+    try:
+        r = run_load(ladder_slots, 0, None, policy=policy)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+    return r["p99"], r["policy"]

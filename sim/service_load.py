@@ -19,6 +19,7 @@ import can
 from service.params import load_vehicle
 from service.recorder import Recorder
 from service.runtime import RolloverService
+from service.scheduling import apply, policy_name
 
 FOREIGN_ID = 0x18FEEE00
 """A foreign J1939 frame (engine temperature, PGN 65262) the service filters out."""
@@ -36,8 +37,16 @@ def slots(frames: list[tuple[float, int, bytes]]) -> list[list[tuple[int, bytes]
     return slots
 
 
-def run_load(slots: list[list[tuple[int, bytes]]], total_fps: float, record: Path | None) -> dict:
-    """One run of the service under ``total_fps`` [frames/s]; its figures."""
+def run_load(
+    slots: list[list[tuple[int, bytes]]],
+    total_fps: float,
+    record: Path | None,
+    *,
+    policy: str = "normal",
+) -> dict:
+    """One run of the service under ``total_fps`` [frames/s]; its figures. policy: the
+    scheduling of the service's loop thread (:func:`service.scheduling.apply`; the
+    sender stays normal); ``policy`` in the figures says what the loop got."""
     from service.runtime import open_link
 
     channel = f"bench-{os.getpid()}-{total_fps}-{time.monotonic_ns()}"
@@ -46,7 +55,14 @@ def run_load(slots: list[list[tuple[int, bytes]]], total_fps: float, record: Pat
     service = RolloverService(link, load_vehicle(), recorder=recorder)
     sender = can.Bus(interface="virtual", channel=channel)
     stop = threading.Event()
-    thread = threading.Thread(target=service.run, args=(stop,), name="service")
+    got: list[str] = []
+
+    def loop() -> None:
+        refused = apply(policy)
+        got.append(policy_name() if refused is None else f"{policy_name()} ({refused})")
+        service.run(stop)
+
+    thread = threading.Thread(target=loop, name="service")
     thread.start()
     time.sleep(0.4)  # address claim
     foreign = can.Message(arbitration_id=FOREIGN_ID, data=bytes(8), is_extended_id=True)
@@ -85,6 +101,7 @@ def run_load(slots: list[list[tuple[int, bytes]]], total_fps: float, record: Pat
         "own_p50": s["processing_ms_p50"],
         "own_p99": s["processing_ms_p99"],
         "dropped": s["dropped"],
+        "policy": got[0] if got else "",
     }
 
 

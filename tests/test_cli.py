@@ -32,7 +32,9 @@ def test_params_json_has_the_contract_keys():
 
 
 def test_bench_json_reports_the_figures_with_their_baselines():
-    """Figures are reported, not asserted: only that each is there and a real number."""
+    """Figures are reported, not held to a speed: each is there and a real number, and
+    they satisfy what must hold on any machine (orders of percentiles, sums of stages,
+    ratios of figures of the same run, shares within 0..1)."""
     out = json.loads(rollover("bench", "--quick", "--json").stdout)
     keys = (
         "observer_step_us",
@@ -41,15 +43,31 @@ def test_bench_json_reports_the_figures_with_their_baselines():
         "naive_step_us",
         "decision_us",
         "pipeline_us",
+        "chain_cycle_us",
+        "ttr_model_cycle_us",
         "decode_frames_per_s",
         "batch_decode_frames_per_s",
         "cantools_decode_frames_per_s",
         "sim_realtime_factor",
+        "latency_ms_p50",
+        "latency_ms_p99",
+        "latency_ms_p99_contended",
+        "latency_ms_p99_contended_normal",
+        "latency_ms_p99_contended_fifo",
+        "service_rss_mb",
+        "analyze_realtime_factor",
     )
     for key in keys:
         assert isinstance(out[key], float) and 0 < out[key] < float("inf"), key
     assert out["ukf_vs_observer"] == pytest.approx(out["ukf_step_us"] / out["observer_step_us"])
     assert isinstance(out["machine"], str)
+    assert out["decision_us"] < out["pipeline_us"]  # the pipeline is estimator + decision
+    assert out["latency_ms_p50"] <= out["latency_ms_p99"]
+    assert out["processing_ms_p50"] <= out["processing_ms_p99"]
+    assert 0.0 < out["ttr_model_share"] < 1.0  # the ramp turn runs the TTR model, not always
+    assert out["sim_hour_s"] * out["sim_realtime_factor"] == pytest.approx(3600.0)
+    assert out["max_sustained_fps"] == 0.0 or out["max_sustained_fps"] >= 2000.0
+    assert out["dropped"] >= 0 and out["contended_scheduling"].startswith("SCHED_OTHER")
 
 
 def test_bad_vehicle_file_gives_one_line_and_exit_2(tmp_path):

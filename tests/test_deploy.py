@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from service.cli import build_parser
+from service.scheduling import UNIT_NICE
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 UNIT = DEPLOY / "rollover.service"
@@ -141,6 +142,9 @@ def test_unit_has_the_settings_of_deploy_md() -> None:
     assert re.search(r"#.*MemoryDenyWriteExecute=yes cannot be used: numba", UNIT.read_text())
     assert one(entries, "Unit", "BindsTo") == "sys-subsystem-net-devices-can0.device"
     assert "sys-subsystem-net-devices-can0.device" in " ".join(values(entries, "Unit", "After"))
+    # the loop's CPU priority is the one the bench measures, and not a real-time policy
+    assert int(one(entries, svc, "Nice")) == UNIT_NICE < 0
+    assert not values(entries, svc, "CPUSchedulingPolicy")
 
 
 def test_unit_commands_use_only_run_options() -> None:

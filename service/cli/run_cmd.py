@@ -14,6 +14,7 @@ from service.errors import ConfigError
 from service.estimator import ESTIMATORS
 from service.recorder import Recorder
 from service.runtime import RolloverService, ServiceConfig, open_link
+from service.scheduling import policy_name
 from service.vehicle_file import load_vehicle_file
 from service.warmup import warm_up
 
@@ -116,6 +117,7 @@ def run(args: argparse.Namespace) -> dict[str, Any] | None:
     notifier = SystemdNotifier()
     wd = notifier.watchdog_interval_s()
     warm_up()  # the kernels before the bus: no first cycle pays their loading
+    log.info("CPU scheduling: %s", policy_name())
     link = open_link(args.interface, args.channel, args.bitrate)
     recorder = None
     if args.record is not None:  # a recorder that fails is logged and the service runs on
