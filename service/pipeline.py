@@ -36,12 +36,13 @@ from service.observer import (
     observer_reset,
 )
 from service.params import N_GROUPS, N_WHEELS, Vehicle
-from service.ttr import TtrPredictor, ttr_update
+from service.ttr import SOURCE_NONE, TtrPredictor, ttr_reset, ttr_update
 from service.warning import (
     WS_LEVEL,
     WarningEvent,
     WarningState,
     WarningStateMachine,
+    warning_reset,
     warning_update,
 )
 
@@ -63,6 +64,11 @@ OUT_QD, OUT_QDD, OUT_FN, OUT_U, OUT_LTR, OUT_Q = 0, 8, 16, 22, 28, 31
 FLAG_BAD_DT, FLAG_DIVERGED, FLAG_TTR_DIVERGED = 1, 2, 4
 """:func:`run_block`'s per-cycle flags: the observer's failures (FAILED_*), the model
 TTR's divergence."""
+KIND_STEP, KIND_SILENT, KIND_RESTART = 0, 1, 2
+"""What a row of :meth:`RolloverPipeline.run` is: a cycle (:meth:`~RolloverPipeline.step`),
+a silent cycle (:meth:`~RolloverPipeline.silent`: no cycle for the service's silence
+time), a cycle after the frames' clock stepped back (:meth:`~RolloverPipeline.reset`,
+then the step)."""
 
 
 @dataclass
@@ -176,6 +182,37 @@ def decide(
 
 
 @njit(cache=True)
+def decision_reset(
+    ps: np.ndarray,
+    tt: np.ndarray,
+    trend_x: np.ndarray,
+    trend_p: np.ndarray,
+    trend_on: np.ndarray,
+    ay_x: np.ndarray,
+    ay_p: np.ndarray,
+    ay_on: np.ndarray,
+    p0: np.ndarray,
+    ws: np.ndarray,
+) -> None:
+    """Start what follows the estimator over: the missing run, the TTR predictor
+    (:func:`~service.ttr.ttr_reset`; p0 its filters' initial covariances) and the warning
+    state machine."""
+    ps[PS_MISSING_RUN] = 0.0
+    ttr_reset(tt, trend_x, trend_p, trend_on, ay_x, ay_p, ay_on, p0)
+    warning_reset(ws)
+
+
+@njit(cache=True)
+def silent_decision(t: float, ws: np.ndarray, wc: np.ndarray, out: np.ndarray) -> int:
+    """A silent cycle at t [s] (no cycle for the service's silence time): no estimate
+    (out (N_OUT,) all NaN), the warning suppressed as for an invalid estimate (level
+    None, sensor fault); the estimator and the TTR are not stepped. Returns the axle
+    (none)."""
+    out[:] = np.nan
+    return warning_update(t, out[OUT_LTR : OUT_LTR + N_GROUPS], np.inf, False, ws, wc)
+
+
+@njit(cache=True)
 def run_block(
     t: np.ndarray,
     q: np.ndarray,
@@ -183,6 +220,7 @@ def run_block(
     speed: np.ndarray,
     fresh: np.ndarray,
     dt: np.ndarray,
+    kind: np.ndarray,
     st: np.ndarray,
     pv: np.ndarray,
     ob: np.ndarray,
@@ -201,6 +239,7 @@ def run_block(
     w_ttr: np.ndarray,
     sc_ttr: np.ndarray,
     tc: np.ndarray,
+    p0: np.ndarray,
     ws: np.ndarray,
     wc: np.ndarray,
     g: float,
@@ -217,15 +256,23 @@ def run_block(
     :func:`~service.observer.observer_cycle`, on a failure :func:`failed_estimate` and
     the observer's reset, then :func:`decide`; state carried in place.
 
-    Inputs (n,): t [s], ay_meas [m/s²], speed [m/s] (NaN: none or stale), fresh, dt [s];
-    q (n, 8) [m, m, rad]. State and settings: the observer's (st … oc:
-    ``SlidingModeObserver.arrays``, ``.settings``), the pipeline's ps, then
-    :func:`decide`'s. Out (n rows): est (n, N_OUT) the packed estimate, veh the vehicle
-    LTR, valid, ttr [s] (NaN: none), level, axle, flags (FLAG_*), div_x1 (n, 8) q̂ at a
-    divergence (other rows untouched).
+    Inputs (n,): t [s], ay_meas [m/s²], speed [m/s] (NaN: none or stale), fresh, dt [s],
+    kind (KIND_*: a silent row is :func:`silent_decision`, a restart resets the observer
+    and :func:`decision_reset` first); q (n, 8) [m, m, rad]. State and settings: the
+    observer's (st … oc: ``SlidingModeObserver.arrays``, ``.settings``), the pipeline's
+    ps, then :func:`decide`'s and p0 (``TtrPredictor.p0``). Out (n rows): est (n, N_OUT)
+    the packed estimate, veh the vehicle LTR, valid, ttr [s] (NaN: none), level, axle,
+    flags (FLAG_*), div_x1 (n, 8) q̂ at a divergence (other rows untouched).
     """
     for k in range(t.shape[0]):
         yk, row = q[k], est[k]
+        if kind[k] == KIND_SILENT:
+            axle[k] = silent_decision(t[k], ws, wc, row)
+            level[k], veh[k], valid[k], ttr[k], flags[k] = ws[WS_LEVEL], np.nan, False, np.nan, 0
+            continue
+        if kind[k] == KIND_RESTART:
+            observer_reset(st, pv, ob, False)
+            decision_reset(ps, tt, trend_x, trend_p, trend_on, ay_x, ay_p, ay_on, p0, ws)
         failed, vk, ok = observer_cycle(
             t[k], yk, ay_meas[k], speed[k], fresh[k], dt[k], st, pv, ob, gt, w_obs, sc_obs, oc, row
         )
@@ -308,11 +355,12 @@ class RolloverPipeline:
         return self.divergences
 
     def reset(self) -> None:
-        """Start over (estimator state, filters, warning level)."""
-        self.state[PS_MISSING_RUN] = 0.0
+        """Start over (estimator state, filters, warning level): after the frames' clock
+        stepped back, the estimators' timers count on frame time."""
         self.estimator.reset()
-        self.ttr.reset()
-        self.warning.reset()
+        ttr = self.ttr
+        decision_reset(self.state, *ttr.arrays[:7], ttr.p0, self.warning.state)
+        ttr.source = SOURCE_NONE
 
     def _failed(self, t: float, why: str) -> None:
         """Log an estimator failure at t [s], rate-limited."""
@@ -324,6 +372,16 @@ class RolloverPipeline:
                 why,
                 ERROR_LOG_EVERY_S,
             )
+
+    def silent(self, t: float) -> CycleResult:
+        """A silent cycle at t [s] (:func:`silent_decision`): no estimate, no warning (the
+        sensor-fault state), nothing stepped; its warning event, if the level drops."""
+        prev = self.warning.level
+        out = np.empty(N_OUT)
+        axle = silent_decision(t, self.warning.state, self.warning.settings, out)
+        est = Estimate.invalid(Measurement(t, out[OUT_Q : OUT_Q + N_DOF], math.nan))
+        nan3 = out[OUT_LTR : OUT_LTR + N_GROUPS]
+        return CycleResult(est, None, self.warning.state_of(t, prev, nan3, None, axle, math.nan))
 
     def step(self, m: Measurement, dt: float) -> CycleResult:
         """One sensor cycle of length dt [s] (:attr:`service.cycle.Cycle.dt`)."""
@@ -371,6 +429,7 @@ class RolloverPipeline:
         speed: np.ndarray,
         fresh: np.ndarray,
         dt: np.ndarray,
+        kind: np.ndarray | None = None,
     ) -> PipelineArrays:
         """:meth:`step` over a block of n cycles in one compiled call (:func:`run_block`),
         on this pipeline's own state: a drive may be cut into blocks anywhere, and
@@ -380,9 +439,10 @@ class RolloverPipeline:
         t (n,) [s]; q (n, 8) [m, m, rad] (NaN: missing); ay_meas (n,) the IMU's lateral
         specific force [m/s²]; speed (n,) [m/s] (the noise-aware form's wheelbase
         preview reads it; NaN: none, or stale: ``service.inputs.fresh_speed``); fresh
-        (n,) bool; dt (n,) [s]. Raises :class:`EstimationError` for arrays of the
-        wrong shape or another estimator; a failure of the observer is counted, reset
-        and logged (rate-limited) as :meth:`step` does.
+        (n,) bool; dt (n,) [s]; kind (n,) KIND_* (default: every row a cycle). Raises
+        :class:`EstimationError` for arrays of the wrong shape or another estimator; a
+        failure of the observer is counted, reset and logged (rate-limited) as
+        :meth:`step` does.
         """
         obs = self.estimator
         if not isinstance(obs, SlidingModeObserver):
@@ -397,15 +457,17 @@ class RolloverPipeline:
         speed = _column("speed", speed, n, float)
         fresh = _column("fresh", fresh, n, bool)
         dt = _column("dt", dt, n, float)
+        kind = np.zeros(n, np.int8) if kind is None else _column("kind", kind, n, np.int8)
         est = np.empty((n, N_OUT))
         veh, ttr = np.empty(n), np.empty(n)
         valid = np.empty(n, bool)
         level, axle, flags = np.empty(n, np.int8), np.empty(n, np.int8), np.empty(n, np.int8)
         div_x1 = np.empty((n, N_DOF))
         run_block(
-            t, q, ay_meas, speed, fresh, dt,
+            t, q, ay_meas, speed, fresh, dt, kind,
             *obs.arrays, obs.settings, self.state,
-            *self.ttr.arrays, self.ttr.settings, self.warning.state, self.warning.settings,
+            *self.ttr.arrays, self.ttr.settings, self.ttr.p0,
+            self.warning.state, self.warning.settings,
             self.vehicle.g, est, veh, valid, ttr, level, axle, flags, div_x1,
         )  # fmt: skip
         for i in np.flatnonzero(flags).tolist():  # the logs step writes, rate-limited

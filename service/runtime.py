@@ -61,7 +61,6 @@ from service.can.j1939 import pgn_of
 from service.can.parser import TIME_FAR, TIME_GATE_S, TIME_STEP_BACK, MessageHealth
 from service.cycle import Cycle, CycleAssembler
 from service.errors import ConfigError
-from service.estimator import Estimate, Measurement
 from service.faults import Fault, FaultMonitor
 from service.inputs import INPUT_MESSAGES
 from service.outputs import OutputScheduler
@@ -72,7 +71,6 @@ from service.replay import is_management, service_parser
 from service.roadstats import RoadStats
 from service.status import ServiceState, ServiceStatus
 from service.topics import estimate_message, frame_to_record
-from service.warning import AXLE_NONE, WarningLevel, WarningState
 
 log = logging.getLogger(__name__)
 
@@ -429,28 +427,13 @@ class RolloverService:
         self._send(frames, self.clock())
 
     def _silent_cycle(self, t: float) -> None:
-        """No cycle for ``silence_s``: report an invalid estimate (the pipeline is not
-        stepped, so a replay of the recorded frames gives the same estimates)."""
+        """No cycle for ``silence_s``: the pipeline's silent cycle (an invalid estimate,
+        the warning suppressed; nothing stepped, so a replay of the recorded frames gives
+        the same estimates), reported and sent like any cycle."""
         self.parser.check_timeouts(t)
-        prev = self._last_result.warning.level if self._last_result else WarningLevel.NONE
-        est = Estimate.invalid(Measurement(t, np.full(8, np.nan), math.nan))
-        state = WarningState(
-            t,
-            WarningLevel.NONE,
-            WarningLevel.NONE.label,
-            math.nan,
-            math.nan,
-            None,
-            AXLE_NONE,
-            True,
-            prev != WarningLevel.NONE,
-        )
+        result = self.pipeline.silent(t)
         fresh = tuple(self.parser.health[n].valid for n in INPUT_MESSAGES)
-        self._after_cycle(
-            t, CycleResult(est, None, state), fresh, fresh=False, needed_missing=None, silent=True
-        )
-        # the pipeline's own machine says None too (no second event when cycles resume)
-        self.pipeline.warning.reset()
+        self._after_cycle(t, result, fresh, fresh=False, needed_missing=None, silent=True)
         if self.recorder is not None:
             self.recorder.flush_frames()
         # while silent, the outputs keep their 10 ms cycle (RolloverWarning every 20 ms)

@@ -76,6 +76,17 @@ def trend_update(
     cv_kalman_step(x, p, z, dt, psd, r)
 
 
+@njit(cache=True)
+def trend_reset(x: np.ndarray, p: np.ndarray, on: np.ndarray, p0: np.ndarray) -> None:
+    """Forget the trend of n filters (x (n, 2), p (n, 2, 2), on (1,)): values and rates
+    0, every covariance p0 (2, 2), not started (the next finite measurement sets the
+    values)."""
+    x[:] = 0.0
+    for k in range(p.shape[0]):
+        p[k] = p0
+    on[0] = 0.0
+
+
 class TrendFilter:
     """Constant-velocity Kalman filters on n independent signals: the holder of
     :func:`trend_update`'s state.
@@ -101,10 +112,11 @@ class TrendFilter:
         self.psd = psd
         self.r = noise**2
         """Measurement variance [unit²]."""
-        self._p0 = np.diag([value_sigma0**2, rate_sigma0**2])
+        self.p0 = np.diag([value_sigma0**2, rate_sigma0**2])
+        """The initial covariance of each signal (2, 2)."""
         self.x = np.zeros((n, 2))
         """[value, rate] per signal."""
-        self.p = np.tile(self._p0, (n, 1, 1))
+        self.p = np.tile(self.p0, (n, 1, 1))
         """Their covariances."""
         self.on = np.zeros(1)
         """1 once a finite measurement has started the filters."""
@@ -117,9 +129,7 @@ class TrendFilter:
 
     def reset(self) -> None:
         """Forget the trend: the next finite measurement initialises the values."""
-        self.x[:] = 0.0
-        self.p[:] = self._p0
-        self.on[0] = 0.0
+        trend_reset(self.x, self.p, self.on, self.p0)
 
     def update(self, z: np.ndarray, dt: float) -> None:
         """One cycle: predict over dt [s], then update with z (n,) (NaN: missing)."""
@@ -139,4 +149,4 @@ class TrendFilter:
         return math.sqrt(float(self.p[k, 1, 1]))
 
 
-__all__ = ["TrendFilter", "cv_kalman_step", "trend_update"]
+__all__ = ["TrendFilter", "cv_kalman_step", "trend_reset", "trend_update"]

@@ -109,7 +109,7 @@ from service.model import (
     wheel_rate,
 )
 from service.params import N_GROUPS, N_WHEELS, Vehicle
-from service.trend import TrendFilter, trend_update
+from service.trend import TrendFilter, trend_reset, trend_update
 from service.warning import WarningConfig, WarningLevel
 
 log = logging.getLogger(__name__)
@@ -514,11 +514,23 @@ def ttr_update(
 
 
 @njit(cache=True)
-def ttr_reset(tt: np.ndarray) -> None:
-    """No model prediction to age, the cycle count at 0 (the filters reset apart)."""
+def ttr_reset(
+    tt: np.ndarray,
+    trend_x: np.ndarray,
+    trend_p: np.ndarray,
+    trend_on: np.ndarray,
+    ay_x: np.ndarray,
+    ay_p: np.ndarray,
+    ay_on: np.ndarray,
+    p0: np.ndarray,
+) -> None:
+    """Forget the filters (p0 (2, 2, 2): the LTR trend's and the a_y filter's initial
+    covariances) and the last model prediction; the cycle count at 0."""
     tt[TT_CYCLE] = 0.0
     tt[TT_MODEL_TTR] = np.inf
     tt[TT_MODEL_T] = np.nan
+    trend_reset(trend_x, trend_p, trend_on, p0[0])
+    trend_reset(ay_x, ay_p, ay_on, p0[1])
 
 
 class TtrPredictor:
@@ -557,9 +569,11 @@ class TtrPredictor:
         )
         self.settings = self._settings()
         """The packed settings (fields TC_*)."""
+        self.p0 = np.stack([self.trend.p0, self.ay_filter.p0])
+        """The filters' initial covariances (2, 2, 2) (:func:`ttr_reset`)."""
         self.state = np.empty(N_TT)
         """The state (fields TT_*), updated in place by :func:`ttr_update`."""
-        ttr_reset(self.state)
+        ttr_reset(self.state, *self.arrays[1:7], self.p0)
         self.source = SOURCE_NONE
         self.ran = RAN_NONE
         self.ran = RAN_NONE
@@ -612,9 +626,7 @@ class TtrPredictor:
 
     def reset(self) -> None:
         """Forget the filters and the last model prediction."""
-        self.trend.reset()
-        self.ay_filter.reset()
-        ttr_reset(self.state)
+        ttr_reset(self.state, *self.arrays[1:7], self.p0)
         self.source = SOURCE_NONE
         self.ran = RAN_NONE
 
