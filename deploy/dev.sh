@@ -39,7 +39,7 @@ cmd="${1:-demo}"; shift || true
 ensure_venv
 case "$cmd" in
     test)
-        "$venv/bin/ruff" check service sim tests
+        "$venv/bin/ruff" check service sim tests docs
         "$venv/bin/lint-imports" --no-cache  # the layers of pyproject.toml [tool.importlinter]
         exec "$venv/bin/python" -m pytest -q "$@"
         ;;
