@@ -23,7 +23,7 @@ _PACKAGE = Path(__file__).resolve().parent
 
 def source_digest() -> str:
     """The first 16 hex digits of the SHA-256 of every ``.py`` file of the package (paths
-    and contents, sorted; about 3 ms): numba freezes the globals a kernel reads from
+    and contents, sorted; a few ms): numba freezes the globals a kernel reads from
     other modules (``params.N_WHEELS``, the J1939 masks) into its machine code, so any
     module may matter."""
     digest = hashlib.sha256()

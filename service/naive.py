@@ -1,4 +1,4 @@
-"""The naive estimate: static load minus suspension force, no dynamics (issue 4, part 4).
+"""The naive estimate: static load minus suspension force, no dynamics (a baseline).
 
 The wheel's own Newton equation (MODEL.md §3, row q_i) reads
 mu_i·z̈_w,i = Fs_i + ΔFt_i, so Fn_i = Fc_i + s_i·ΔFgeo_j + mu_i·z̈_w,i − Fs_i
@@ -11,7 +11,7 @@ and q̇ from a first-order filtered finite difference of the measured q,
 τ·dq̇/dt + q̇ = dq/dt discretised exactly for a piecewise-linear q:
 q̇_k = a·q̇_{k−1} + (1 − a)·(q_k − q_{k−1})/dt, a = exp(−dt/τ).
 
-One compiled call per cycle, about 5 µs on a 2-core AMD EPYC VM. It is exact at
+One compiled call per cycle (its cost: ``rollover bench``'s ``naive_step_us``). It is exact at
 rest and in a quasi-static manoeuvre (to the plant's spring and
 damper refinements, which it does not know), and its error on a rough road is the
 unsprung inertial force mu_i·z̈_w,i plus the damper error of the q̇ estimate: a
@@ -39,10 +39,9 @@ from service.params import N_WHEELS, Vehicle
 DEFAULT_TAU_S = 0.005
 """Time constant of the q̇ filter [s]. With 0.2 mm level noise at 100 Hz the raw
 difference has σ = 0.03 m/s (1.3 kN through a trailer damper), but on a rough road
-the filter's lag costs more than its smoothing gains: on ``straight-iso-c``
-(seed 1, 20 s) the worst-wheel Fn NRMSE is 13.6 % at τ = 0, 14.0 % at 5 ms,
-14.6 % at 10 ms, 14.9 % at 20 ms; in ``steady-turn`` all are within 0.1 %.
-5 ms keeps a filter (a = e^(−2)) at a cost of 0.3 % of Fc."""
+the filter's lag costs more than its smoothing gains (the error grows with τ on
+``straight-iso-c`` and hardly moves in ``steady-turn``; the sweep is in
+docs/studies.md). 5 ms keeps a filter (a = e^(−2)) at a small cost."""
 
 
 @njit(cache=True)

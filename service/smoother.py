@@ -1,4 +1,4 @@
-"""Offline smoothed estimate of the six vertical tyre forces (issue 9, item 3).
+"""Offline smoothed estimate of the six vertical tyre forces (``rollover analyze``).
 
 A recorded drive need not be estimated causally. :func:`smooth` runs a
 forward–backward pass (Kalman filter, then Rauch–Tung–Striebel) over a linear
@@ -30,10 +30,10 @@ loads, the LTRs and the road at every cycle of the log.
 are stiffer in rebound than in bound; the parameter file records the ratio in
 ``[plant] rebound_ratio`` (mean rate kept equal to cs). A linear model cannot
 carry it; the force it misses, δ_i = (c(q̇_i) − cs_i)·q̇_i = cs_i·(r−1)/(r+1)·|q̇_i|,
-goes straight into the estimated tyre force (the wheel's Newton equation), about
-1.4 % of Fc RMS on a class C road. So the pass is run twice: the second pass takes
-δ_i from the first pass's smoothed q̇ as a known input force (a third pass changes
-nothing to 0.01 % of Fc). With ``plant_dampers = false`` one pass over the
+goes straight into the estimated tyre force (the wheel's Newton equation), and on a
+rough road it is a large part of the error. So the pass is run twice: the second
+pass takes δ_i from the first pass's smoothed q̇ as a known input force (a third
+pass changes next to nothing). With ``plant_dampers = false`` one pass over the
 nominal model.
 
 **Wheelbase preview** (``[smoother] preview``, on by default). The drive and
@@ -44,7 +44,7 @@ per rear wheel) takes, as four more measurements, p_i = û_steer(s − x_m,i) =
 u_i − b_i + v: û_steer the previous pass's smoothed steer road, s = ∫ speed dt on
 the 10 ms grid, v white of σ_p² = the smoothed steer road's steady-state variance
 (the RTS covariance at the bin's speed) + ``preview_track_m``² (1 mm, the
-observer's figure: track offsets, twin tyres), σ_p 1.2–1.8 mm over the bins; b a
+observer's figure: track offsets, twin tyres); b a
 random walk of ``preview_offset_walk`` (0.2 mm/√s) that takes up the level
 sensors' zero offsets, started at the median of the first 3 s of the previous
 pass's u_i − p_i. No preview where the speed is NaN or negative (the distance
@@ -52,10 +52,10 @@ restarts after it), below ``preview_min_speed_m_s``, where s − x_m was not dri
 since (inside the rows given: the smoother's windows get none across their edges),
 or where the steer wheel carries under 10 % of its static load. A segment without
 any preview keeps the passes above unchanged, so a drive without speed smooths
-exactly as with ``preview = false``. It lowers the rear wheels' error on the class
-B scenarios by 0.15–0.2 points of Fc, on ``straight-iso-c`` by 0.05 (the preview's
-σ_p is above the rear road states' own error there, ~0.9 mm); the steer wheels
-are unchanged.
+exactly as with ``preview = false``. It lowers the rear wheels' error more on the
+class B scenarios than on ``straight-iso-c``, where the preview's σ_p is above the
+rear road states' own error; the steer wheels, which no preview reaches, are
+unchanged (the figures: docs/analysis.md).
 
 **Gains.** Steady-state: for each of ``speed_bins`` speeds (geometric from
 ``min_speed_m_s`` to ``max_speed_m_s``) the discrete algebraic Riccati equation
@@ -78,14 +78,10 @@ cycles without a measurement and then this one; a gap longer than
 road in static balance; the backward pass carries the later data back to it, so
 the loads are within 1 % of Fc after a few cycles.
 
-**Accuracy** (worst wheel, CAN.md sensor noise, seed 1, 20 s; README): about
-3.3 % of Fc on ``straight-iso-c`` (9.7 % live), 2.2–2.3 % on the class B
-scenarios without the preview; with it 3.23 % and 1.9–2.04 % (lane-change: drive
-2.25 → 2.04, trailer 1.87 → 1.68, steer 1.96; the worst wheel stays a drive wheel,
-the steer wheels, which no preview reaches, at 1.96). What limits it: the road
-content that the wheels see between samples and the 0.2 mm level noise; a linear
-estimator fitted on the truth of other seeds with 30 samples of lag on each side
-reaches the same 2.2 % on ``lane-change`` (without preview).
+**Accuracy**: the measured figures are in docs/analysis.md. What limits it: the
+road content that the wheels see between samples and the 0.2 mm level noise; a
+linear estimator fitted on the truth of other seeds with 30 samples of lag on each
+side does no better on ``lane-change`` (without preview).
 
 service/ never imports sim/.
 """

@@ -74,21 +74,20 @@ MIN_SPEED_M_S = 1.0
 """No identification below this speed [m/s]."""
 LATERAL_LIMIT = 3.0
 """Nor while the lateral specific force exceeds this [m/s²]: towards a lift-off the
-roll's dynamics break the heave law's fit (with 4 m/s², the fishhook's first turn at
-3.3 m/s² let in, c fell to 0.92 through its reversal and seed 2's worst wheel went
-4.14 → 4.81 %)."""
+roll's dynamics break the heave law's fit (a higher limit let the fishhook's first
+turn in, and its reversal pulled the scale off and cost accuracy: docs/studies.md)."""
 LINEAR_RANGE_M = 0.05
 """Nor while a level is further than this from its axle group's mean [m]: the stops
 (not in the file) are near (the default vehicle's bump gaps: 70–80 mm)."""
 WARM_CYCLES = 150
 """Cycles of a (re)started chain before it adds to the sums: the high-pass (τ 0.32 s)
-has forgotten the spring sums' start to 1 % (with a 0.2 Hz high-pass and 100 cycles,
-29 % of it was left: 1.12 for 1.25 after 3 s on an exact law; a start late enough to
-miss a double-lane-change's first turn with 400)."""
+has forgotten the spring sums' start to 1 % (a slower high-pass and fewer cycles left
+much of it, and biased the scale; many more cycles would miss a double-lane-change's
+first turn: docs/studies.md)."""
 SETTLE_CYCLES = 100
 """Cycles in a row the sums must have been open before they take one: the filters
-still hold what closed them (the fishhook's reversal put c at 0.95 in an instant
-without this)."""
+still hold what closed them (without this the fishhook's reversal moved the scale
+in an instant)."""
 MAX_FILL = 2
 """Cycles in a row with a reading missing that are filled (a level held, the heave
 extrapolated) before the chain restarts: CAN.md's random frame losses would
@@ -96,10 +95,9 @@ otherwise restart it every few dozen cycles."""
 DEADBAND = 0.03
 """Deviations of the identified scale from 1 up to this are not used, larger ones less
 this [-]: with the file right the identification scatters by a few % over a
-manoeuvre's 10–20 s (0.989 … 1.031 at the end of eight runs of the suite; 0.96 …
-1.04 within the first seconds of straight-iso-c: the heave law's unmodelled parts, not
-the sensors' noise), and at |LTR| ≥ 0.5 1 % of spring rate is ≈ 0.002 of band error
-(ramp-turn seed 1: 0.0149 with the file's rate, 0.0168 with 0.989)."""
+manoeuvre's 10–20 s (the heave law's unmodelled parts, not the sensors' noise), and
+at |LTR| ≥ 0.5 a scale off by that scatter costs more band error than the file's
+rate does (the figures: docs/studies.md)."""
 SCALE_LIMITS = (0.5, 2.0)
 """The spring scale is held within these [-]."""
 
@@ -136,7 +134,7 @@ def stiffness_table(
     (c, d) and PRIOR_BETA (c·β), n = 4·LOWPASS_HZ·stiffness_s the independent samples
     in the sums' memory (2·stiffness_s long, at the band's Nyquist rate), so that the
     estimate leaves the file's springs only as far as the data are sure (on a smooth
-    road ±9 % without it)."""
+    road the scale would wander without it)."""
     t = np.zeros((N_TABLE_ROWS, cols))
     b, a = butter(2, LOWPASS_HZ, fs=1.0 / cycle_s)
     t[0, T_B : T_B + 3] = b

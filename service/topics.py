@@ -16,7 +16,7 @@ Raw CAN frames go on ``/can/rx`` and ``/can/tx`` as records made by
 :func:`frame_to_record`; :func:`record_to_frame` turns them back into the exact
 bytes that were on the bus. The same frames may also go, in blocks, on the
 compact binary topics of :data:`RAW_TOPICS` (:func:`encode_frame_block`), which
-``analyze`` reads 20-50 times faster than one JSON message per frame (CLI.md
+``analyze`` reads many times faster than one JSON message per frame (CLI.md
 allows such a channel beside the JSON topics). The simulator's ``/truth`` has a
 twin of the same kind, ``/truth_raw`` (:data:`COLUMN_TOPICS`,
 :func:`encode_columns`): a block of samples as columns.

@@ -1,4 +1,4 @@
-"""The unscented Kalman filter baseline (issue 4, part 4; MODEL.md §5 "Baseline").
+"""The unscented Kalman filter baseline (MODEL.md §5 "Baseline").
 
 A filterpy :class:`~filterpy.kalman.UnscentedKalmanFilter` with
 :class:`~filterpy.kalman.MerweScaledSigmaPoints` on the nominal 8-DOF model of
@@ -58,9 +58,10 @@ Noise (all in the ``[ukf]`` table of the vehicle file, defaults below):
   0.5 mm, roll 0.02 deg (tests/test_ukf.py keeps the two in step). The per-run
   biases (level 0.3 mm, roll 0.03 deg) are constant, not white, and are not in R:
   a level bias reads as a static suspension offset, which û absorbs
-  (ks·0.3 mm ≈ 0.2 kN, 0.2 % of a trailer wheel load). An R of 2.5 × these σ
-  (the sensors' first figures) trades 0.6 % of Fc on a class C road for 0.6 % on
-  class B: the measurement-to-road-noise ratio sets the filter's bandwidth.
+  (ks·0.3 mm ≈ 0.2 kN, 0.2 % of a trailer wheel load). A larger R (the sensors'
+  first figures, 2.5 × these σ) trades accuracy on a class C road for accuracy on
+  class B: the measurement-to-road-noise ratio sets the filter's bandwidth (the
+  figures: docs/studies.md, "Figures moved out of the docstrings").
 * Q: for each coordinate the discrete white-noise acceleration model of filterpy's
   ``Q_discrete_white_noise`` (σ_a²·[[dt⁴/4, dt³/2], [dt³/2, dt²]]), with σ_a the
   size of the model's force error per unit mass: the plant's bound/rebound damper
@@ -70,11 +71,10 @@ Noise (all in the ``[ukf]`` table of the vehicle file, defaults below):
   The road block is q_u·dt on each u_i, with q_u above for a design road at the
   measured speed (never below ``min_speed_m_s``; ``fallback_speed_m_s`` while the
   speed is unknown). The design road is the class B/C boundary, Gd(n0) = 128e-6 m³:
-  the filter is best when it matches the real road (class C design on the class C
-  ``straight-iso-c``: worst wheel 9.2 % of Fc, class B design on the class B
-  ``lane-change``: 5.2 %), and the boundary is within 0.1 % of Fc of the matched
-  one on both, and the best of the three on ``pothole`` and ``measured-road``
-  (10 s runs, seed 1).
+  the filter is best when it matches the real road, and the boundary comes close
+  to the matched design on both the class C ``straight-iso-c`` and the class B
+  ``lane-change``, and is the best of the three on ``pothole`` and
+  ``measured-road`` (the sweep: docs/studies.md).
 
 ``valid`` is False until the filter has converged — the posterior standard
 deviation of every F̂n_i, the unscented transform of the force law
@@ -89,16 +89,14 @@ Accuracy limit. Fn follows the road under the tyre at once, but the sensors see 
 road change only through the wheel's double integral: the road increment of the
 last 10 ms cycle has moved the wheel by ≈ kt/mu·Δu·dt²/6 ≈ 0.1 mm when it is
 measured, below the ≈ 0.6 mm noise of z_w. No causal estimator on these sensors
-knows it, so the Fn error is of the size of kt_i·σ(Δu_i per cycle)/Fc_i: on
-``straight-iso-c`` (class C, 80 km/h) 6.5–8.8 % of Fc, where this filter reaches
-7.2–9.4 % (1.05–1.13 ×); on ``lane-change`` (class B) 3.3–4.4 %, filter 4.1–5.4 %
-(1.18–1.27 ×; tests/test_ukf.py). With perfect sensors it still has 5.5–7.2 % on
-``straight-iso-c``; only a delay (smoothing) or wheel accelerometers would do
-better.
+knows it, so the Fn error is of the size of kt_i·σ(Δu_i per cycle)/Fc_i, and
+this filter comes close to that bound on both road classes (tests/test_ukf.py
+holds the ratio; the figures: docs/studies.md). Perfect sensors would not remove
+it; only a delay (smoothing) or wheel accelerometers would do better.
 
-Cost: about 0.2–0.36 ms per 10 ms cycle on a shared 2-core AMD EPYC VM (the batch
-propagation ≈ 70 µs, filterpy's update ≈ 100 µs, three Cholesky factorisations);
-with filterpy's own per-point loops about 0.55 ms.
+Cost (``rollover bench``'s ``ukf_step_us``): the batch propagation, filterpy's
+update and three Cholesky factorisations a cycle; filterpy's own per-point loops
+would cost more than all of these together, hence the batch.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Apart from :mod:`service.ukf` so that checking a vehicle file (``service.params``
 validates every table on load) does not load filterpy, and through it most of
-scipy (about 50 MB of the onboard service's memory), where the UKF is not run.
+scipy (tens of MB of the onboard service's memory), where the UKF is not run.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The floor of ``eval``: the best linear causal estimate of each wheel load from
-its own axle group's 100 Hz bus samples (issue 11).
+its own axle group's 100 Hz bus samples.
 
 **Regressors** (:data:`FEATURES`) of axle group j (wheels 2j, 2j+1) at cycle k: the
 decoded measurements that eval's estimators see (:class:`service.estimator.Measurement`:

@@ -1,4 +1,4 @@
-"""Accuracy figures of ``eval`` beyond the NRMSE at the sample instant (issue 11).
+"""Accuracy figures of ``eval`` beyond the NRMSE at the sample instant.
 
 Each reads an estimator's run (:class:`sim.sensed.LoadSeries`) against the plant's
 truth (:class:`sim.sensed.EstimationData`), over the cycles after ``after_s``:

@@ -44,7 +44,7 @@ to [1, MAX_SPEED_UP] (so 100 Hz keeps the vehicle file's gains, 1 kHz gets 8×).
 MAX_SPEED_UP = 8.0
 """The wheel rows' bandwidth grows with the rate up to this factor (2 000 rad/s)."""
 STUDY_SCENARIOS = ("straight-iso-c", "pothole", "measured-road", "lane-change")
-"""The scenarios of issue 4's 2 % goal, the study's default."""
+"""The scenarios of the 2 % wheel-load goal, the study's default."""
 MAX_DURATION_S = 60.0
 """Study runs are the scenario's own length capped at this [s] (eval's ``--quick``
 cap: an hour at 2 kHz would not fit in memory as measurements)."""

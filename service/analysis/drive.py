@@ -11,8 +11,8 @@ Python objects) and reduces the cycles, block by block, to the summary of CLI.md
 Streaming: frames are read a block (an MCAP chunk, 4096 text lines) at a time and
 cycles reduced :data:`~service.analysis.chains.BLOCK_CYCLES` or more at a time, so
 the summary needs O(1) memory whatever the drive's length; the series
-(``keep_series``, the default, which the report needs) costs about 250 bytes a
-cycle, 90 MB an hour.
+(``keep_series``, the default, which the report needs) grows with the drive, a few
+hundred bytes a cycle.
 
 The smoothed estimate (:class:`service.smoother.Smoother`) runs over those blocks
 with :data:`SMOOTH_MARGIN_CYCLES` of overlap on both sides, which are dropped

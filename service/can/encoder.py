@@ -7,9 +7,9 @@ to 1 (J1939), and on E2E messages the alive counter (0..14, +1 per frame of
 that message, wrapping 14 -> 0) and the Profile 1 CRC filled in.
 
 Two paths, one set of definitions (the compiled :class:`MessageLayout` rows):
-:meth:`FrameEncoder.encode` one frame at a time (about 5 µs a frame here),
-and :meth:`FrameEncoder.encode_many`, numpy over all frames of one message at
-once (about 0.1 µs a frame at 1000 frames a call, 0.6 µs at 100), for the
+:meth:`FrameEncoder.encode` one frame at a time, and
+:meth:`FrameEncoder.encode_many`, numpy over all frames of one message at once
+(tens of times cheaper a frame once a call holds hundreds of frames), for the
 simulator. Both give the same bytes for the same values (a hypothesis test)
 and share the running counters.
 """

@@ -156,7 +156,7 @@ def _ratio(x: float | None, digits: int = 3) -> str:
 
 
 def _print_read_against_floor(rows: list[Any]) -> None:
-    """The figures of issue 11: against σ(Fn), at output time, the floor, the
+    """The figures beyond the NRMSE: against σ(Fn), at output time, the floor, the
     rollover band (2 Hz) of the vehicle LTR and the worst axle group's."""
     print(
         f"\n{'scenario':20s} {'est':6s} {'err/sigma':>9s} {'Fn@output':>9s} {'floor':>7s} "

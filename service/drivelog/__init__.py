@@ -23,13 +23,12 @@ schemas and channels, statistics, chunk and metadata indexes and summary
 offsets), and every record but the message records is written by mcap's own
 record classes (:mod:`mcap.records`); with lz4 or no compression the bytes
 are mcap's (a test). Message records are packed here in bulk:
-``Writer.add_message`` costs about 5 µs a message (a dataclass and six
-``struct.pack`` calls per record, an index entry as a tuple), a quarter of
-the simulator's time budget at its 510 messages per simulated second; one
-``struct.pack`` and a few list appends cost about 0.3 µs. zstd runs at level
-1, not mcap's 3: on drive logs it is twice as fast (3 against 6 ms per 1 MB
-chunk) and compresses better (3.5:1 against 3.2:1). Messages are JSON by
-orjson (about 1 µs for a ``/truth`` message; the stdlib encoder took 20 µs).
+``Writer.add_message`` builds a dataclass and makes six ``struct.pack`` calls
+per record and an index entry as a tuple, a large share of the simulator's time
+budget at its 510 messages per simulated second; here it is one ``struct.pack``
+and a few list appends. zstd runs at level 1, not mcap's 3: on drive logs it is
+faster and compresses better. Messages are JSON by orjson, many times faster than
+the stdlib encoder. (The measured figures: docs/studies.md.)
 :meth:`DriveLogWriter.write_many` appends a batch under one lock, and
 :meth:`DriveLogWriter.write_encoded` a batch already encoded by
 :func:`encode_json`.
