@@ -188,7 +188,7 @@ def test_parse_endpoint_rejects(text: str) -> None:
 
 
 def test_a_client_with_only_the_old_protocol_name_is_refused(live: FoxgloveLive) -> None:
-    """Documents the SDK's behaviour (the README says which clients cannot connect)."""
+    """Documents the SDK's behaviour (docs/deviations.md says which clients cannot connect)."""
     from websockets.exceptions import InvalidStatus
 
     async def main() -> None:

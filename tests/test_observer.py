@@ -151,8 +151,8 @@ def test_wheel_loads_against_the_plant(vehicle, name, nrmse_max, ltr_max):
     nothing (the static loads Fc, LTR 0) that any estimator must beat clearly, and
     the regression bounds ``nrmse_max`` / ``ltr_max``, the measured figures
     (seed 1: 3.8 / 3.8 / 5.6 % and 0.017 / 0.015 / 0.020) plus margin, which catch
-    a loss of accuracy; the README's eval table has the exact numbers and why the
-    2 % goal is out of reach on rough roads."""
+    a loss of accuracy; docs/results.md has today's numbers and docs/studies.md why
+    the 2 % goal is out of reach on rough roads."""
     data = simulate(name, seed=1)
     smo = run_estimator(SlidingModeObserver(vehicle), data)
     keep = data.truth.t >= data.truth.t[0] + 1.0
@@ -169,7 +169,7 @@ def test_wheel_loads_against_the_plant(vehicle, name, nrmse_max, ltr_max):
 def test_wheel_loads_meet_the_2_percent_goal_in_the_papers_setting(vehicle, name):
     """The paper's setting: the observer's model is the plant's and y = q is measured
     exactly and fast (1 kHz). There the SMO reaches the 2 % goal; through CAN.md's
-    10 ms frames it cannot (the README's sensor-rate study says why)."""
+    10 ms frames it cannot (docs/studies.md's sensor-rate study says why)."""
     nrmse = smo_fn_nrmse(vehicle, name, 1000.0, refined=False, seed=1)
     assert nrmse.max() <= 0.02
 

@@ -42,7 +42,7 @@ service's ``--speedup`` both, and ``canplayer`` logs with their timestamps stret
 1/SPEEDUP (:func:`rig.play`). The service then runs every timeout, deadline, schedule
 and hold on the sensors' timebase, so a slowed drive is the real-time drive (not one
 with stale inputs). 1 natively; 0.1 in the qemu TCG guest, where the service manages
-about 25 cycles/s (measured on the 2-core build machines; see the README's HIL part)."""
+about 25 cycles/s (measured on the 2-core build machines; see docs/deployment.md's HIL part)."""
 REALTIME_OK = not IN_GUEST or SPEEDUP <= 0.2 or os.environ.get("ROLLOVER_HIL_REALTIME") == "1"
 """The service can keep its cycle at the drive's pace here: natively, or in the guest at
 a speedup of 0.2 or below (at 1 it runs about 25 cycles/s there: cycle_overruns 571

@@ -24,7 +24,8 @@ EXEC = "exec" if not IN_GUEST else None
 """How the two processes start: exec'd natively; in the guest the default (forked from
 the warm test process): an exec'd process there takes about 50 s to start, and an
 exec'd service loads its numba kernels only at its first cycle (measured: a 10 s stall,
-a second of the drive at 0.1x, and then no warning at all), see the README."""
+a second of the drive at 0.1x, and then no warning at all); the guest's speed:
+docs/deployment.md."""
 SCENARIO = os.environ.get("ROLLOVER_HIL_SCENARIO", "j-turn" if SPEEDUP < 0.5 else "ramp-turn")
 """The drive to rollover: ramp-turn (a_y rising until lift-off at 29 s, Warning ~9 s ahead;
 45 s) at real time; the j-turn (Critical 0.3 s before its lift-off at 2.6 s, rollover at
