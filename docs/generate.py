@@ -107,9 +107,17 @@ def commit() -> str | None:
 
 
 def envelope(
-    kind: str, args: Sequence[str], output: dict[str, Any], *, date: str, elapsed_s: float | None
+    kind: str,
+    args: Sequence[str],
+    output: dict[str, Any],
+    *,
+    date: str,
+    elapsed_s: float | None,
+    load: float | None = None,
+    rev: str | None = None,
 ) -> Envelope:
-    """One output with how (command), where (machine, commit) and when it was made."""
+    """One output with how (command), where (machine, commit, the load average when it
+    started: other work on the machine shows in every timing) and when it was made."""
     if kind not in KINDS:
         raise ValueError(f"kind {kind!r}: expected one of {KINDS}")
     if not isinstance(output.get("scenarios" if kind == "eval" else "machine"), list | str):
@@ -118,8 +126,9 @@ def envelope(
         "command": shlex.join(["rollover", kind, "--json", *args]),
         "date": date,
         "machine": output.get("machine") if kind == "bench" else machine(),
-        "commit": commit(),
+        "commit": rev or commit(),
         "elapsed_s": elapsed_s,
+        "load_1min": load,
         "output": output,
     }
 
@@ -127,13 +136,15 @@ def envelope(
 def run_command(kind: str, args: Sequence[str]) -> Envelope:
     """Run ``rollover KIND --json ARGS`` with this interpreter and wrap its output."""
     date = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    load = os.getloadavg()[0]
+    rev = commit()  # the code the run starts with (a change during the run would show)
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "service.cli", kind, "--json", *args],
         cwd=TOP, stdout=subprocess.PIPE, check=True,
     )
     return envelope(kind, args, json.loads(proc.stdout), date=date,
-                    elapsed_s=time.perf_counter() - t0)
+                    elapsed_s=time.perf_counter() - t0, load=load, rev=rev)
 
 
 def save(env: Envelope, kind: str, data: Path = DATA) -> Path:
@@ -465,8 +476,9 @@ def bench_section(env: Envelope) -> list[str]:
 
 
 def provenance(env: Envelope) -> list[str]:
-    elapsed = env.get("elapsed_s")
+    elapsed, load = env.get("elapsed_s"), env.get("load_1min")
     took = "" if elapsed is None else f", {elapsed / 60:.1f} min"
+    took += "" if load is None else f", load average {load:.1f} at the start"
     return [
         f"`{env['command']}` on {env.get('date', '?')}, commit {env.get('commit') or '?'}"
         f"{took}; machine: {env.get('machine') or '?'}."
@@ -515,7 +527,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     a.add_argument("file", type=Path)
     a.add_argument("--args", default="", help="the options it was run with, besides --json")
     a.add_argument("--date", help="when it was run (default: the file's time)")
-    a.add_argument("--elapsed-s", type=float)
+    a.add_argument("--elapsed-s", type=float, help="how long it took")
+    a.add_argument("--load", type=float, help="the 1-minute load average when it started")
     sub.add_parser("render", help="the page again from the saved envelopes")
     args = p.parse_args(argv)
     if args.cmd == "run":
@@ -529,7 +542,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         output = json.loads(args.file.read_text(encoding="utf-8"))
         env = envelope(args.kind, shlex.split(args.args), output, date=date,
-                       elapsed_s=args.elapsed_s)
+                       elapsed_s=args.elapsed_s, load=args.load)
         save(env, args.kind, args.data)
     print(write(args.data, args.out), file=sys.stderr)
     return 0
