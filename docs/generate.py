@@ -55,22 +55,37 @@ BENCH_KEYS: dict[str, str] = {
     "cantools_decode_frames_per_s": "plain cantools Message.decode, same frames [1/s]",
     "decode_vs_cantools": "live parser speed over cantools' [-]",
     "batch_decode_frames_per_s": "numpy batch decoder (the bench's baseline) [1/s]",
+    "batch_vs_cantools": "batch decoder speed over cantools' [-]",
+    "n_frames": "frames in the decode benchmarks [-]",
     "sim_realtime_factor": "simulator end to end, 1 h normal-mix to a finished MCAP [-]",
     "plant_realtime_factor": "the plant alone, no sinks [-]",
+    "sim_hour_s": "wall time of the simulator per simulated hour [s]",
+    "sim_log_mb_per_hour": "size of the simulator's drive log per hour [MB]",
+    "sim_log_read_truth_msgs_per_s": "/truth read back through analysis's bulk path [1/s]",
     "max_sustained_fps": "service over the virtual bus, every cycle complete [frames/s]",
     "dropped": "frames dropped at that rate [-]",
     "latency_ms_p50": "trigger frame's bus stamp to RolloverWarning sent, median [ms]",
     "latency_ms_p99": "the same, 99th percentile (goal ≤ 1 ms) [ms]",
+    "latency_ms_p99_at_max_fps": "the same at the highest sustained rate [ms]",
     "latency_ms_p99_contended": "the same with a CPU-bound process on every core [ms]",
     "processing_ms_p50": "the service's own share, frame taken to warning sent [ms]",
     "processing_ms_p99": "the same, 99th percentile [ms]",
     "service_rss_mb": "peak RSS of the service on replayed frames, recording (goal ≤ 150) [MB]",
     "analyze_realtime_factor": "analyze of a 1 h drive (MCAP), one process [-]",
     "analyze_candump_realtime_factor": "the same drive from candump [-]",
-    "analyze_python_realtime_factor": "the service's Python objects as the chain [-]",
+    "analyze_python_realtime_factor": "the service's Python objects as the chain, 5 min drive [-]",
+    "analyze_compiled_vs_python": "compiled chain's speed over the Python chain's [-]",
+    "analyze_drive_s": "length of the analysed drive [s]",
+    "analyze_parse_us": "analyze per 10 ms cycle: frames → cycles [µs]",
+    "analyze_pipeline_us": "analyze per 10 ms cycle: SMO, TTR, warning [µs]",
+    "read_raw_fps": "reading the MCAP raw-frame channel [frames/s]",
+    "read_json_fps": "reading /can/tx, one JSON message a frame [frames/s]",
+    "read_candump_fps": "reading candump with the fast reader [frames/s]",
+    "read_python_can_fps": "reading candump with python-can's LogReader [frames/s]",
     "analyze_peak_rss_mb": "peak RSS of analyze, 1 h drive (goal ≤ 300) [MB]",
     "analyze_series_peak_rss_mb": "the same keeping the series for --report [MB]",
-    "fleet_speedup": "fleet analysis, several workers over one [-]",
+    "fleet_workers": "worker processes of the fleet benchmark [-]",
+    "fleet_speedup": "fleet analysis, the workers' throughput over one process's [-]",
 }
 """What the known keys of ``bench --json`` measure (CLI.md and sim/bench.py); any
 other key is listed too, without a description."""
@@ -95,11 +110,15 @@ def commit() -> str | None:
     try:
         rev = subprocess.run(
             ["git", "-C", str(TOP), "rev-parse", "--short", "HEAD"],
-            capture_output=True, text=True, check=True,
+            capture_output=True,
+            text=True,
+            check=True,
         ).stdout.strip()
         dirty = subprocess.run(
             ["git", "-C", str(TOP), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, check=True,
+            capture_output=True,
+            text=True,
+            check=True,
         ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return None
@@ -141,10 +160,19 @@ def run_command(kind: str, args: Sequence[str]) -> Envelope:
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "service.cli", kind, "--json", *args],
-        cwd=TOP, stdout=subprocess.PIPE, check=True,
+        cwd=TOP,
+        stdout=subprocess.PIPE,
+        check=True,
     )
-    return envelope(kind, args, json.loads(proc.stdout), date=date,
-                    elapsed_s=time.perf_counter() - t0, load=load, rev=rev)
+    return envelope(
+        kind,
+        args,
+        json.loads(proc.stdout),
+        date=date,
+        elapsed_s=time.perf_counter() - t0,
+        load=load,
+        rev=rev,
+    )
 
 
 def save(env: Envelope, kind: str, data: Path = DATA) -> Path:
@@ -220,9 +248,7 @@ def _by_scenario(rows: list[Row]) -> tuple[list[str], list[str], dict[tuple[str,
 def _cells(
     names: list[str], ests: list[str], cell: dict[tuple[str, str], Row], fmt: Callable[[Row], str]
 ) -> list[list[str]]:
-    return [
-        [n] + [fmt(cell[n, e]) if (n, e) in cell else "–" for e in ests] for n in names
-    ]
+    return [[n] + [fmt(cell[n, e]) if (n, e) in cell else "–" for e in ests] for n in names]
 
 
 def eval_section(env: Envelope) -> list[str]:
@@ -250,13 +276,16 @@ def eval_section(env: Envelope) -> list[str]:
         "### Vehicle LTR RMSE, convergence, false alarms",
         "",
         *table(
-            ["scenario", *(f"{x} LTR" for x in label), *(f"{x} conv s" for x in label),
-             "false alarms"],
+            [
+                "scenario",
+                *(f"{x} LTR" for x in label),
+                *(f"{x} conv s" for x in label),
+                "false alarms",
+            ],
             (
                 [n]
                 + [num(cell[n, e]["ltr_rmse"]) if (n, e) in cell else "–" for e in ests]
-                + [num(cell[n, e].get("convergence_s"), 2) if (n, e) in cell else "–"
-                   for e in ests]
+                + [num(cell[n, e].get("convergence_s"), 2) if (n, e) in cell else "–" for e in ests]
                 + [str(sum(cell[n, e]["false_alarms"] for e in ests if (n, e) in cell))]
                 for n in names
             ),
@@ -272,8 +301,7 @@ def eval_section(env: Envelope) -> list[str]:
                 ["scenario", *label, "oracle (raw / band)"],
                 (
                     [n]
-                    + [num(cell[n, e]["lead_time_s"], 2) if (n, e) in cell else "–"
-                       for e in ests]
+                    + [num(cell[n, e]["lead_time_s"], 2) if (n, e) in cell else "–" for e in ests]
                     + [_oracle(next(cell[n, e] for e in ests if (n, e) in cell))]
                     for n in leads
                 ),
@@ -303,9 +331,7 @@ def _floor_table(names: list[str], ests: list[str], cell: dict[tuple[str, str], 
         if (n, main) not in cell:
             continue
         r = cell[n, main]
-        ratios = [
-            num(cell[n, e].get("floor_ratio"), 2) if (n, e) in cell else "–" for e in order
-        ]
+        ratios = [num(cell[n, e].get("floor_ratio"), 2) if (n, e) in cell else "–" for e in order]
         high = worst(r.get("ltr_band_axle_rmse_high"))
         rows.append(
             [
@@ -332,8 +358,15 @@ def _floor_table(names: list[str], ests: list[str], cell: dict[tuple[str, str], 
         "estimate (vehicle; worst axle group, and while the filtered true |LTR| ≥ 0.5).",
         "",
         *table(
-            ["scenario", "floor", *(f"{ESTIMATOR_NAMES.get(e, e)} / floor" for e in order),
-             f"err/σ {m}", f"Fn at output {m}", f"LTR band {m}", f"band per axle {m}"],
+            [
+                "scenario",
+                "floor",
+                *(f"{ESTIMATOR_NAMES.get(e, e)} / floor" for e in order),
+                f"err/σ {m}",
+                f"Fn at output {m}",
+                f"LTR band {m}",
+                f"band per axle {m}",
+            ],
             rows,
         ),
         "",
@@ -381,8 +414,12 @@ def _cost_table(
         "",
         *table(
             ["scenario", *label],
-            _cells(names, ests, cell,
-                   lambda r: f"{num(r.get('step_us'), 1)} / {num(r.get('chain_us'), 1)}"),
+            _cells(
+                names,
+                ests,
+                cell,
+                lambda r: f"{num(r.get('step_us'), 1)} / {num(r.get('chain_us'), 1)}",
+            ),
         ),
         "",
     ]
@@ -400,8 +437,10 @@ def _robustness_table(rows: list[Row]) -> list[str]:
         return [
             case,
             ESTIMATOR_NAMES.get(est, est),
-            " / ".join(pct(cell[case, est, n]["fn_nrmse_max"], 1) if (case, est, n) in cell
-                       else "–" for n in names),
+            " / ".join(
+                pct(cell[case, est, n]["fn_nrmse_max"], 1) if (case, est, n) in cell else "–"
+                for n in names
+            ),
             num(worst(r["ltr_rmse"] for r in mine)),
             num(worst(r.get("ltr_band_axle_rmse_high_max") for r in mine)),
         ]
@@ -410,8 +449,13 @@ def _robustness_table(rows: list[Row]) -> list[str]:
         "### Parameter mismatch (the estimator's parameters off, the plant true)",
         "",
         *table(
-            ["estimator's parameters", "estimator", "Fn NRMSE: " + " / ".join(names),
-             "worst LTR RMSE", "worst axle band while |LTR| ≥ 0.5"],
+            [
+                "estimator's parameters",
+                "estimator",
+                "Fn NRMSE: " + " / ".join(names),
+                "worst LTR RMSE",
+                "worst axle band while |LTR| ≥ 0.5",
+            ],
             (line(c, e) for c, e in keys),
         ),
         "",
@@ -426,9 +470,14 @@ def _rates_table(rows: list[Row]) -> list[str]:
     cell = {(r["rate_hz"], r["name"], r["plant"]): r["fn_nrmse_max"] for r in rows}
 
     def both(rate: float, n: str) -> str:
-        return " / ".join(
-            pct(cell.get((rate, n, p)), 1) for p in ("refined", "nominal") if (rate, n, p) in cell
-        ) or "–"
+        return (
+            " / ".join(
+                pct(cell.get((rate, n, p)), 1)
+                for p in ("refined", "nominal")
+                if (rate, n, p) in cell
+            )
+            or "–"
+        )
 
     return [
         "### Sensor-rate study (SMO, ideal measurements; refined / nominal plant)",
@@ -469,8 +518,10 @@ def bench_section(env: Envelope) -> list[str]:
         "measured in the same run. Repeated runs vary by about ±30 %, and more on a busy",
         "machine: read the figures with the machine and the date.",
         "",
-        *table(["figure", "value", "what it measures"],
-               ([f"`{k}`", value(out[k]), BENCH_KEYS.get(k, "")] for k in keys)),
+        *table(
+            ["figure", "value", "what it measures"],
+            ([f"`{k}`", value(out[k]), BENCH_KEYS.get(k, "")] for k in keys),
+        ),
         "",
     ]
 
@@ -494,7 +545,7 @@ def render(eval_env: Envelope | None, bench_env: Envelope | None) -> str:
         "",
         "Generated from the JSON outputs kept in [`data/`](data/) by",
         "[`generate.py`](generate.py); regenerate with",
-        "`.venv/bin/python docs/generate.py run` (both, about 10 minutes on 2 cores) or",
+        "`.venv/bin/python docs/generate.py run` (both, about 11 minutes on 2 cores) or",
         "`run --only bench` / `--only eval`. The dated studies that need more than these",
         "two commands are in [studies.md](studies.md).",
         "",
@@ -541,8 +592,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             "%Y-%m-%d %H:%M UTC"
         )
         output = json.loads(args.file.read_text(encoding="utf-8"))
-        env = envelope(args.kind, shlex.split(args.args), output, date=date,
-                       elapsed_s=args.elapsed_s, load=args.load)
+        env = envelope(
+            args.kind,
+            shlex.split(args.args),
+            output,
+            date=date,
+            elapsed_s=args.elapsed_s,
+            load=args.load,
+        )
         save(env, args.kind, args.data)
     print(write(args.data, args.out), file=sys.stderr)
     return 0
