@@ -56,8 +56,8 @@ The whole cycle runs in one compiled call (:func:`smo_cycle`); the tests hold it
 to a plain numpy reference (``tests/observer_reference.py``, one operation per line
 of the equations) to 1e-12.
 
-**The noise-aware form** (``[observer] form = "noise-aware"``, :func:`na_cycle`;
-issue 11). Inside its boundary layer the form above is a fixed-gain second-order
+**The noise-aware form** (``[observer] form = "noise-aware"``, :func:`na_cycle`).
+Inside its boundary layer the form above is a fixed-gain second-order
 observer on a linear interpolation of y: its wheel acceleration is a backward second
 difference, a cycle late, with gains not set against the sensor noise. This form
 keeps the sliding mode structure and changes the linear part:
@@ -77,9 +77,9 @@ unmodelled accelerations (:func:`noise_aware_design`, scipy's DARE); ε is
 are computed once at construction (:func:`na_gain_table`); each cycle uses the one,
 interpolated between neighbours, whose predicted level innovation variance matches
 the measured one (a 2 s filter of the innovations inside the layer): the gains
-follow the road and the speed without being told either (on class A roads a gain
-designed for class B/C left the form worse than the naive estimate: steady-turn 3.3
-% against 3.26 %). Outside the layer the discontinuous injection adds a correction
+follow the road and the speed without being told either (one design for all roads
+left the form worse than the naive estimate on smooth roads: docs/studies.md).
+Outside the layer the discontinuous injection adds a correction
 of at least K·ρ per cycle whatever the error, so a wrong start or a matched
 disturbance (an unknown force on a wheel row: a pothole's step, a lift-off) is
 brought into the layer in finitely many cycles, sooner than by the linear part alone
@@ -87,8 +87,7 @@ brought into the layer in finitely many cycles, sooner than by the linear part a
 its design model. The wheel loads are the model's, F̂n_i = max(0, Fc_i + s_i·ΔFgeo_j
 + kt_i·(û_r,i − ẑ_w,i)) at the corrected state, and û = û_r. ρ is kept small (0.25
 ε): a discrete sign injection as large as the layer makes the levels chatter beyond
-it (worst-wheel Fn 38 % on straight-iso-c with ρ = ε, in a first version with one
-design). A numpy reference in ``tests/observer_reference.py`` holds the compiled
+it (docs/studies.md). A numpy reference in ``tests/observer_reference.py`` holds the compiled
 cycle to 1e-9.
 """
 
@@ -683,8 +682,7 @@ def weighing_table(vehicle: Vehicle, gains: ObserverGains) -> np.ndarray:
     −2·ks_j·δ_j/g (the air-suspension weighing of trucks). The load transferred through
     the roll centre, (Ms_j·h_rc + mu_j·r_w)/T_j·a_y, is the one part of the lateral
     load transfer no sensor sees (the springs' part shows in the levels): with the
-    sprung mass 20 % off it is 20 % off, about 0.044 of the trailer's LTR at 3.5 m/s²
-    (the mismatch table's Ms −20 % row). So its sprung part is scaled by
+    sprung mass off, it is off by as much (the mismatch table's sprung-mass rows). So its sprung part is scaled by
     (Ms_j + ΔMs_j)/Ms_j. Rows: per wheel Ms_j·h_rc/T_j [kg], −2·ks_j/g [kg/m]; then
     per wheel Ms_j [kg] and 1/weigh_s [1/s] (0: off)."""
     t = np.zeros((2, NA_COLS))

@@ -4,7 +4,8 @@ Per signal the state is [s, ṡ] with F = [[1, dt], [0, 1]], H = [1, 0], Q filte
 discretised continuous white-acceleration model (``Q_continuous_white_noise``) of
 spectral density ``psd`` [unit²/s³] and R = noise² [unit²]: filterpy's
 ``KalmanFilter`` equations written out for the 2-state case and compiled
-(:func:`cv_kalman_step`), because filterpy's own object costs about 20 µs a step.
+(:func:`cv_kalman_step`): filterpy's own object costs more per step than the rest
+of the warning chain (docs/studies.md).
 :mod:`service.ttr` runs one on the LTR of each axle group and one on a_y.
 """
 

@@ -34,17 +34,15 @@ Two predictors, the first preferred:
   model-based prediction is unavailable: the estimate is flagged invalid, the
   state or a_y is not finite, or the propagation diverged.
 
-  Noise model: R = σ_L² with σ_L = 0.02 (the LTR accuracy target of the issue;
-  the SMO's LTR noise is below that); Q is the discretised continuous white
+  Noise model: R = σ_L² with σ_L = 0.02 (the LTR accuracy target; the SMO's LTR
+  noise is below that); Q is the discretised continuous white
   acceleration model (filterpy ``Q_continuous_white_noise``) with spectral density
   q = 0.005 s⁻³, which puts the steady-state filter bandwidth at
   (q/(R·dt))^¼ ≈ 5.9 rad/s ≈ 0.95 Hz at 100 Hz. That is the compromise between
-  following a j-turn (LTR 0 → 0.8 in about a second) and the noise of the rate:
-  on a true ramp with σ_L = 0.02 its error is about 0.017 s⁻¹ (the filter's own
-  σ, 0.034 s⁻¹, is larger because it allows for changes of the rate), so a flat
-  trace at |LTR| ≤ 0.5 stays far from a TTR inside the horizon, while a rise at
-  0.3 s⁻¹ is measured to about 6 %. At q = 0.01 (1.1 Hz) the rate error doubles
-  in relative terms for slow ramps; below 0.002 the filter lags a j-turn.
+  following a j-turn (LTR 0 → 0.8 in about a second) and the noise of the rate: a
+  flat noisy trace at |LTR| ≤ 0.5 stays far from a TTR inside the horizon while a
+  j-turn's rise is followed; a larger q doubles the rate error of slow ramps, a
+  smaller one lags a j-turn (docs/studies.md).
   The trend answers only for groups with |LTR_j| ≥ 0.3 (``trend_min_ltr``): on a
   rough road the LTR swings by ±0.1–0.2 at the body and wheel-hop frequencies and
   a constant-velocity filter reads every upswing as a trend (on ``straight-iso-c``
