@@ -682,9 +682,9 @@ def weighing_table(vehicle: Vehicle, gains: ObserverGains) -> np.ndarray:
     −2·ks_j·δ_j/g (the air-suspension weighing of trucks). The load transferred through
     the roll centre, (Ms_j·h_rc + mu_j·r_w)/T_j·a_y, is the one part of the lateral
     load transfer no sensor sees (the springs' part shows in the levels): with the
-    sprung mass off, it is off by as much (the mismatch table's sprung-mass rows). So its sprung part is scaled by
-    (Ms_j + ΔMs_j)/Ms_j. Rows: per wheel Ms_j·h_rc/T_j [kg], −2·ks_j/g [kg/m]; then
-    per wheel Ms_j [kg] and 1/weigh_s [1/s] (0: off)."""
+    sprung mass off, it is off by as much (the mismatch table's sprung-mass rows). So
+    its sprung part is scaled by (Ms_j + ΔMs_j)/Ms_j. Rows: per wheel Ms_j·h_rc/T_j
+    [kg], −2·ks_j/g [kg/m]; then per wheel Ms_j [kg] and 1/weigh_s [1/s] (0: off)."""
     t = np.zeros((2, NA_COLS))
     for j, ax in enumerate(vehicle.axles):
         for i in (2 * j, 2 * j + 1):
