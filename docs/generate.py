@@ -22,7 +22,6 @@ import argparse
 import datetime as dt
 import json
 import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -30,6 +29,9 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from sim.bench import machine as bench_machine
 
 DOCS = Path(__file__).resolve().parent
 TOP = DOCS.parent
@@ -48,9 +50,12 @@ BENCH_KEYS: dict[str, str] = {
     "ukf_step_us": "filterpy UKF baseline, same cycles, same run [µs]",
     "naive_step_us": "naive estimate, same cycles [µs]",
     "ukf_vs_observer": "UKF cost over SMO cost, same run [-]",
-    "ttr_update_us": "time-to-rollover stage, one cycle [µs]",
-    "pipeline_us": "the live Python chain: estimator + TTR + warning, one cycle [µs]",
-    "chain_cycle_us": "the whole live chain for one cycle, frames in to warning [µs]",
+    "decision_us": "what follows the estimator (TTR and warning), one cycle [µs]",
+    "pipeline_us": "the pipeline's step: estimator + TTR + warning, one cycle [µs]",
+    "chain_cycle_us": "the whole live chain, frames in to warning decided, one cycle, the TTR "
+    "model not run (goal ≤ 10) [µs]",
+    "ttr_model_cycle_us": "the same in the cycles that run the TTR model [µs]",
+    "ttr_model_share": "share of the ramp turn's cycles that run the TTR model [-]",
     "decode_frames_per_s": "live parser, one frame at a time, checks included [1/s]",
     "cantools_decode_frames_per_s": "plain cantools Message.decode, same frames [1/s]",
     "decode_vs_cantools": "live parser speed over cantools' [-]",
@@ -67,7 +72,12 @@ BENCH_KEYS: dict[str, str] = {
     "latency_ms_p50": "trigger frame's bus stamp to RolloverWarning sent, median [ms]",
     "latency_ms_p99": "the same, 99th percentile (goal ≤ 1 ms) [ms]",
     "latency_ms_p99_at_max_fps": "the same at the highest sustained rate [ms]",
-    "latency_ms_p99_contended": "the same with a CPU-bound process on every core [ms]",
+    "latency_ms_p99_contended": "the same with a CPU-bound process on every core, the loop at "
+    "the unit's nice -10 (goal ≤ 2 ms) [ms]",
+    "contended_scheduling": "what the loop ran under in that measurement",
+    "latency_ms_p99_contended_normal": "the same at nice 0 [ms]",
+    "latency_ms_p99_contended_fifo": "the same under SCHED_FIFO (not used: priority "
+    "inversion on the interpreter lock) [ms]",
     "processing_ms_p50": "the service's own share, frame taken to warning sent [ms]",
     "processing_ms_p99": "the same, 99th percentile [ms]",
     "service_rss_mb": "peak RSS of the service on replayed frames, recording (goal ≤ 150) [MB]",
@@ -89,20 +99,6 @@ BENCH_KEYS: dict[str, str] = {
 }
 """What the known keys of ``bench --json`` measure (CLI.md and sim/bench.py); any
 other key is listed too, without a description."""
-
-
-def machine() -> str:
-    """CPU model, core count and Python version of this machine (as sim.bench's)."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def commit() -> str | None:
@@ -144,7 +140,7 @@ def envelope(
     return {
         "command": shlex.join(["rollover", kind, "--json", *args]),
         "date": date,
-        "machine": output.get("machine") if kind == "bench" else machine(),
+        "machine": output.get("machine") if kind == "bench" else bench_machine(),
         "commit": rev or commit(),
         "elapsed_s": elapsed_s,
         "load_1min": load,
