@@ -74,6 +74,6 @@ def fresh_speed(speed: Any, inputs_fresh: Any) -> Any:
     holds the last value): a cycle's (inputs_fresh (5,)) or a block's (speed (n,),
     inputs_fresh (n, 5)); what the wheelbase preview integrates. A cycle's stays a
     float without numpy's machinery (the real-time loop)."""
-    if isinstance(speed, float):
-        return speed if inputs_fresh[SPEED_INPUT] else math.nan
+    if np.ndim(speed) == 0:
+        return float(speed) if inputs_fresh[SPEED_INPUT] else math.nan
     return np.where(np.asarray(inputs_fresh, bool)[:, SPEED_INPUT], speed, np.nan)

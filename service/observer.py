@@ -140,7 +140,7 @@ from service.model import (
     wheel_positions,
     wheel_rate,
 )
-from service.params import N_WHEELS, Vehicle
+from service.params import N_GROUPS, N_WHEELS, Vehicle
 from service.preview import (
     N_PREVIEW,
     PV_B,
@@ -905,15 +905,13 @@ N_ST = SID + -(-SID_SIZE // N_DOF)
 """Rows of the packed observer state (the last ones only the noise-aware form's: WM
 the slow mean level of each axle group, entries 0..2 [m], and in entry 3 whether it
 has started; from SID on the spring rate's identifier, :mod:`service.stiffness`)."""
-_QD, _QDD, _FN, _U, _LTR, _Q = (
-    slice(0, 8),
-    slice(8, 16),
-    slice(16, 22),
-    slice(22, 28),
-    slice(28, 31),
-    slice(31, 39),
-)
-N_OUT = 39
+OUT_QD, OUT_QDD, OUT_FN, OUT_U, OUT_LTR, OUT_Q = 0, 8, 16, 22, 28, 31
+"""Offsets of the packed estimate (N_OUT,) of a cycle: q̂̇, q̂̈ (8 each), F̂n, û (6 each),
+the LTR per axle group (3), q (8, the measurement in force)."""
+N_OUT = OUT_Q + N_DOF
+_QD, _QDD = slice(OUT_QD, OUT_QD + N_DOF), slice(OUT_QDD, OUT_QDD + N_DOF)
+_FN, _U = slice(OUT_FN, OUT_FN + N_WHEELS), slice(OUT_U, OUT_U + N_WHEELS)
+_LTR, _Q = slice(OUT_LTR, OUT_LTR + N_GROUPS), slice(OUT_Q, OUT_Q + N_DOF)
 
 
 @njit(cache=True)
@@ -973,15 +971,15 @@ def smo_step(
         )
         st[YP] = y_use
     for j in range(N_DOF):
-        out[j] = st[X2, j] + g[0, j] * st[S1, j]
-        out[8 + j] = f[j] + st[V2, j]
-    out[31:39] = st[YP]
+        out[OUT_QD + j] = st[X2, j] + g[0, j] * st[S1, j]
+        out[OUT_QDD + j] = f[j] + st[V2, j]
+    out[_Q] = st[YP]
     th = st[YP, ITH]
     # the centripetal a_y from the specific force (Measurement.lateral_acceleration)
     ay = centripetal_ay(am_use, th, sc[G])
     dft = np.empty(N_WHEELS)  # the road model's tyre forces at the end of the cycle
     _tyre_springs(st[YP], np.sin(th), st[UR], ay, road_bw > 0.0, w, dft)
-    veh = smo_outputs(st[YP], st[V2], dft, ay, w, out[16:22], out[22:28], out[28:31])
+    veh = smo_outputs(st[YP], st[V2], dft, ay, w, out[_FN], out[_U], out[_LTR])
     return veh, complete
 
 
@@ -1186,11 +1184,11 @@ def na_step(
         ay = centripetal_ay(am_use, st[X1, ITH], sc[G])
         _na_accel(st[X1], st[X2], st[UR], st[S1], ay, st[V2], w, sc, f, fn)
     for j in range(N_DOF):
-        out[j] = st[X2, j]
-        out[8 + j] = f[j]
-        out[31 + j] = st[YP, j]
+        out[OUT_QD + j] = st[X2, j]
+        out[OUT_QDD + j] = f[j]
+        out[OUT_Q + j] = st[YP, j]
     for i in range(N_WHEELS):
-        out[22 + i] = st[UR, i]
+        out[OUT_U + i] = st[UR, i]
     return ltr_into(fn, out[_LTR]), complete
 
 

@@ -28,7 +28,14 @@ from service.jit import all_finite, as_vector
 from service.model import ITH, N_DOF, centripetal_ay
 from service.observer import (
     FAILED_DIVERGED,
+    FAILED_DT,
     N_OUT,
+    OUT_FN,
+    OUT_LTR,
+    OUT_Q,
+    OUT_QD,
+    OUT_QDD,
+    OUT_U,
     X1,
     SlidingModeObserver,
     failure_message,
@@ -36,7 +43,7 @@ from service.observer import (
     observer_reset,
 )
 from service.params import N_GROUPS, N_WHEELS, Vehicle
-from service.ttr import SOURCE_NONE, TtrPredictor, ttr_reset, ttr_update
+from service.ttr import TtrPredictor, ttr_reset, ttr_update
 from service.warning import (
     WS_LEVEL,
     WarningEvent,
@@ -58,12 +65,9 @@ PS_MISSING_RUN, PS_DIVERGENCES = range(2)
 """Fields of the pipeline's own state (N_PS,) float64: cycles in a row with a measured
 signal missing (NaN in q or the IMU's a_y), cycles whose estimator step failed."""
 N_PS = 2
-OUT_QD, OUT_QDD, OUT_FN, OUT_U, OUT_LTR, OUT_Q = 0, 8, 16, 22, 28, 31
-"""Offsets of the packed estimate (N_OUT,) the observer writes: q̂̇, q̂̈ (8), F̂n (6),
-û (6), LTR per group (3), q (8)."""
-FLAG_BAD_DT, FLAG_DIVERGED, FLAG_TTR_DIVERGED = 1, 2, 4
-""":func:`run_block`'s per-cycle flags: the observer's failures (FAILED_*), the model
-TTR's divergence."""
+FLAG_TTR_DIVERGED = 4
+""":func:`run_block`'s per-cycle flag of the model TTR's divergence, beside the
+observer's failures (FAILED_DT, FAILED_DIVERGED: bits 1 and 2)."""
 KIND_STEP, KIND_SILENT, KIND_RESTART = 0, 1, 2
 """What a row of :meth:`RolloverPipeline.run` is: a cycle (:meth:`~RolloverPipeline.step`),
 a silent cycle (:meth:`~RolloverPipeline.silent`: no cycle for the service's silence
@@ -262,7 +266,7 @@ def run_block(
     observer's (st … oc: ``SlidingModeObserver.arrays``, ``.settings``), the pipeline's
     ps, then :func:`decide`'s and p0 (``TtrPredictor.p0``). Out (n rows): est (n, N_OUT)
     the packed estimate, veh the vehicle LTR, valid, ttr [s] (NaN: none), level, axle,
-    flags (FLAG_*), div_x1 (n, 8) q̂ at a divergence (other rows untouched).
+    flags (FAILED_* | FLAG_TTR_DIVERGED), div_x1 (n, 8) q̂ at a divergence (other rows untouched).
     """
     for k in range(t.shape[0]):
         yk, row = q[k], est[k]
@@ -360,7 +364,7 @@ class RolloverPipeline:
         self.estimator.reset()
         ttr = self.ttr
         decision_reset(self.state, *ttr.arrays[:7], ttr.p0, self.warning.state)
-        ttr.source = SOURCE_NONE
+        ttr.forget_source()
 
     def _failed(self, t: float, why: str) -> None:
         """Log an estimator failure at t [s], rate-limited."""
@@ -376,12 +380,11 @@ class RolloverPipeline:
     def silent(self, t: float) -> CycleResult:
         """A silent cycle at t [s] (:func:`silent_decision`): no estimate, no warning (the
         sensor-fault state), nothing stepped; its warning event, if the level drops."""
-        prev = self.warning.level
         out = np.empty(N_OUT)
         axle = silent_decision(t, self.warning.state, self.warning.settings, out)
         est = Estimate.invalid(Measurement(t, out[OUT_Q : OUT_Q + N_DOF], math.nan))
         nan3 = out[OUT_LTR : OUT_LTR + N_GROUPS]
-        return CycleResult(est, None, self.warning.state_of(t, prev, nan3, None, axle, math.nan))
+        return CycleResult(est, None, self.warning.state_of(t, nan3, None, axle, math.nan))
 
     def step(self, m: Measurement, dt: float) -> CycleResult:
         """One sensor cycle of length dt [s] (:attr:`service.cycle.Cycle.dt`)."""
@@ -402,7 +405,6 @@ class RolloverPipeline:
                 out[OUT_LTR : OUT_LTR + N_GROUPS], math.nan, out[OUT_U : OUT_U + N_WHEELS], False,
             )  # fmt: skip
         t1 = time.perf_counter()
-        prev = self.warning.level
         ltr = as_vector(est.ltr_axles, N_GROUPS)
         est.valid, ttr, axle, ran, ttr_diverged = decide(
             m.t, as_vector(m.q, N_DOF), m.ay_meas, dt,
@@ -414,7 +416,7 @@ class RolloverPipeline:
         t2 = time.perf_counter()
         self.ttr.noted(m.t, ran, ttr_diverged, t2 - t1)
         ttr_out = ttr if math.isfinite(ttr) else None
-        state = self.warning.state_of(m.t, prev, ltr, ttr_out, axle, est.ltr_vehicle)
+        state = self.warning.state_of(m.t, ltr, ttr_out, axle, est.ltr_vehicle)
         busy = self.busy_s
         busy["estimator"] += t1 - t0
         busy["decision"] += time.perf_counter() - t1
@@ -472,12 +474,13 @@ class RolloverPipeline:
         )  # fmt: skip
         for i in np.flatnonzero(flags).tolist():  # the logs step writes, rate-limited
             ti, f = float(t[i]), int(flags[i])
-            failed = f & (FLAG_BAD_DT | FLAG_DIVERGED)
+            failed = f & (FAILED_DT | FAILED_DIVERGED)
             if failed:
                 self._failed(ti, failure_message(failed, ti, float(dt[i]), div_x1[i]))
             if f & FLAG_TTR_DIVERGED:
                 self.ttr.diverged_at(ti)
-        self.cycles += n
+        self.cycles += int(np.count_nonzero(kind != KIND_SILENT))
+        self.warning.reported = self.warning.level  # the rows carry the block's levels
         self.busy_s["block"] = self.busy_s.get("block", 0.0) + time.perf_counter() - t0
         return PipelineArrays(
             q=est[:, OUT_Q : OUT_Q + N_DOF],
@@ -491,7 +494,7 @@ class RolloverPipeline:
             ttr=ttr,
             level=level,
             axle=axle,
-            diverged=(flags & (FLAG_BAD_DT | FLAG_DIVERGED)) != 0,
+            diverged=(flags & (FAILED_DT | FAILED_DIVERGED)) != 0,
         )
 
     def cost_us(self) -> dict[str, float]:

@@ -24,11 +24,9 @@ interrupt threads (50)."""
 POLICIES = ("normal", "nice", "fifo")
 """What :func:`apply` can set: the default policy, :data:`UNIT_NICE`, SCHED_FIFO."""
 _NAMES = {
-    os.SCHED_OTHER: "SCHED_OTHER",
-    os.SCHED_FIFO: "SCHED_FIFO",
-    os.SCHED_RR: "SCHED_RR",
-    os.SCHED_BATCH: "SCHED_BATCH",
-    os.SCHED_IDLE: "SCHED_IDLE",
+    getattr(os, name): name
+    for name in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+    if hasattr(os, name)
 }
 
 
@@ -43,16 +41,18 @@ def policy_name() -> str:
 
 
 def apply(policy: str) -> str | None:
-    """Put the calling thread (and the threads it starts afterwards) under ``policy``
-    (one of :data:`POLICIES`); None when done, else why not (raising the priority needs
-    CAP_SYS_NICE or an RLIMIT_NICE / RLIMIT_RTPRIO)."""
+    """Put the calling thread, and the threads it starts afterwards (they inherit it, as
+    every thread of the unit's process gets the unit's setting), under ``policy`` (one
+    of :data:`POLICIES`; "normal" undoes the others); None when done, else why not
+    (raising the priority needs CAP_SYS_NICE or an RLIMIT_NICE / RLIMIT_RTPRIO)."""
+    if policy not in POLICIES:
+        raise ValueError(f"unknown scheduling policy {policy!r} (known: {POLICIES})")
     try:
         if policy == "fifo":
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
-        elif policy == "nice":
-            os.setpriority(os.PRIO_PROCESS, 0, UNIT_NICE)
-        elif policy != "normal":
-            raise ValueError(f"unknown scheduling policy {policy!r} (known: {POLICIES})")
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            os.setpriority(os.PRIO_PROCESS, 0, UNIT_NICE if policy == "nice" else 0)
     except OSError as exc:
         return f"{policy} refused: {exc.strerror}"
     return None

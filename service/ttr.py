@@ -96,6 +96,7 @@ from service.jit import all_finite, as_vector
 from service.model import (
     FC,
     GEO,
+    ITH,
     KT,
     N_DOF,
     S,
@@ -416,7 +417,7 @@ def held_road(
         return True
     if not all_finite(fn):
         return False
-    sth = np.sin(q[N_DOF - 1])
+    sth = np.sin(q[ITH])
     for i in range(N_WHEELS):
         zw = wheel_height(w, i, q, sth)
         out[i] = zw + (fn[i] - w[i, FC] - w[i, S] * w[i, GEO] * ay) / w[i, KT]
@@ -573,9 +574,8 @@ class TtrPredictor:
         """The state (fields TT_*), updated in place by :func:`ttr_update`."""
         ttr_reset(self.state, *self.arrays[1:7], self.p0)
         self.source = SOURCE_NONE
-        self.ran = RAN_NONE
-        self.ran = RAN_NONE
-        """What answered the last cycle (RAN_*: RAN_MODEL_RUN when the model ran)."""
+        self.model_ran = False
+        """The last cycle propagated the model (whether or not it diverged)."""
         self.model_us = math.nan
         self._warned_t = -math.inf
 
@@ -625,8 +625,12 @@ class TtrPredictor:
     def reset(self) -> None:
         """Forget the filters and the last model prediction."""
         ttr_reset(self.state, *self.arrays[1:7], self.p0)
+        self.forget_source()
+
+    def forget_source(self) -> None:
+        """No cycle answered yet (after a reset)."""
         self.source = SOURCE_NONE
-        self.ran = RAN_NONE
+        self.model_ran = False
 
     def extrapolation_rate(self, ay: float) -> float:
         """The a_y rate [m/s³] used for the prediction: zero unless |a_y| is rising."""
@@ -689,8 +693,8 @@ class TtrPredictor:
         returns; busy_s: the wall time of the call [s]): ``source``, ``model_us`` and the
         divergence warning (rate-limited)."""
         self.source = SOURCES[ran]
-        self.ran = ran
-        if ran == RAN_MODEL_RUN:
+        self.model_ran = ran == RAN_MODEL_RUN or diverged
+        if self.model_ran:
             self.model_us = busy_s * 1e6
         if diverged:
             self.diverged_at(t)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from service.estimator import Estimate, Measurement
-from service.model import model_arrays
+from service.model import ITH, model_arrays
 from service.params import load_vehicle
 from service.pipeline import RolloverPipeline
 from service.roadstats import RoadStats
@@ -16,8 +16,10 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) every kernel the service runs, before the
     first cycle needs it: the pipeline's stages on a quiet measurement, then the TTR's
     model propagation on an estimate near rollover, which a quiet drive never reaches
-    (compiled mid-drive, it once cost the HIL guest the warning), and the road
-    statistics' compiled Sayers loop."""
+    (compiled mid-drive, it once cost the HIL guest the warning), the road statistics'
+    compiled Sayers loop, and the rules of rare cycles: a silent one, a reset (the
+    frames' clock stepped back), a diverged observer and a cycle of no length (each
+    compiled in the loop would stall it for about a second on a cold cache)."""
     vehicle = load_vehicle()
     pipe = RolloverPipeline(vehicle)
     for k in range(3):
@@ -42,3 +44,12 @@ def warm_up() -> None:
     # the warning's entry confirmation (a valid estimate); the frame rules (time gate,
     # plausibility, the estimator's time) run as plain Python live (service.jit)
     pipe.warning.update(0.04, np.full(3, 0.8), None, True)
+    pipe.silent(0.05)
+    pipe.reset()
+    insane = np.zeros(8)
+    insane[ITH] = 2.0  # beyond Q_BOUNDS: the observer diverges, the pipeline resets it
+    for m, dt in ((Measurement(0.06, np.zeros(8), 0.0, 20.0, True), 0.01),) * 2 + (
+        (Measurement(0.08, insane, 0.0, 20.0, True), 0.01),
+        (Measurement(0.09, np.zeros(8), 0.0, 20.0, True), 0.0),
+    ):
+        pipe.step(m, dt)

@@ -264,7 +264,8 @@ class WarningState:
     [-]; ltr_vehicle: the vehicle LTR passed in [-] (reported, not used); ttr [s]
     or None; axle: critical axle group (0 steer, 1 drive, 2 trailer, 3 none);
     sensor_fault: the estimate was invalid, the warning is suppressed; changed:
-    the level differs from the previous cycle's.
+    the level differs from the last one reported (the previous cycle's, or the level
+    before a reset).
     """
 
     t: float
@@ -405,6 +406,10 @@ class WarningStateMachine:
         self.state = np.empty(N_WS)
         """The state (fields WS_*), updated in place by :func:`warning_update`."""
         warning_reset(self.state)
+        self.reported = WarningLevel.NONE
+        """The level of the last state handed out: a change against it is an event, so a
+        reset (the frames' clock stepped back) that dropped the level shows at the next
+        cycle."""
 
     @classmethod
     def from_vehicle(
@@ -424,7 +429,8 @@ class WarningStateMachine:
         return bool(self.state[WS_FAULT])
 
     def reset(self) -> None:
-        """Back to level None, no hold running (no event is emitted)."""
+        """Back to level None, no hold running (no event now: the next state reports the
+        drop)."""
         warning_reset(self.state)
 
     def update(
@@ -443,25 +449,24 @@ class WarningStateMachine:
         estimate can be trusted; ltr_vehicle: the vehicle LTR [-], passed through
         to the state for reporting.
         """
-        prev = self.level
         la = np.asarray(ltr_axles, float).reshape(N_GROUPS)
         tt = math.inf if ttr is None else ttr
         axle = warning_update(t, la, tt, valid, self.state, self.settings)
-        return self.state_of(t, prev, la, ttr, axle, ltr_vehicle)
+        return self.state_of(t, la, ttr, axle, ltr_vehicle)
 
     def state_of(
         self,
         t: float,
-        prev: WarningLevel,
         ltr_axles: np.ndarray,
         ttr: float | None,
         axle: int,
         ltr_vehicle: float,
     ) -> WarningState:
         """The :class:`WarningState` of a cycle that :func:`warning_update` has just run
-        (prev: the level before it; axle: its return), and its event passed to
-        ``on_event``."""
+        (axle: its return), and its event (a level other than the last one reported)
+        passed to ``on_event``."""
         level = self.level
+        prev, self.reported = self.reported, level
         ttr_out = None if ttr is None or not math.isfinite(ttr) else max(0.0, float(ttr))
         state = WarningState(
             t=t,

@@ -38,7 +38,6 @@ from service.pipeline import RolloverPipeline
 from service.replay import Replay
 from service.runtime import ServiceConfig
 from service.topics import TOPICS
-from service.ttr import RAN_MODEL_RUN
 from sim.can_bench import bench_decode
 from sim.offline import simulate_scenario, write_drive
 from sim.scenarios import get_scenario
@@ -134,7 +133,7 @@ def bench_chain(quick: bool = False) -> dict[str, float]:
         t0 = time.perf_counter()
         for _ in replay.cycles(frames[: len(frames) // 10] if warm_up else frames):
             elapsed = time.perf_counter() - t0
-            (model if ttr.ran == RAN_MODEL_RUN else plain).append(elapsed * 1e6)
+            (model if ttr.model_ran else plain).append(elapsed * 1e6)
             t0 = time.perf_counter()
     return {
         "chain_cycle_us": statistics.median(plain),

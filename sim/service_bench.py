@@ -18,10 +18,12 @@ The service runs its own loop in a second thread (:meth:`RolloverService.poll`).
   taken from the bus → the warning frame handed to it (``perf_counter``); the rest is
   the virtual bus and the other thread holding the interpreter lock.
 * ``latency_ms_p99_contended``: ``latency_ms_p99`` with a CPU-bound process on every
-  core (a gateway also runs telematics), the service's loop thread at the unit's
-  ``Nice=`` (``contended_scheduling`` says what it got);
+  core (a gateway also runs telematics), the bench process at the unit's ``Nice=``;
   ``latency_ms_p99_contended_normal`` and ``_fifo``: the same at nice 0 and under
-  SCHED_FIFO (:mod:`service.scheduling` says why the unit does not use it).
+  SCHED_FIFO (:mod:`service.scheduling` says why the unit does not use it); None where
+  the policy was refused; ``contended_scheduling``: what each run's loop ran under. The
+  sender shares the process (and the interpreter lock) with the service here, which a
+  truck's kernel socket does not: an upper bound.
 * ``service_rss_mb``: the peak resident memory (VmHWM) of a separate process that
   runs the service for a few seconds on replayed frames (imports, compiled kernels,
   drive log writer included; no simulator loaded).
@@ -41,7 +43,7 @@ from typing import Any
 import can
 
 from service.params import load_vehicle
-from service.scheduling import POLICIES
+from service.scheduling import POLICIES, apply
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 from sim.service_load import run_load, slots
@@ -109,24 +111,33 @@ def bench_service(quick: bool = False) -> dict[str, Any]:
         "latency_ms_p99_at_max_fps": next((r["p99"] for r in runs if r["fps"] == best), None),
         "service_rss_mb": rss,
         "latency_ms_p99_contended": contended["nice"][0],
-        "contended_scheduling": contended["nice"][1],
         "latency_ms_p99_contended_normal": contended["normal"][0],
         "latency_ms_p99_contended_fifo": contended["fifo"][0],
+        "contended_scheduling": "; ".join(f"{k}: {v[1]}" for k, v in contended.items()),
     }
 
 
-def _contended(ladder_slots: list[list[tuple[int, bytes]]], policy: str) -> tuple[float, str]:
-    """latency_ms_p99 at the nominal load with a CPU-bound process on every core, the
-    service's loop thread under ``policy`` (:func:`service.scheduling.apply`). Returns the
-    p99 [ms] and what the loop ran under (or why not the policy)."""
+def _contended(
+    ladder_slots: list[list[tuple[int, bytes]]], policy: str
+) -> tuple[float | None, str]:
+    """latency_ms_p99 at the nominal load with a CPU-bound process on every core this
+    process may use, the bench process under ``policy`` (:func:`service.scheduling.apply`
+    before the service's thread starts: it and the sender inherit it, as every thread
+    of the unit's process gets the unit's setting). Returns the p99 [ms] (None when the
+    policy was refused) and what the loop ran under, with the cycles it lost."""
     hogs = [
         subprocess.Popen([sys.executable, "-c", "while True: pass"])
-        for _ in range(os.cpu_count() or 1)
+        for _ in range(len(os.sched_getaffinity(0)))
     ]
     try:
-        r = run_load(ladder_slots, 0, None, policy=policy)
+        refused = apply(policy)
+        if refused is not None:
+            return None, refused
+        r = run_load(ladder_slots, 0, None)
     finally:
+        apply("normal")
         for hog in hogs:
             hog.kill()
             hog.wait()
-    return r["p99"], r["policy"]
+    lost = r["incomplete"] + r["backlog"] + r["late_slots"]
+    return r["p99"], r["policy"] + (f" ({lost} cycles incomplete, late or left)" if lost else "")

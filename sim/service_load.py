@@ -19,7 +19,7 @@ import can
 from service.params import load_vehicle
 from service.recorder import Recorder
 from service.runtime import RolloverService
-from service.scheduling import apply, policy_name
+from service.scheduling import policy_name
 
 FOREIGN_ID = 0x18FEEE00
 """A foreign J1939 frame (engine temperature, PGN 65262) the service filters out."""
@@ -37,16 +37,9 @@ def slots(frames: list[tuple[float, int, bytes]]) -> list[list[tuple[int, bytes]
     return slots
 
 
-def run_load(
-    slots: list[list[tuple[int, bytes]]],
-    total_fps: float,
-    record: Path | None,
-    *,
-    policy: str = "normal",
-) -> dict:
-    """One run of the service under ``total_fps`` [frames/s]; its figures. policy: the
-    scheduling of the service's loop thread (:func:`service.scheduling.apply`; the
-    sender stays normal); ``policy`` in the figures says what the loop got."""
+def run_load(slots: list[list[tuple[int, bytes]]], total_fps: float, record: Path | None) -> dict:
+    """One run of the service under ``total_fps`` [frames/s]; its figures (``policy``:
+    the scheduling the service's loop thread ran under, inherited from the caller)."""
     from service.runtime import open_link
 
     channel = f"bench-{os.getpid()}-{total_fps}-{time.monotonic_ns()}"
@@ -58,8 +51,7 @@ def run_load(
     got: list[str] = []
 
     def loop() -> None:
-        refused = apply(policy)
-        got.append(policy_name() if refused is None else f"{policy_name()} ({refused})")
+        got.append(policy_name())
         service.run(stop)
 
     thread = threading.Thread(target=loop, name="service")

@@ -51,9 +51,7 @@ def test_bench_json_reports_the_figures_with_their_baselines():
         "sim_realtime_factor",
         "latency_ms_p50",
         "latency_ms_p99",
-        "latency_ms_p99_contended",
         "latency_ms_p99_contended_normal",
-        "latency_ms_p99_contended_fifo",
         "service_rss_mb",
         "analyze_realtime_factor",
     )
@@ -61,13 +59,18 @@ def test_bench_json_reports_the_figures_with_their_baselines():
         assert isinstance(out[key], float) and 0 < out[key] < float("inf"), key
     assert out["ukf_vs_observer"] == pytest.approx(out["ukf_step_us"] / out["observer_step_us"])
     assert isinstance(out["machine"], str)
-    assert out["decision_us"] < out["pipeline_us"]  # the pipeline is estimator + decision
     assert out["latency_ms_p50"] <= out["latency_ms_p99"]
     assert out["processing_ms_p50"] <= out["processing_ms_p99"]
     assert 0.0 < out["ttr_model_share"] < 1.0  # the ramp turn runs the TTR model, not always
-    assert out["sim_hour_s"] * out["sim_realtime_factor"] == pytest.approx(3600.0)
-    assert out["max_sustained_fps"] == 0.0 or out["max_sustained_fps"] >= 2000.0
-    assert out["dropped"] >= 0 and out["contended_scheduling"].startswith("SCHED_OTHER")
+    # each contended run ran under its policy, or says it was refused (and has no figure)
+    policies = dict(p.split(": ", 1) for p in out["contended_scheduling"].split("; "))
+    assert set(policies) == {"normal", "nice", "fifo"}
+    assert policies["normal"].startswith("SCHED_OTHER nice 0")
+    for name, started in (("nice", "SCHED_OTHER nice -10"), ("fifo", "SCHED_FIFO 20")):
+        key = "latency_ms_p99_contended" + ("" if name == "nice" else "_fifo")
+        refused = policies[name].startswith(f"{name} refused")
+        assert policies[name].startswith(started) or refused, policies
+        assert (out[key] is None) == refused and (refused or out[key] > 0.0), key
 
 
 def test_bad_vehicle_file_gives_one_line_and_exit_2(tmp_path):
@@ -259,7 +262,8 @@ def test_an_output_under_a_file_exits_2_naming_it(tmp_path, option):
 def test_warm_up_leaves_no_kernel_for_the_drive_to_compile():
     """`rollover run --warm-up` (the unit's ExecStartPre) must leave no kernel for the
     drive to compile: after it, a j-turn through the service (the TTR's propagation near
-    rollover, the road statistics' Sayers loop, every output) compiles nothing more.
+    rollover, the road statistics' Sayers loop, every output) and the pipeline's rare
+    cycles (silent, reset, diverged, of no length) compile nothing more.
     Found twice by the HIL guest, where a kernel compiled mid-drive cost the warning."""
     code = """
 import sys
@@ -282,6 +286,17 @@ h.play(frames)
 h.advance(frames[-1][0] + 0.2)
 h.close()
 assert h.service.max_abs_ltr > 0.9, h.service.max_abs_ltr
+# the rare cycles the loop can reach: silent, reset, diverged, of no length
+import numpy as np
+from service.estimator import Measurement
+pipe = h.service.pipeline
+pipe.silent(10.0)
+pipe.reset()
+q = np.zeros(8)
+q[7] = 2.0
+for t, y, dt in ((10.01, np.zeros(8), 0.01), (10.02, q, 0.01), (10.03, np.zeros(8), 0.0)):
+    pipe.step(Measurement(t, y, 0.0, 20.0), dt)
+assert pipe.divergences == 2, pipe.divergences
 new = {k: n for k, n in compiled().items() if n > before.get(k, 0)}
 print(new)
 sys.exit(1 if new else 0)

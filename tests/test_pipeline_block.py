@@ -22,7 +22,15 @@ from service.errors import EstimationError
 from service.estimator import Measurement
 from service.inputs import fresh_speed
 from service.observer import ObserverGains
-from service.pipeline import MISSING_CYCLES, CycleResult, PipelineArrays, RolloverPipeline
+from service.pipeline import (
+    KIND_RESTART,
+    KIND_SILENT,
+    KIND_STEP,
+    MISSING_CYCLES,
+    CycleResult,
+    PipelineArrays,
+    RolloverPipeline,
+)
 from service.replay import Replay
 from service.runtime import ServiceConfig
 from service.ttr import TtrConfig, warning_horizon_s
@@ -366,3 +374,34 @@ def test_an_aged_ttr_keeps_the_full_horizon(vehicle):
     it: the horizon stays the configured one."""
     cfg = replace(TtrConfig.from_vehicle(vehicle), model_every=2)
     assert warning_horizon_s(cfg, WarningConfig.from_vehicle(vehicle)) == cfg.horizon_s
+
+
+def test_silent_and_restart_rows_are_the_pipelines_silent_cycles_and_resets(vehicle, drives):
+    """A block with silent rows (no cycle for the silence time) and restart rows (the
+    frames' clock stepped back) equals silent(), reset() and step() one at a time; the
+    warning's drop at a reset is reported by the next cycle, as after a silence."""
+    cycles = drives["double-lane-change"][0]
+    n = cycles.t.size
+    kind = np.full(n, KIND_STEP, np.int8)
+    kind[[400, 401, 700]] = KIND_SILENT  # in the first Critical phase, and later
+    kind[[820, 1200]] = KIND_RESTART  # in the second
+    pipe = RolloverPipeline(vehicle)
+    results = []
+    for (m, dt), k in zip(cycles.measurements(), kind.tolist(), strict=True):
+        if k == KIND_SILENT:
+            results.append(pipe.silent(m.t))
+            continue
+        if k == KIND_RESTART:
+            pipe.reset()
+        results.append(pipe.step(m, dt))
+    want = expected(results)
+    assert want.level[399] == 3 and want.level[400] == 0 and results[400].warning.changed
+    assert not results[401].warning.changed  # one event for the silence
+    # the reset drops the level; the next cycle (invalid: the observer starts over)
+    # reports it
+    assert want.level[819] == 3 and want.level[820] == 0 and results[820].warning.changed
+    assert not want.valid[820:830].any()
+    fast = RolloverPipeline(vehicle)
+    got = fast.run(*cycles.args(), kind=kind)
+    assert_same(got, want)
+    assert fast.cycles == pipe.cycles == n - 3
