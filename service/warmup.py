@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 
 from service.estimator import Estimate, Measurement
-from service.model import ITH, model_arrays
+from service.model import N_DOF, model_arrays
+from service.observer import N_OUT
 from service.params import load_vehicle
-from service.pipeline import RolloverPipeline
+from service.pipeline import N_PS, RolloverPipeline, failed_estimate
 from service.roadstats import RoadStats
 
 
@@ -18,8 +19,8 @@ def warm_up() -> None:
     model propagation on an estimate near rollover, which a quiet drive never reaches
     (compiled mid-drive, it once cost the HIL guest the warning), the road statistics'
     compiled Sayers loop, and the rules of rare cycles: a silent one, a reset (the
-    frames' clock stepped back), a diverged observer and a cycle of no length (each
-    compiled in the loop would stall it for about a second on a cold cache)."""
+    frames' clock stepped back) and a failed estimator step (each compiled in the loop
+    would stall it for about a second on a cold cache)."""
     vehicle = load_vehicle()
     pipe = RolloverPipeline(vehicle)
     for k in range(3):
@@ -46,10 +47,5 @@ def warm_up() -> None:
     pipe.warning.update(0.04, np.full(3, 0.8), None, True)
     pipe.silent(0.05)
     pipe.reset()
-    insane = np.zeros(8)
-    insane[ITH] = 2.0  # beyond Q_BOUNDS: the observer diverges, the pipeline resets it
-    for m, dt in ((Measurement(0.06, np.zeros(8), 0.0, 20.0, True), 0.01),) * 2 + (
-        (Measurement(0.08, insane, 0.0, 20.0, True), 0.01),
-        (Measurement(0.09, np.zeros(8), 0.0, 20.0, True), 0.0),
-    ):
-        pipe.step(m, dt)
+    # a failed estimator step's rule, on scratch state (a real failure would be logged)
+    failed_estimate(np.zeros(N_PS), np.zeros(N_DOF), np.empty(N_OUT))
