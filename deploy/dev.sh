@@ -2,6 +2,7 @@
 # Set up (once) and run the project on a fresh Debian/Ubuntu machine.
 #   deploy/dev.sh demo [ARGS]   the main job (rollover demo, or any subcommand: deploy/dev.sh sim ...)
 #   deploy/dev.sh test          the whole test suite (ruff + lint-imports + pytest)
+#   deploy/dev.sh test-fast     the same without the tests marked slow (the loop while developing)
 # The virtual environment lives in .venv next to this checkout; it is reused
 # when pyproject.toml has not changed since it was made.
 set -euo pipefail
@@ -42,6 +43,11 @@ case "$cmd" in
         "$venv/bin/ruff" check service sim tests docs
         "$venv/bin/lint-imports" --no-cache  # the layers of pyproject.toml [tool.importlinter]
         exec "$venv/bin/python" -m pytest -q "$@"
+        ;;
+    test-fast)
+        "$venv/bin/ruff" check service sim tests docs
+        "$venv/bin/lint-imports" --no-cache
+        exec "$venv/bin/python" -m pytest -q -m "not slow" "$@"
         ;;
     demo)
         exec "$venv/bin/rollover" demo "$@"

@@ -31,6 +31,7 @@ def test_params_json_has_the_contract_keys():
     assert len(out["derived"]["hop_hz"]) == 3
 
 
+@pytest.mark.slow
 def test_bench_json_reports_the_figures_with_their_baselines():
     """Figures are reported, not held to a speed: each is there and a real number, and
     they satisfy what must hold on any machine (orders of percentiles, sums of stages,
@@ -143,6 +144,7 @@ def test_sim_writes_truth(tmp_path):
     assert sum(m["fn"]) == pytest.approx(40000 * 9.81, rel=0.05)
 
 
+@pytest.mark.slow
 def test_config_file_supplies_options_and_cli_wins(tmp_path):
     cfg = tmp_path / "run.toml"
     cfg.write_text(f'scenario = "pothole"\nduration = 2.0\nout = "{tmp_path / "a.mcap"}"\n')
@@ -214,6 +216,7 @@ def test_a_config_file_that_is_not_utf8_exits_2(tmp_path, capsys):
     assert "not UTF-8" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_demo_runs_simulator_and_service_and_reports(tmp_path):
     """`rollover demo` on the virtual bus: the j-turn warns Critical before the
     simulated lift-off; the JSON has CLI.md's keys; both drive logs are finished."""

@@ -99,6 +99,7 @@ def test_mismatched_parameters(vehicle):
     assert mismatched(vehicle, h_cg=0.85).h_cg == pytest.approx(0.85 * vehicle.h_cg)
 
 
+@pytest.mark.slow
 def test_eval_cli_json_contract():
     r = subprocess.run(
         [
@@ -152,6 +153,7 @@ def test_eval_cli_json_contract():
     assert bad.returncode == 2 and "unknown estimator 'kalman'" in bad.stderr
 
 
+@pytest.mark.slow
 def test_eval_runs_the_vehicle_file_it_is_given(tmp_path):
     """``--vehicle``: the parameter file in force, its observer form included (the
     noise-aware form on crossfall: 2.2 % against the model form's 3.8 %), for the

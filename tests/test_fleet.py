@@ -48,6 +48,7 @@ def _skipped(fleet: object) -> list[str]:
     return [Path(s["input"]).name for s in fleet.skipped]  # type: ignore[attr-defined]
 
 
+@pytest.mark.slow
 def test_dask_cluster_gives_the_pools_fleet_summary(
     drives: list[Path], junk: list[Path], vehicle: Vehicle
 ) -> None:
@@ -91,6 +92,7 @@ def _analyze(*args: Path | str) -> subprocess.CompletedProcess[str]:
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_junk_file_is_skipped_counted_and_named_not_the_end_of_the_fleet(
     drives: list[Path], junk: list[Path], workers: int

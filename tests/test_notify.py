@@ -176,6 +176,7 @@ def _messages_until(sock: socket.socket, done, deadline_s: float) -> list[str]: 
     return got
 
 
+@pytest.mark.slow
 def test_ready_and_watchdog_with_silent_sensors(path_socket: tuple[str, socket.socket]) -> None:
     """`rollover run` on a virtual bus where no sensor ever sends: READY once the bus is
     open and the address claimed (not after a first sensor cycle that never comes, which

@@ -185,6 +185,7 @@ def test_a_second_sender_is_foreign_and_counted(frames, vehicle):
     assert top == 0 and chain.stats.other_sender == 50
 
 
+@pytest.mark.slow
 def test_analyze_gives_no_warning_for_one_edited_frame(frames, tmp_path):
     """The issue's reproduction: a candump with one VDC2 frame at a_y 4 m/s², then
     ``analyze --json``."""

@@ -147,6 +147,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     hil = [i for i in items if _is_hil(i)]
     if not hil:
         return
+    for item in hil:  # a qemu guest boots: `-m "not slow"` leaves the suite out
+        item.add_marker(pytest.mark.slow)
     mode, reason = hil_mode(config)
     if mode == "skip":
         for item in hil:
@@ -436,3 +438,4 @@ def offline_logs(tmp_path_factory: pytest.TempPathFactory, warm: float) -> dict[
         assert main(argv) == 0, f"rollover sim --scenario {name} failed"
         logs[name] = path
     return logs
+
