@@ -31,7 +31,14 @@ def test_link_down_degrades_rebuilds_the_bus_and_warning_resumes(
     finally:
         _ip(IFACE, "up")
     t_up = time.time()
-    time.sleep(0.5)
+    # the second drive only once the service has its bus back (however long the rebuild
+    # takes on a busy host): frames sent before that are lost, not the point here
+    wait_for(
+        "the service rebuilds its bus",
+        lambda: "CAN bus rebuilt" in rig.service.stderr(),
+        30.0 * SLOW,
+        [rig.service],
+    )
     second = play(spawn, offline_logs["j-turn"], "canplayer-after")
     assert second.wait(30.0 + 2.0 * play_for(offline_logs["j-turn"])) == 0, second.describe()
     time.sleep(1.0)
