@@ -143,7 +143,7 @@ class Estimator(Protocol):
 
 
 ESTIMATORS: dict[str, tuple[str, str]] = {
-    "smo": ("service.observer", "SlidingModeObserver"),
+    "smo": ("service.observer.cycle", "SlidingModeObserver"),
     "ukf": ("service.ukf", "UkfEstimator"),
     "naive": ("service.naive", "NaiveEstimator"),
 }

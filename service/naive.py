@@ -33,7 +33,7 @@ from numba import njit
 from service.errors import EstimationError
 from service.estimator import MOTION_INPUTS, Estimate, Measurement, gap_rule
 from service.model import ARB, CS_BOUND, FC, GEO, KS, N_DOF, PARTNER, S, ltr_into, model_arrays
-from service.observer import ObserverGains
+from service.observer.gains import ObserverGains
 from service.params import N_WHEELS, Vehicle
 
 DEFAULT_TAU_S = 0.005

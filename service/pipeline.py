@@ -3,7 +3,7 @@
 One object, one call per closed sensor cycle (:class:`service.cycle.Cycle`: its
 measurement and dt); the onboard service, ``eval`` and ``analyze`` all run this same
 chain, with any registered estimator. Its rules are compiled functions of the modules
-that own them (:func:`service.observer.observer_cycle`, :func:`service.ttr.ttr_update`,
+that own them (:func:`service.observer.cycle.observer_cycle`, :func:`service.ttr.ttr_update`,
 :func:`service.warning.warning_update`) joined here by :func:`decide` and, for the
 sliding mode observer over a block of cycles, :func:`run_block`: filterpy's
 ``batch_filter`` looping over its own ``predict``/``update``. :meth:`RolloverPipeline.step`
@@ -26,22 +26,15 @@ from service.errors import EstimationError
 from service.estimator import Estimate, Estimator, Measurement, make_estimator
 from service.jit import all_finite, as_vector
 from service.model import ITH, N_DOF, centripetal_ay
-from service.observer import (
+from service.observer.cycle import (
     FAILED_DIVERGED,
     FAILED_DT,
-    N_OUT,
-    OUT_FN,
-    OUT_LTR,
-    OUT_Q,
-    OUT_QD,
-    OUT_QDD,
-    OUT_U,
-    X1,
     SlidingModeObserver,
     failure_message,
     observer_cycle,
     observer_reset,
 )
+from service.observer.layout import N_OUT, S_FN, S_LTR, S_Q, S_QD, S_QDD, S_U, X1
 from service.params import N_GROUPS, N_WHEELS, Vehicle
 from service.ttr import TtrPredictor, ttr_reset, ttr_update
 from service.warning import (
@@ -122,7 +115,7 @@ def failed_estimate(ps: np.ndarray, y: np.ndarray, out: np.ndarray) -> None:
     every figure NaN, q the measurement y (8,). The caller resets the estimator."""
     ps[PS_DIVERGENCES] += 1
     out[:] = np.nan
-    out[OUT_Q : OUT_Q + N_DOF] = y
+    out[S_Q] = y
 
 
 @njit(cache=True)
@@ -213,7 +206,7 @@ def silent_decision(t: float, ws: np.ndarray, wc: np.ndarray, out: np.ndarray) -
     None, sensor fault); the estimator and the TTR are not stepped. Returns the axle
     (none)."""
     out[:] = np.nan
-    return warning_update(t, out[OUT_LTR : OUT_LTR + N_GROUPS], np.inf, False, ws, wc)
+    return warning_update(t, out[S_LTR], np.inf, False, ws, wc)
 
 
 @njit(cache=True)
@@ -257,7 +250,7 @@ def run_block(
     div_x1: np.ndarray,
 ) -> None:
     """:meth:`RolloverPipeline.step` with the sliding mode observer for each of n cycles:
-    :func:`~service.observer.observer_cycle`, on a failure :func:`failed_estimate` and
+    :func:`~service.observer.cycle.observer_cycle`, on a failure :func:`failed_estimate` and
     the observer's reset, then :func:`decide`; state carried in place.
 
     Inputs (n,): t [s], ay_meas [m/s²], speed [m/s] (NaN: none or stale), fresh, dt [s],
@@ -288,9 +281,7 @@ def run_block(
             vk, ok = np.nan, False
         ok, tk, ak, _, ttr_diverged = decide(
             t[k], yk, ay_meas[k], dt[k],
-            row[OUT_Q : OUT_Q + N_DOF], row[OUT_QD : OUT_QD + N_DOF],
-            row[OUT_U : OUT_U + N_WHEELS], row[OUT_FN : OUT_FN + N_WHEELS],
-            row[OUT_LTR : OUT_LTR + N_GROUPS], ok,
+            row[S_Q], row[S_QD], row[S_U], row[S_FN], row[S_LTR], ok,
             ps, tt, trend_x, trend_p, trend_on, ay_x, ay_p, ay_on, w_ttr, sc_ttr, tc, ws, wc, g,
         )  # fmt: skip
         level[k] = ws[WS_LEVEL]
@@ -382,8 +373,8 @@ class RolloverPipeline:
         sensor-fault state), nothing stepped; its warning event, if the level drops."""
         out = np.empty(N_OUT)
         axle = silent_decision(t, self.warning.state, self.warning.settings, out)
-        est = Estimate.invalid(Measurement(t, out[OUT_Q : OUT_Q + N_DOF], math.nan))
-        nan3 = out[OUT_LTR : OUT_LTR + N_GROUPS]
+        est = Estimate.invalid(Measurement(t, out[S_Q], math.nan))
+        nan3 = out[S_LTR]
         return CycleResult(est, None, self.warning.state_of(t, nan3, None, axle, math.nan))
 
     def step(self, m: Measurement, dt: float) -> CycleResult:
@@ -400,9 +391,8 @@ class RolloverPipeline:
             y = np.ascontiguousarray(m.q, dtype=float)
             failed_estimate(self.state, y, out)
             est = Estimate(
-                m.t, out[OUT_Q : OUT_Q + N_DOF], out[OUT_QD : OUT_QD + N_DOF],
-                out[OUT_QDD : OUT_QDD + N_DOF], out[OUT_FN : OUT_FN + N_WHEELS],
-                out[OUT_LTR : OUT_LTR + N_GROUPS], math.nan, out[OUT_U : OUT_U + N_WHEELS], False,
+                m.t, out[S_Q], out[S_QD], out[S_QDD], out[S_FN], out[S_LTR], math.nan, out[S_U],
+                False,
             )  # fmt: skip
         t1 = time.perf_counter()
         ltr = as_vector(est.ltr_axles, N_GROUPS)
@@ -483,13 +473,13 @@ class RolloverPipeline:
         self.warning.reported = self.warning.level  # the rows carry the block's levels
         self.busy_s["block"] = self.busy_s.get("block", 0.0) + time.perf_counter() - t0
         return PipelineArrays(
-            q=est[:, OUT_Q : OUT_Q + N_DOF],
-            qd=est[:, OUT_QD : OUT_QD + N_DOF],
-            qdd=est[:, OUT_QDD : OUT_QDD + N_DOF],
-            fn=est[:, OUT_FN : OUT_FN + N_WHEELS],
-            ltr_axles=est[:, OUT_LTR : OUT_LTR + N_GROUPS],
+            q=est[:, S_Q],
+            qd=est[:, S_QD],
+            qdd=est[:, S_QDD],
+            fn=est[:, S_FN],
+            ltr_axles=est[:, S_LTR],
             ltr_vehicle=veh,
-            u=est[:, OUT_U : OUT_U + N_WHEELS],
+            u=est[:, S_U],
             valid=valid,
             ttr=ttr,
             level=level,

@@ -125,7 +125,8 @@ from service.model import (
     ltr,
     model_arrays,
 )
-from service.observer import filter_riccati, wheel_offsets
+from service.observer.design import filter_riccati
+from service.observer.identification import wheel_offsets
 from service.params import N_WHEELS, Vehicle
 from service.preview import N_PREVIEW, PV_MIN_LOAD, PV_MIN_SPEED_M_S
 
@@ -475,7 +476,7 @@ def _preview_design(
     RTS covariance, P_s = P_f + G·(P_s − P)·Gᵀ, a Lyapunov equation), mean of left
     and right, plus ``preview_track_m``². The offsets b (4) are random walks of
     ``preview_offset_walk``. Riccati by structured doubling (the observer's
-    :func:`~service.observer.filter_riccati`: scipy's QZ refuses some such pencils).
+    :func:`~service.observer.design.filter_riccati`: scipy's QZ refuses some such pencils).
     """
     c2 = np.zeros((N_YP, N_XP))
     c2[:N_DOF, :N_DOF] = np.eye(N_DOF)

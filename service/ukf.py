@@ -129,7 +129,7 @@ from service.model import (
     wheel_height,
     wheel_positions,
 )
-from service.observer import ObserverGains
+from service.observer.gains import ObserverGains
 from service.params import (
     N_WHEELS,
     Vehicle,

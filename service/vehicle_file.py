@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from service.observer import ObserverGains
+from service.observer.gains import ObserverGains
 from service.params import Vehicle, load_vehicle
 from service.smoother import smoother_config
 from service.ttr import TtrConfig

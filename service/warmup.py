@@ -7,7 +7,7 @@ import numpy as np
 
 from service.estimator import Estimate, Measurement
 from service.model import N_DOF, model_arrays
-from service.observer import N_OUT
+from service.observer.layout import N_OUT
 from service.params import load_vehicle
 from service.pipeline import N_PS, RolloverPipeline, failed_estimate
 from service.roadstats import RoadStats

@@ -32,7 +32,8 @@ from service.estimator import (
     Measurement,
     make_estimator,
 )
-from service.observer import ObserverGains, SlidingModeObserver
+from service.observer.cycle import SlidingModeObserver
+from service.observer.gains import ObserverGains
 from service.params import load_vehicle
 from service.pipeline import RolloverPipeline
 from service.replay import Replay

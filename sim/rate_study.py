@@ -28,7 +28,8 @@ import numpy as np
 from service.errors import ConfigError, SimulationError
 from service.estimator import Measurement
 from service.model import specific_force
-from service.observer import ObserverGains, SlidingModeObserver
+from service.observer.cycle import SlidingModeObserver
+from service.observer.gains import ObserverGains
 from service.params import Vehicle, load_vehicle
 from sim.evaluation import AFTER_S
 from sim.plant import Plant, PlantChunk

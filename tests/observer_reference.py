@@ -22,11 +22,11 @@ from service.model import (
     jacobian,
     wheel_positions,
 )
-from service.observer import (
+from service.observer.design import _STEER
+from service.observer.layout import (
     _NA_D,
     _NA_S,
     _NA_U,
-    _STEER,
     N_NA,
     N_NA_PV,
     NA_EPS,
@@ -53,7 +53,8 @@ def smo_cycle_reference(
     road_bw: float,
     m: ModelArrays,
 ) -> np.ndarray:
-    """:func:`service.observer.smo_cycle` written with numpy vectors and the M(θ) reference solve.
+    """:func:`service.observer.model_form.smo_cycle` written with numpy vectors and the M(θ)
+    reference solve.
 
     f comes from :func:`service.model.accelerations_reference` with the road under
     the wheels at the road states û_r and the a_y whose specific force is the
@@ -105,7 +106,7 @@ def na_cycle_reference(
     g: np.ndarray,
     m: ModelArrays,
 ) -> tuple[np.ndarray, np.ndarray, float]:
-    """:func:`service.observer.na_cycle` with numpy vectors, on the stacked state
+    """:func:`service.observer.noise_aware.na_cycle` with numpy vectors, on the stacked state
     x = [q̂, q̂̇, û_r, u̇_r, d_z, d_θ, b] (34,), the preview yp (4,) and whether it
     starts, which it returns updated with the wheel loads F̂n (6,) [N] and the mean
     square steer level innovation [m²]: the accelerations from

@@ -18,7 +18,7 @@ from service.estimator import (
 )
 from service.inputs import INPUT_MESSAGES
 from service.model import specific_force
-from service.observer import ObserverGains
+from service.observer.gains import ObserverGains
 
 
 @pytest.mark.parametrize("theta", [-0.1, 0.0, 0.05, 0.2])

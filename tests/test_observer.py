@@ -16,7 +16,18 @@ from vehicles import noise_aware, with_observer
 from service.errors import ConfigError, EstimationError
 from service.estimator import Measurement, make_estimator
 from service.model import GEO, Q0, ltr, model_arrays
-from service.observer import (
+from service.observer.cycle import SlidingModeObserver
+from service.observer.design import (
+    _linear_model,
+    corner_frequency,
+    na_gain_table,
+    noise_aware_design,
+    road_inputs,
+    start_gains,
+)
+from service.observer.gains import ObserverGains
+from service.observer.identification import onboard_table
+from service.observer.layout import (
     N_GRID,
     N_NA,
     N_NA_PV,
@@ -30,19 +41,9 @@ from service.observer import (
     NA_START,
     WM,
     YP,
-    ObserverGains,
-    SlidingModeObserver,
-    _interpolate_design,
-    _linear_model,
-    _onboard_table,
-    corner_frequency,
-    na_cycle,
-    na_gain_table,
-    noise_aware_design,
-    road_inputs,
-    smo_cycle,
-    start_gains,
 )
+from service.observer.model_form import smo_cycle
+from service.observer.noise_aware import _interpolate_design, na_cycle
 from service.pipeline import RolloverPipeline
 from sim.evaluation import CONVERGED_FRACTION, WRONG_START, mismatched
 from sim.metrics import ltr_band
@@ -527,7 +528,7 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     g, w = obs.gain_table, obs.m.wheel
     st = np.zeros((N_ST, 8))
     st[YP, 4:6] = -0.02
-    out = _onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
+    out = onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
     ax = vehicle.axles[2]
     extra = 2 * ax.ks * 0.02 / vehicle.g
     want = w[4, GEO] + extra * vehicle.h_rc / ax.track_m
@@ -537,14 +538,14 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     np.testing.assert_array_equal(out[:, others], w[:, others])
     assert st[WM, 3] == 1.0 and st[WM, 2] == pytest.approx(-0.02)  # started at the level
     st[YP, 4:6] = 0.0  # then a first-order filter of weigh_s: one 10 ms step of 1/1000
-    _onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
+    onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
     assert st[WM, 2] == pytest.approx(-0.02 * (1 - 0.01 / NOISE_AWARE.weigh_s))
     st[:] = 0.0
     st[YP, 4:6] = -1.0  # a metre low: absurd, held at twice the sprung mass
-    out = _onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
+    out = onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
     assert out[4, GEO] == pytest.approx(w[4, GEO] + ax.sprung_kg * vehicle.h_rc / ax.track_m)
     off = SlidingModeObserver(vehicle, replace(NOISE_AWARE, weigh_s=0.0)).gain_table
-    assert _onboard_table(st, off, w, NO_Y, 0.0, 0.01, math.nan) is w
+    assert onboard_table(st, off, w, NO_Y, 0.0, 0.01, math.nan) is w
 
 
 @pytest.mark.parametrize(

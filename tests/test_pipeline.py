@@ -12,7 +12,8 @@ import pytest
 
 from service.errors import EstimationError
 from service.estimator import Measurement
-from service.observer import ObserverGains, SlidingModeObserver
+from service.observer.cycle import SlidingModeObserver
+from service.observer.gains import ObserverGains
 from service.pipeline import RolloverPipeline
 from service.warning import WarningLevel
 from sim.frames import FrameBatch

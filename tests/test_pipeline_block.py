@@ -21,7 +21,7 @@ from service.analysis.readers import FrameSource
 from service.errors import EstimationError
 from service.estimator import Measurement
 from service.inputs import fresh_speed
-from service.observer import ObserverGains
+from service.observer.gains import ObserverGains
 from service.pipeline import (
     KIND_RESTART,
     KIND_SILENT,

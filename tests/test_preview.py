@@ -10,16 +10,16 @@ import scipy.linalg
 
 from service.inputs import SPEED_INPUT
 from service.model import model_arrays
-from service.observer import (
-    N_NA,
-    ObserverGains,
-    SlidingModeObserver,
+from service.observer.cycle import SlidingModeObserver
+from service.observer.design import (
     _design_model,
     filter_riccati,
     noise_aware_design,
     preview_design,
     road_inputs,
 )
+from service.observer.gains import ObserverGains
+from service.observer.layout import N_NA
 from service.preview import (
     PV_COUNT,
     PV_LAG,

@@ -31,7 +31,7 @@ from service.errors import ConfigError, EstimationError
 from service.estimator import Measurement
 from service.inputs import SPEED_INPUT
 from service.model import GEO, ITH, IZ, N_DOF, S, centripetal_ay, derivatives, model_arrays
-from service.observer import SlidingModeObserver
+from service.observer.cycle import SlidingModeObserver
 from service.params import Vehicle
 from service.smoother import (
     ID,

@@ -14,16 +14,10 @@ from vehicles import noise_aware
 
 from service.estimator import Measurement
 from service.model import GEO, K3, KS, Q0
-from service.observer import (
-    N_ST,
-    SID,
-    WM,
-    YP,
-    ObserverGains,
-    SlidingModeObserver,
-    _onboard_table,
-    _weighed_mass,
-)
+from service.observer.cycle import SlidingModeObserver
+from service.observer.gains import ObserverGains
+from service.observer.identification import onboard_table, weighed_mass
+from service.observer.layout import N_ST, SID, WM, YP
 from service.pipeline import RolloverPipeline
 from service.stiffness import (
     BETA,
@@ -265,8 +259,8 @@ def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate
     ax = vehicle.axles[2]
     extra = 1.25 * 2 * ax.ks * 0.02 / vehicle.g
     ms = sum(a.sprung_kg for a in vehicle.axles)
-    assert _weighed_mass(st, g, 1.25) == pytest.approx(ms + extra)
-    out = _onboard_table(st, g, w, np.full(8, np.nan), 0.0, DT, math.nan)
+    assert weighed_mass(st, g, 1.25) == pytest.approx(ms + extra)
+    out = onboard_table(st, g, w, np.full(8, np.nan), 0.0, DT, math.nan)
     np.testing.assert_allclose(out[:, KS], 1.25 * w[:, KS])
     want = w[4, GEO] + extra * vehicle.h_rc / ax.track_m
     assert out[4, GEO] == pytest.approx(want) and out[5, GEO] == pytest.approx(want)

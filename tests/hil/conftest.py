@@ -438,4 +438,3 @@ def offline_logs(tmp_path_factory: pytest.TempPathFactory, warm: float) -> dict[
         assert main(argv) == 0, f"rollover sim --scenario {name} failed"
         logs[name] = path
     return logs
-
