@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from service.errors import SimulationError
+from service.model import ITH
 from service.params import Vehicle
 from sim.metrics import rms_over
 from sim.sensed import EstimationData, simulate
@@ -89,7 +90,7 @@ def group_signals(data: EstimationData, group: int) -> dict[str, np.ndarray]:
         "q_left": q[:, 2 * group],
         "q_right": q[:, 2 * group + 1],
         "z": q[:, 6],
-        "theta": q[:, 7],
+        "theta": q[:, ITH],
         "ay": ay,
     }
     return {k: _held(v) for k, v in cols.items()}

@@ -69,7 +69,7 @@ from service.drivelog import DriveLogWriter, encode_json
 from service.errors import ConfigError
 from service.params import Vehicle, load_vehicle
 from service.topics import frame_to_record
-from service.warning import LEVEL_NAMES
+from service.warning import AXLE_NONE, LEVEL_NAMES
 from sim.frames import SensorFrameEncoder
 from sim.offline import (
     BLOCK_S,
@@ -96,8 +96,6 @@ FLUSH_S: Final = 0.25
 """Buffered ``/can/tx`` and ``/can/rx`` records are written at least this often [s]."""
 FLUSH_FRAMES: Final = 512
 """... and whenever this many are buffered."""
-AXLE_NONE: Final = 3
-"""``CriticalAxle`` value for "none" (also written when the signal is not available)."""
 
 
 class _Stopped(Exception):

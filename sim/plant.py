@@ -27,6 +27,7 @@ from service.model import (
     CS_BOUND,
     CS_REBOUND,
     CT,
+    ITH,
     K3,
     KSTOP,
     N_DOF,
@@ -158,7 +159,7 @@ def _rk4_chunk(
             out_qd[s] = qd
             out_qdd[s] = k1
             out_fn[s] = fn
-        if abs(q[7]) > theta_limit:
+        if abs(q[ITH]) > theta_limit:
             x[:N_DOF] = q
             x[N_DOF:] = qd
             return k

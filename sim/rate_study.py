@@ -27,7 +27,7 @@ import numpy as np
 
 from service.errors import ConfigError, SimulationError
 from service.estimator import Measurement
-from service.model import specific_force
+from service.model import ITH, specific_force
 from service.observer.cycle import SlidingModeObserver
 from service.observer.gains import ObserverGains
 from service.params import Vehicle, load_vehicle
@@ -111,7 +111,7 @@ def ideal_measurements(
     with the level sensors' static offset (6,) [m] added (a payload off the nominal,
     :func:`sim.sensors.level_offsets_m`), the specific force a_y·cos θ + g·sin θ
     [m/s²] and the speed [m/s]."""
-    am = specific_force(chunk.ay, chunk.q[:, 7], g)
+    am = specific_force(chunk.ay, chunk.q[:, ITH], g)
     q = chunk.q.copy()
     q[:, :6] += level_offset_m
     return [

@@ -23,7 +23,7 @@ import numpy as np
 
 from service.can.database import load_database
 from service.inputs import INPUT_MESSAGES, LEVEL_SIGNALS
-from service.model import specific_force
+from service.model import ITH, specific_force
 from service.params import Vehicle
 from sim.manoeuvre import Manoeuvre
 from sim.plant import PlantChunk
@@ -160,7 +160,7 @@ class SensorModel:
         level = 1000.0 * q[:, :6] + self.level_offset_mm + self.level_bias_mm
         level += self.rng.normal(0.0, 1.0, (n, 6)) * sp.level_noise_mm
         steer, yaw = self.manoeuvre.steer_and_yaw(chunk.t)
-        th = q[:, 7]
+        th = q[:, ITH]
         ay_meas = specific_force(chunk.ay, th, self.g)
         dv = np.gradient(chunk.speed, chunk.t) if n > 1 else np.zeros(n)
         raw: dict[str, dict[str, np.ndarray]] = {
@@ -174,7 +174,7 @@ class SensorModel:
                 "RollAngle": (
                     np.degrees(th) + self.roll_bias_deg + self._noise(sp.roll_noise_deg, n)
                 ),
-                "RollRate": np.degrees(qd[:, 7]) + self._noise(sp.roll_rate_noise_dps, n),
+                "RollRate": np.degrees(qd[:, ITH]) + self._noise(sp.roll_rate_noise_dps, n),
                 "Heave": 1000.0 * q[:, 6] + self._noise(sp.heave_noise_mm, n),
                 "VerticalAccel": qdd[:, 6] + self._noise(sp.vert_accel_noise, n),
             },
