@@ -24,8 +24,8 @@ with a :class:`P01Status` by these rules:
   (rejected, and the new counter becomes the reference so that the next step
   is judged from it).
 
-That step rule is written once, as the table :func:`sequence_table` (counter
-step -> status), which both the scalar and the vectorised check index.
+That step rule is written once, :func:`sequence_status` (counter step -> status);
+:func:`sequence_table` tabulates it for the vectorised check.
 
 A rejected frame is one frame lost; whether the *message* may be used is a
 separate decision over a sliding window of frame results, AUTOSAR's E2E state
@@ -33,17 +33,28 @@ machine (E2E_SM), :class:`E2EStateMachine` with :class:`E2EWindowConfig`
 (defaults: a window of 10 frames; valid after 3 good frames at start, invalid
 when more than 2 of the last 10 frames failed, valid again after 3 good frames
 with at most 1 failure left in the window).
+
+Each rule is one compiled function (numba) over a message's packed state, named
+by the index constants below: :func:`p01_check` (CRC, counter, sequence) over the
+``E2E_*`` entries and :func:`window_ok` / :func:`window_error` /
+:func:`window_reset` (the E2E_SM) over the same int state and a configuration
+array (``W_*``, :meth:`E2EWindowConfig.array`). The frame parser keeps these
+entries first in its rows of message state and calls the rules from its compiled
+frame step; :class:`P01Receiver` and :class:`E2EStateMachine` are thin holders of
+one message's state for callers outside the parser.
 """
 
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
 import numpy.typing as npt
+from numba import njit
 
 from service.config import Bounds, Rule, check_fields
 from service.errors import ConfigError, DatabaseError, DecodeError
@@ -101,24 +112,57 @@ class P01Status(enum.IntEnum):
         return self <= P01Status.INITIAL
 
 
-def sequence_table(max_delta: int = DEFAULT_MAX_DELTA) -> tuple[P01Status, ...]:
-    """The status of each counter step ``delta = (counter - previous) mod 15`` (15,).
+_OK: Final = int(P01Status.OK)
+_OK_SOME_LOST: Final = int(P01Status.OK_SOME_LOST)
+_INITIAL: Final = int(P01Status.INITIAL)
+_REPEATED: Final = int(P01Status.REPEATED)
+_WRONG_SEQUENCE: Final = int(P01Status.WRONG_SEQUENCE)
+_WRONG_CRC: Final = int(P01Status.WRONG_CRC)
+_BAD_COUNTER: Final = int(P01Status.BAD_COUNTER)
 
-    0 is ``REPEATED``, 1 ``OK``, 2..``max_delta`` ``OK_SOME_LOST``, the rest
-    ``WRONG_SEQUENCE``: the one definition of the sequence rule.
-    """
+E2E_STATE, E2E_ERRORS, E2E_SEEN, E2E_COUNTER = range(4)
+E2E_I_N: Final = 4
+"""A message's E2E int state (E2E_I_N,) int64: the E2E_SM's state (:class:`E2EState`),
+its failure bits (bit i: the frame i results ago failed), the frames in its window
+[-]; the alive counter of the last authentic frame (-1: none yet)."""
+E2E_RX_S: Final = 0
+E2E_F_N: Final = 1
+"""A message's E2E float state (E2E_F_N,) float64: the time of the last authentic frame
+[s] (-inf: none yet)."""
+
+
+def new_e2e_state(rows: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The int (rows, E2E_I_N) and float (rows, E2E_F_N) E2E state of ``rows`` messages
+    before any frame."""
+    e_i = np.zeros((rows, E2E_I_N), np.int64)
+    e_i[:, E2E_COUNTER] = -1
+    return e_i, np.full((rows, E2E_F_N), -np.inf)
+
+
+@njit(cache=True)
+def sequence_status(delta: int, max_delta: int) -> int:
+    """The :class:`P01Status` value of a counter step ``delta = (counter - previous) mod
+    15`` [-]: 0 ``REPEATED``, 1 ``OK``, 2..``max_delta`` ``OK_SOME_LOST``, more
+    ``WRONG_SEQUENCE``: the one definition of the sequence rule."""
+    if delta == 0:
+        return _REPEATED
+    if delta == 1:
+        return _OK
+    if delta <= max_delta:
+        return _OK_SOME_LOST
+    return _WRONG_SEQUENCE
+
+
+def check_max_delta(max_delta: int) -> None:
+    """Raise :class:`ConfigError` unless 1 <= ``max_delta`` <= 14."""
     if not 1 <= max_delta < COUNTER_MODULO:
         raise ConfigError(f"E2E max_delta {max_delta} is outside 1..{COUNTER_MODULO - 1}")
-    return tuple(
-        P01Status.REPEATED
-        if d == 0
-        else P01Status.OK
-        if d == 1
-        else P01Status.OK_SOME_LOST
-        if d <= max_delta
-        else P01Status.WRONG_SEQUENCE
-        for d in range(COUNTER_MODULO)
-    )
+
+
+def sequence_table(max_delta: int = DEFAULT_MAX_DELTA) -> tuple[P01Status, ...]:
+    """The status of each counter step 0..14 (15,), by :func:`sequence_status`."""
+    check_max_delta(max_delta)
+    return tuple(P01Status(sequence_status(d, max_delta)) for d in range(COUNTER_MODULO))
 
 
 def crc8(data: Iterable[int], crc: int = 0x00) -> int:
@@ -182,8 +226,49 @@ def crc_function(data_id: int, length: int = 8) -> Callable[[bytes], int]:
     return crc_n
 
 
+@njit(cache=True)
+def p01_crc_of(raw: int, length: int, start: int) -> int:
+    """The Profile 1 CRC of a frame of ``length`` bytes given as its little-endian payload
+    int ``raw`` (int64, bytes wrapped into the sign bit), from the data ID's register
+    ``start`` (:func:`data_id_register`): bytes 1..length-1."""
+    crc = start
+    for b in range(1, length):
+        crc = CRC8_TABLE_NP[crc ^ ((raw >> (8 * b)) & 0xFF)]
+    return crc
+
+
+@njit(cache=True)
+def p01_check(
+    e_i: np.ndarray,
+    e_f: np.ndarray,
+    raw: int,
+    length: int,
+    start: int,
+    max_delta: int,
+    reset_gap_s: float,
+    t: float,
+) -> int:
+    """The :class:`P01Status` value of one frame (payload int ``raw`` of ``length``
+    bytes, data ID register ``start``) received at t [s], given the message's E2E state
+    ``e_i`` (E2E_I_N,) and ``e_f`` (E2E_F_N,), which follow it (the module docstring;
+    ``reset_gap_s`` [s]: the silence after which the sequence restarts, inf: never)."""
+    if p01_crc_of(raw, length, start) != raw & 0xFF:
+        return _WRONG_CRC
+    counter = (raw >> 8) & COUNTER_MASK
+    if counter >= COUNTER_MODULO:
+        return _BAD_COUNTER
+    previous = e_i[E2E_COUNTER]
+    gap = t - e_f[E2E_RX_S]
+    e_i[E2E_COUNTER] = counter
+    e_f[E2E_RX_S] = t
+    if previous < 0 or gap > reset_gap_s:
+        return _INITIAL
+    return sequence_status((counter - previous) % COUNTER_MODULO, max_delta)
+
+
 class P01Receiver:
-    """Profile 1 check of one message's frames, one at a time, with state.
+    """Profile 1 check of one message's frames, one at a time, with state
+    (:func:`p01_check` over its own state).
 
     Parameters
     ----------
@@ -195,18 +280,10 @@ class P01Receiver:
         Silence [s] after which the next authentic frame restarts the sequence
         check (``INITIAL``); ``None`` never restarts.
     length:
-        Frame length [bytes]; frames of another length must not be passed.
+        Frame length [bytes] (2..8); frames of another length must not be passed.
     """
 
-    __slots__ = (
-        "_crc",
-        "_table",
-        "data_id",
-        "last_counter",
-        "last_time_s",
-        "max_delta",
-        "reset_gap_s",
-    )
+    __slots__ = ("_f", "_i", "_start", "data_id", "length", "max_delta", "reset_gap_s")
 
     def __init__(
         self,
@@ -216,35 +293,47 @@ class P01Receiver:
         reset_gap_s: float | None = None,
         length: int = 8,
     ) -> None:
-        self._table = sequence_table(max_delta)
+        check_max_delta(max_delta)
+        if not 2 <= length <= 8:
+            raise ConfigError(f"E2E frame length {length} is outside 2..8 bytes")
+        self._start = data_id_register(data_id)
         self.data_id = data_id
         self.max_delta = max_delta
         self.reset_gap_s = reset_gap_s
-        self._crc = crc_function(data_id, length)
-        self.last_counter: int | None = None
+        self.length = length
+        e_i, e_f = new_e2e_state()
+        self._i, self._f = e_i[0], e_f[0]
+
+    @property
+    def last_counter(self) -> int | None:
         """Counter of the last authentic frame (None before the first)."""
-        self.last_time_s: float = float("-inf")
-        """Time [s] of the last authentic frame."""
+        counter = int(self._i[E2E_COUNTER])
+        return None if counter < 0 else counter
+
+    @property
+    def last_time_s(self) -> float:
+        """Time [s] of the last authentic frame (-inf: none)."""
+        return float(self._f[E2E_RX_S])
 
     def reset(self) -> None:
         """Forget the sequence: the next authentic frame is ``INITIAL``."""
-        self.last_counter = None
-        self.last_time_s = float("-inf")
+        self._i[E2E_COUNTER] = -1
+        self._f[E2E_RX_S] = -math.inf
+
+    def rebase(self, t: float) -> None:
+        """The frames' clock went back to t [s]: the last authentic frame's time is at
+        most t."""
+        self._f[E2E_RX_S] = min(self._f[E2E_RX_S], t)
 
     def check(self, data: bytes, timestamp_s: float = 0.0) -> P01Status:
         """Check one frame received at ``timestamp_s`` [s] and update the state."""
-        if self._crc(data) != data[0]:
-            return P01Status.WRONG_CRC
-        counter = data[1] & COUNTER_MASK
-        if counter >= COUNTER_MODULO:
-            return P01Status.BAD_COUNTER
-        previous = self.last_counter
-        gap = timestamp_s - self.last_time_s
-        self.last_counter = counter
-        self.last_time_s = timestamp_s
-        if previous is None or (self.reset_gap_s is not None and gap > self.reset_gap_s):
-            return P01Status.INITIAL
-        return self._table[(counter - previous) % COUNTER_MODULO]
+        gap = math.inf if self.reset_gap_s is None else self.reset_gap_s
+        raw = int.from_bytes(data, "little", signed=True)
+        return P01Status(
+            p01_check(
+                self._i, self._f, raw, self.length, self._start, self.max_delta, gap, timestamp_s
+            )
+        )
 
 
 def crc_batch(data_id: int, frames: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
@@ -269,7 +358,16 @@ class E2EState(enum.IntEnum):
     INVALID = 3
 
 
-_VALID: Final = E2EState.VALID
+_NODATA: Final = int(E2EState.NODATA)
+_INIT: Final = int(E2EState.INIT)
+_VALID: Final = int(E2EState.VALID)
+_INVALID: Final = int(E2EState.INVALID)
+
+W_SIZE, W_FULL, W_OK_INIT, W_ERR_INIT = range(4)
+W_OK_VALID, W_ERR_VALID, W_OK_INVALID, W_ERR_INVALID = range(4, 8)
+W_N: Final = 8
+"""The E2E_SM configuration as an array (W_N,) int64 (:meth:`E2EWindowConfig.array`):
+the window size, its bit mask, then the counts of :class:`E2EWindowConfig`."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -302,82 +400,140 @@ class E2EWindowConfig:
             rules[f"max_error_{state}"] = Bounds(0, n - 1)
         check_fields(self, "e2e.", rules)
 
+    def array(self) -> np.ndarray:
+        """The configuration as the compiled rules take it (W_N,) int64 (``W_*``)."""
+        full = (1 << self.window_size) - 1
+        return np.array(
+            [
+                self.window_size,
+                full if full < 2**63 else -1,  # 64 bits: all of them, two's complement
+                self.min_ok_init,
+                self.max_error_init,
+                self.min_ok_valid,
+                self.max_error_valid,
+                self.min_ok_invalid,
+                self.max_error_invalid,
+            ],
+            np.int64,
+        )
+
+
+@njit(cache=True)
+def _bit_count(x: int) -> int:
+    """Set bits of x (int64; a negative one has its sign bit counted) [-]."""
+    n = 0
+    while x:
+        x &= x - 1
+        n += 1
+    return n
+
+
+@njit(cache=True)
+def _advance(e_i: np.ndarray, w: np.ndarray) -> bool:
+    """The E2E_SM's transition after one frame's result went into the window."""
+    if e_i[E2E_SEEN] < w[W_SIZE]:
+        e_i[E2E_SEEN] += 1
+    errors = _bit_count(e_i[E2E_ERRORS])
+    oks = e_i[E2E_SEEN] - errors
+    state = e_i[E2E_STATE]
+    if state == _NODATA:
+        state = _INIT
+    if state == _INIT:
+        if errors > w[W_ERR_INIT]:
+            state = _INVALID
+        elif oks >= w[W_OK_INIT]:
+            state = _VALID
+    elif state == _VALID:
+        if errors > w[W_ERR_VALID] or oks < w[W_OK_VALID]:
+            state = _INVALID
+    elif errors <= w[W_ERR_INVALID] and oks >= w[W_OK_INVALID]:
+        state = _VALID
+    e_i[E2E_STATE] = state
+    return state == _VALID
+
+
+@njit(cache=True)
+def window_ok(e_i: np.ndarray, w: np.ndarray) -> bool:
+    """One accepted frame into the E2E_SM of state ``e_i`` (E2E_I_N,), configuration
+    ``w`` (W_N,); returns whether the message is valid."""
+    e_i[E2E_ERRORS] = (e_i[E2E_ERRORS] << 1) & w[W_FULL]
+    if e_i[E2E_STATE] == _VALID:  # fewer errors and one more good: stays valid
+        if e_i[E2E_SEEN] < w[W_SIZE]:
+            e_i[E2E_SEEN] += 1
+        return True
+    return _advance(e_i, w)
+
+
+@njit(cache=True)
+def window_error(e_i: np.ndarray, w: np.ndarray) -> bool:
+    """One rejected frame (CRC, counter, DLC, time, plausibility) into the E2E_SM of
+    state ``e_i``, configuration ``w``; returns whether the message is valid."""
+    e_i[E2E_ERRORS] = ((e_i[E2E_ERRORS] << 1) | 1) & w[W_FULL]
+    return _advance(e_i, w)
+
+
+@njit(cache=True)
+def window_reset(e_i: np.ndarray) -> None:
+    """Forget the window of state ``e_i`` (a timeout, a restart): ``NODATA``."""
+    e_i[E2E_STATE] = _NODATA
+    e_i[E2E_ERRORS] = 0
+    e_i[E2E_SEEN] = 0
+
+
+@njit(cache=True)
+def window_errors(e_i: np.ndarray) -> int:
+    """Failed frames in the window of state ``e_i`` [-]."""
+    return _bit_count(e_i[E2E_ERRORS])
+
 
 class E2EStateMachine:
-    """AUTOSAR's E2E_SM over the frame results of one message.
+    """AUTOSAR's E2E_SM over the frame results of one message: a thin holder of its
+    state (:func:`window_ok`, :func:`window_error`, :func:`window_reset`).
 
     :meth:`ok` and :meth:`error` add one frame's result (accepted / rejected for
     any reason: CRC, counter, DLC) to the window and return whether the message
     is valid; :meth:`reset` (a timeout, a restart) returns to ``NODATA``.
+    ``state``: the (E2E_I_N,) int64 state to hold (a view into the frame parser's
+    message state; default: its own).
     """
 
-    __slots__ = ("_errors", "_full", "_seen", "config", "settled", "state")
+    __slots__ = ("_i", "_w", "config")
 
-    def __init__(self, config: E2EWindowConfig | None = None) -> None:
+    def __init__(
+        self, config: E2EWindowConfig | None = None, state: np.ndarray | None = None
+    ) -> None:
         self.config = config if config is not None else E2EWindowConfig()
-        self._full = (1 << self.config.window_size) - 1
-        self.reset()
+        self._w = self.config.array()
+        self._i = new_e2e_state()[0][0] if state is None else state
 
     def reset(self) -> None:
         """Forget the window: state ``NODATA``."""
-        self.state = E2EState.NODATA
-        self._errors = 0
-        """Bit i set: the frame i results ago failed."""
-        self._seen = 0
-        self.settled = False
-        """VALID with a full window and no failure in it: :meth:`ok` would change
-        nothing (the parser's hot path skips the call then)."""
+        window_reset(self._i)
+
+    @property
+    def state(self) -> E2EState:
+        """The E2E_SM's state."""
+        return E2EState(int(self._i[E2E_STATE]))
 
     @property
     def valid(self) -> bool:
         """The message may be used (state ``VALID``)."""
-        return self.state is E2EState.VALID
+        return self._i[E2E_STATE] == _VALID
 
     @property
     def error_count(self) -> int:
         """Failed frames in the window [-]."""
-        return self._errors.bit_count()
+        return int(window_errors(self._i))
 
     @property
     def ok_count(self) -> int:
         """Good frames in the window [-]."""
-        return self._seen - self._errors.bit_count()
+        return int(self._i[E2E_SEEN]) - self.error_count
 
     def ok(self) -> bool:
         """One accepted frame; returns :attr:`valid`."""
-        self._errors = errors = (self._errors << 1) & self._full
-        if self.state is _VALID:  # fewer errors and one more good: stays valid
-            if self._seen < self.config.window_size:
-                self._seen += 1
-            elif not errors:
-                self.settled = True
-            return True
-        return self._advance()
+        return bool(window_ok(self._i, self._w))
 
     def error(self) -> bool:
         """One rejected frame; returns :attr:`valid`."""
-        self._errors = ((self._errors << 1) | 1) & self._full
-        self.settled = False
-        return self._advance()
-
-    def _advance(self) -> bool:
-        c = self.config
-        if self._seen < c.window_size:
-            self._seen += 1
-        errors = self._errors.bit_count()
-        oks = self._seen - errors
-        state = self.state
-        if state is E2EState.NODATA:
-            state = E2EState.INIT
-        if state is E2EState.INIT:
-            if errors > c.max_error_init:
-                state = E2EState.INVALID
-            elif oks >= c.min_ok_init:
-                state = E2EState.VALID
-        elif state is E2EState.VALID:
-            if errors > c.max_error_valid or oks < c.min_ok_valid:
-                state = E2EState.INVALID
-        elif errors <= c.max_error_invalid and oks >= c.min_ok_invalid:
-            state = E2EState.VALID
-        self.state = state
-        return state is E2EState.VALID
+        return bool(window_error(self._i, self._w))

@@ -657,7 +657,7 @@ class FrameParser:
         h.good_frames += 1
         h.timed_out = False
         window = h.window
-        if not window.settled and window.ok() and not h.valid:
+        if window.ok() and not h.valid:
             h.valid = True
             self._log.log(logging.INFO, (h.name, "valid"), "%s valid again", h.name)
         return h.name
@@ -743,7 +743,7 @@ class FrameParser:
             if h.timestamp_s is not None:
                 h.timestamp_s = min(h.timestamp_s, t)
             if h.receiver is not None:
-                h.receiver.last_time_s = min(h.receiver.last_time_s, t)
+                h.receiver.rebase(t)
             h.other_sender_s = min(h.other_sender_s, t)
 
     def reset(self) -> None:
