@@ -58,6 +58,14 @@ the code runs.
   :meth:`CycleAssembler.expire` with it; offline, :func:`replay` calls
   ``expire`` at the next frame's time before feeding it. Both give the same
   cycles.
+
+**One definition.** Each rule (opening, closing each way, the estimator's step, the
+measurement) is one compiled function over the parser's packed state
+(:attr:`~service.can.parser.FrameParser.state`) and the assembler's (``CI_*``,
+``CF_*``, the closed cycles' rows ``OUT_*``): :func:`take_frame` and
+:func:`expire_cycle` take one frame or one deadline; :class:`CycleAssembler` calls
+them and logs from their flags, and the analysis loops call :func:`take_frame` (as
+:func:`replay` does) over blocks of frames.
 """
 
 from __future__ import annotations
@@ -71,7 +79,20 @@ from typing import Final, Literal
 import numpy as np
 from numba import njit
 
-from service.can.parser import TIME_FAR, FrameParser, RateLimitedLog
+from service.can.parser import (
+    EV_TAKEN,
+    EV_TIMEOUTS,
+    MI_VALID,
+    SF_VALUE,
+    TIME_FAR,
+    FrameParser,
+    RateLimitedLog,
+    corroborated,
+    expire_inputs,
+    parse_frame,
+    resolve,
+    time_gate,
+)
 from service.errors import ConfigError
 from service.estimator import MOTION_INPUTS, NOMINAL_CYCLE_S, Measurement
 from service.inputs import (
@@ -91,6 +112,9 @@ DEADLINE_S: Final = 0.008
 _log = RateLimitedLog(logging.getLogger(__name__))
 
 ClosedBy = Literal["complete", "next", "deadline"]
+CLOSED_BY: Final[tuple[ClosedBy, ...]] = ("complete", "next", "deadline")
+"""``OUT_BY`` code -> ``Cycle.closed_by``."""
+CLOSED_COMPLETE, CLOSED_NEXT, CLOSED_DEADLINE = range(3)
 
 FOLLOW_GAIN: Final = 0.1
 """After its step, the estimator's time moves this fraction of the way to the cycle's
@@ -114,7 +138,198 @@ def estimator_step(opened_s: float, clock_s: float, cycle_s: float) -> tuple[flo
     return n * cycle_s, grid + FOLLOW_GAIN * (opened_s - grid)
 
 
-_estimator_step = plain(estimator_step)
+# ------------------------------------------------------------------ the packed state
+
+N_Q: Final = len(Q_SIGNALS)
+N_INPUTS: Final = len(INPUT_MESSAGES)
+SLOT_AY, SLOT_SPEED = N_Q, N_Q + 1
+N_SLOTS: Final = N_Q + 2
+"""The signals a measurement reads: q1..q6, z, θ (:data:`~service.inputs.Q_SIGNALS`),
+then a_y and the speed."""
+CI_HEARD, CI_MEMBERS, CI_NEEDS, CI_ROWS, CI_MERGED = range(5)
+CI_CLOSED: Final = 5
+CI_INPUTS: Final = CI_CLOSED + len(CLOSED_BY)
+CI_SLOTS: Final = CI_INPUTS + N_INPUTS
+CI_N: Final = CI_SLOTS + N_SLOTS
+"""The assembler's int state (CI_N,) int64: bits (by message row) of the cycle messages
+heard from in the open cycle, of all cycle messages, of the messages the estimator
+needs; cycles closed by the latest call (rows ``OUT_*``), cycles merged; from CI_CLOSED
+on the cycles closed each way (``CLOSED_*``); from CI_INPUTS the message rows of
+:data:`~service.inputs.INPUT_MESSAGES` (-1: untracked); from CI_SLOTS the signal rows of
+the measurement's signals (-1: untracked)."""
+OUT_T, OUT_DT, OUT_OPENED, OUT_BY, OUT_AY, OUT_SPEED, OUT_FRESH = range(7)
+OUT_INPUTS: Final = 7
+OUT_Q: Final = OUT_INPUTS + N_INPUTS
+OUT_N: Final = OUT_Q + N_Q
+"""A closed cycle's row (OUT_N,) float64: measurement time [s], dt [s], opening time
+[s], how it closed (``CLOSED_*``), a_y [m/s²], speed [m/s], fresh (1/0), from OUT_INPUTS
+each input message's validity (1/0), from OUT_Q q [m, m, rad] (NaN: missing)."""
+CF_OPENED, CF_CLOCK, CF_DEADLINE, CF_CYCLE = range(4)
+CF_OUT: Final = 4
+MAX_ROWS: Final = 2
+CF_N: Final = CF_OUT + MAX_ROWS * OUT_N
+"""The assembler's float state (CF_N,) float64: the open cycle's opening time [s] (NaN:
+none open), the estimator's time [s] (NaN: no cycle yet), the deadline [s], the sensor
+cycle [s], from CF_OUT the rows of the cycles closed by the latest call
+(:data:`MAX_ROWS`: a deadline, then a frame)."""
+_FACTORS: Final = np.array([k for _, _, k in Q_SIGNALS], np.float64)
+"""q's signals: DBC unit -> m, rad."""
+CY_CLOSED, CY_MERGED = 1 << 12, 1 << 13
+"""Flags of the assembler's functions (besides the parser's ``EV_*``): a cycle closed
+(``CI_ROWS`` of them), a cycle merged."""
+
+
+@njit(cache=True)
+def read_measurement(m_i: np.ndarray, s_f: np.ndarray, c_i: np.ndarray, out: np.ndarray) -> None:
+    """The measurement of the parser's state into a closed cycle's row ``out`` (OUT_N,):
+    q, a_y, speed, fresh (every needed message valid), each input's validity."""
+    for j in range(N_Q):
+        s = c_i[CI_SLOTS + j]
+        out[OUT_Q + j] = s_f[s, SF_VALUE] * _FACTORS[j] if s >= 0 else math.nan
+    s = c_i[CI_SLOTS + SLOT_AY]
+    out[OUT_AY] = s_f[s, SF_VALUE] if s >= 0 else math.nan
+    s = c_i[CI_SLOTS + SLOT_SPEED]
+    out[OUT_SPEED] = s_f[s, SF_VALUE] / KMH_PER_MS if s >= 0 else math.nan
+    fresh = True
+    for i in range(m_i.shape[0]):
+        if (c_i[CI_NEEDS] >> i) & 1 and not m_i[i, MI_VALID]:
+            fresh = False
+    out[OUT_FRESH] = fresh
+    for j in range(N_INPUTS):
+        r = c_i[CI_INPUTS + j]
+        out[OUT_INPUTS + j] = r >= 0 and m_i[r, MI_VALID] != 0
+
+
+@njit(cache=True)
+def _close(
+    m_i: np.ndarray,
+    m_f: np.ndarray,
+    s_f: np.ndarray,
+    g_f: np.ndarray,
+    c_i: np.ndarray,
+    c_f: np.ndarray,
+    opened: float,
+    t: float,
+    closed_by: int,
+) -> int:
+    """Close the cycle opened at ``opened`` [s], its measurement read at t [s] (timeouts
+    checked at t first) into the next row; merged (no row) when the estimator's step is
+    0. Its opening time is no later than t: one first frame stamped ahead does not move
+    the cycle (nor the estimator's time). Returns the flags."""
+    opened = min(opened, t)
+    dt, c_f[CF_CLOCK] = estimator_step(opened, c_f[CF_CLOCK], c_f[CF_CYCLE])
+    c_f[CF_OPENED] = math.nan
+    c_i[CI_HEARD] = 0
+    c_i[CI_CLOSED + closed_by] += 1
+    if dt == 0.0:
+        c_i[CI_MERGED] += 1
+        return CY_MERGED
+    flags = CY_CLOSED
+    if expire_inputs(m_i, m_f, g_f, t):
+        flags |= EV_TIMEOUTS
+    a = CF_OUT + c_i[CI_ROWS] * OUT_N
+    out = c_f[a : a + OUT_N]
+    c_i[CI_ROWS] += 1
+    read_measurement(m_i, s_f, c_i, out)
+    out[OUT_T] = t
+    out[OUT_DT] = dt
+    out[OUT_OPENED] = opened
+    out[OUT_BY] = closed_by
+    return flags
+
+
+@njit(cache=True)
+def expired(now: float, opened: float, deadline_s: float) -> bool:
+    """A cycle opened at ``opened`` [s] (NaN: none open) is past its deadline at ``now``
+    [s]."""
+    return now > opened + deadline_s  # False for NaN
+
+
+@njit(cache=True)
+def _expire(
+    m_i: np.ndarray,
+    m_f: np.ndarray,
+    s_f: np.ndarray,
+    g_f: np.ndarray,
+    c_i: np.ndarray,
+    c_f: np.ndarray,
+    now: float,
+) -> int:
+    opened = c_f[CF_OPENED]
+    if not expired(now, opened, c_f[CF_DEADLINE]):
+        return 0
+    return _close(m_i, m_f, s_f, g_f, c_i, c_f, opened, opened + c_f[CF_DEADLINE], CLOSED_DEADLINE)
+
+
+@njit(cache=True)
+def expire_cycle(
+    m_i: np.ndarray,
+    m_f: np.ndarray,
+    s_f: np.ndarray,
+    g_f: np.ndarray,
+    c_i: np.ndarray,
+    c_f: np.ndarray,
+    now: float,
+) -> int:
+    """Close the open cycle if ``now`` [s] (frame time) is past its opening time + the
+    deadline; its measurement is read at opening time + deadline. Returns the flags;
+    the closed cycle, if any, is row 0."""
+    c_i[CI_ROWS] = 0
+    return _expire(m_i, m_f, s_f, g_f, c_i, c_f, now)
+
+
+@njit(cache=True)
+def take_frame(
+    m_i: np.ndarray,
+    m_f: np.ndarray,
+    s_i: np.ndarray,
+    s_f: np.ndarray,
+    g_i: np.ndarray,
+    g_f: np.ndarray,
+    c_i: np.ndarray,
+    c_f: np.ndarray,
+    t: float,
+    can_id: int,
+    extended: bool,
+    dlc: int,
+    raw: int,
+    replayed: bool,
+) -> int:
+    """Take one frame (as :func:`~service.can.parser.parse_frame` does) into the parser's
+    and the assembler's state: a cycle frame (of a cycle message, stamped finite and not
+    far) opens a cycle or counts as heard from, a second frame of a message closes the
+    open cycle first (``next``), the last missing one closes it (``complete``), at its
+    :func:`~service.can.parser.corroborated` time. ``replayed``: a recorded frame as
+    :func:`replay` takes it, the open cycle expired at that time first
+    (:func:`expire_cycle`). Returns the flags; the closed cycles (at most two, the
+    expired one first) are rows 0, 1."""
+    c_i[CI_ROWS] = 0
+    i = resolve(m_i, can_id)
+    timed = t - t == 0.0 and time_gate(g_f, t, False) != TIME_FAR  # finite, not far
+    flags = 0
+    if replayed and timed:
+        flags = _expire(m_i, m_f, s_f, g_f, c_i, c_f, corroborated(g_f, t))
+    if i < 0 or not extended or not (c_i[CI_MEMBERS] >> i) & 1 or not timed:
+        # not a cycle frame, or one the parser rejects for its time
+        return flags | parse_frame(m_i, m_f, s_i, s_f, g_i, g_f, t, can_id, extended, dlc, raw)
+    now = corroborated(g_f, t)
+    bit = 1 << i
+    second = not math.isnan(c_f[CF_OPENED]) and c_i[CI_HEARD] & bit
+    if second:  # a second frame of a message: close the open cycle first
+        flags |= _close(m_i, m_f, s_f, g_f, c_i, c_f, c_f[CF_OPENED], now, CLOSED_NEXT)
+    flags |= parse_frame(m_i, m_f, s_i, s_f, g_i, g_f, t, can_id, extended, dlc, raw)
+    if math.isnan(c_f[CF_OPENED]):
+        c_f[CF_OPENED] = t
+    c_i[CI_HEARD] |= bit
+    if not second and c_i[CI_HEARD] == c_i[CI_MEMBERS]:
+        flags |= _close(m_i, m_f, s_f, g_f, c_i, c_f, c_f[CF_OPENED], now, CLOSED_COMPLETE)
+    return flags
+
+
+def payload_int(data: bytes) -> int:
+    """The little-endian, signed int of a payload of up to 8 bytes (0 for a longer one,
+    which no tracked message has): what the compiled frame functions take."""
+    return int.from_bytes(data, "little", signed=True) if len(data) <= 8 else 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,8 +349,38 @@ class Cycle:
     opened_s: float
 
 
+def cycle_table(parser: FrameParser, needs: Iterable[str]) -> np.ndarray:
+    """The assembler's int state (CI_N,) for ``parser`` and the estimator's ``needs``:
+    which messages make a cycle (DBC cycle time :data:`CYCLE_S`), which are needed,
+    where the inputs and the measurement's signals are; nothing heard or closed yet."""
+    c_i = np.zeros(CI_N, np.int64)
+    for name in needs:
+        c_i[CI_NEEDS] |= 1 << parser.row(name)
+    for j, name in enumerate(INPUT_MESSAGES):
+        c_i[CI_INPUTS + j] = parser.row(name) if name in parser.health else -1
+    signals = [(msg, sig) for msg, sig, _ in Q_SIGNALS] + [AY_SIGNAL, SPEED_SIGNAL]
+    for j, (msg, sig) in enumerate(signals):
+        c_i[CI_SLOTS + j] = parser.signal_row(msg, sig) if msg in parser.health else -1
+    return c_i
+
+
+def cycle_of(row: list[float]) -> Cycle:
+    """The :class:`Cycle` of a closed cycle's row (OUT_N,) (``OUT_*``)."""
+    m = Measurement(
+        row[OUT_T],
+        np.array(row[OUT_Q : OUT_Q + N_Q]),
+        row[OUT_AY],
+        row[OUT_SPEED],
+        row[OUT_FRESH] != 0.0,
+        tuple(x != 0.0 for x in row[OUT_INPUTS : OUT_INPUTS + N_INPUTS]),
+    )
+    return Cycle(m, row[OUT_DT], CLOSED_BY[int(row[OUT_BY])], row[OUT_OPENED])
+
+
 class CycleAssembler:
-    """Groups the frames of a bus into sensor cycles (see the module docstring).
+    """Groups the frames of a bus into sensor cycles (see the module docstring): a thin
+    holder of the assembler's state that calls the compiled rules and logs from their
+    flags.
 
     parser: the frame parser (its tracked messages must include ``needs``);
     needs: the input messages the estimator needs (``Estimator.needs``), which
@@ -161,6 +406,8 @@ class CycleAssembler:
         untracked = self.needs - set(parser.names)
         if untracked:
             raise ConfigError(f"the estimator needs untracked messages: {sorted(untracked)}")
+        if len(parser.names) > 63:
+            raise ConfigError(f"{len(parser.names)} tracked messages: at most 63 make cycles")
         self.cycle_s = cycle_s
         self.deadline_s = deadline_s
         self.members = frozenset(
@@ -172,15 +419,18 @@ class CycleAssembler:
         """The messages that make up one cycle (DBC cycle time = ``cycle_s``)."""
         if not self.members:
             raise ConfigError(f"no tracked message has the cycle time {cycle_s} s")
-        self._heard: set[str] = set()
-        self._opened_s: float | None = None
-        self._clock_s = math.nan
-        """The estimator's time [s] (:func:`estimator_step`; NaN: no cycle yet)."""
-        self.closed = {"complete": 0, "next": 0, "deadline": 0}
-        """How many cycles closed each way [-] (merged ones too)."""
-        self.merged = 0
-        """Cycles merged into the next (opened within half a cycle of the estimator's
-        time: no step, not returned) [-]."""
+        self._c_i = cycle_table(parser, self.needs)
+        for name in self.members:
+            self._c_i[CI_MEMBERS] |= 1 << parser.row(name)
+        self._c_f = np.full(CF_N, math.nan)
+        self._c_f[CF_DEADLINE] = deadline_s
+        self._c_f[CF_CYCLE] = cycle_s
+        self._m_i, self._m_f, self._s_i, self._s_f, self._g_i, self._g_f = parser.state
+
+    @property
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The assembler's packed state (c_i, c_f) (the module docstring)."""
+        return self._c_i, self._c_f
 
     @property
     def parser(self) -> FrameParser:
@@ -190,82 +440,93 @@ class CycleAssembler:
     @property
     def opened_s(self) -> float | None:
         """Opening time [s] of the open cycle (None: no cycle open)."""
-        return self._opened_s
+        opened = float(self._c_f[CF_OPENED])
+        return None if math.isnan(opened) else opened
+
+    @property
+    def closed(self) -> dict[str, int]:
+        """How many cycles closed each way [-] (merged ones too)."""
+        return {name: int(self._c_i[CI_CLOSED + k]) for k, name in enumerate(CLOSED_BY)}
+
+    @property
+    def merged(self) -> int:
+        """Cycles merged into the next (opened within half a cycle of the estimator's
+        time: no step, not returned) [-]."""
+        return int(self._c_i[CI_MERGED])
 
     def feed(self, t: float, can_id: int, data: bytes, is_extended: bool = True) -> Cycle | None:
-        """Take one frame received at t [s] (frame time); return the cycle it closed.
-        A cycle closes at its closing frame's :meth:`~service.can.parser.FrameParser.
-        frame_time` (at most 20 ms after the latest stamp before it), and opened at its
-        first frame's stamp, but no later than it closes (:meth:`_close`)."""
-        parser = self._parser
-        name = parser.message_of(can_id, is_extended)
-        if (
-            name not in self.members
-            or t - t != 0.0  # t NaN/±inf
-            or parser.time_verdict(t) == TIME_FAR
-        ):  # not a cycle frame, or one the parser rejects for its time
-            parser.update(t, can_id, data, is_extended)
-            return None
-        now = parser.frame_time(t)
-        if self._opened_s is not None and name in self._heard:  # a second frame: close first
-            closed = self._close(self._opened_s, now, "next")
-            parser.update(t, can_id, data, is_extended)
-            self._open(name, t)
-            return closed
-        parser.update(t, can_id, data, is_extended)
-        opened = self._open(name, t)
-        if len(self._heard) == len(self.members):
-            return self._close(opened, now, "complete")
-        return None
+        """Take one frame received at t [s] (frame time); return the cycle it closed
+        (:func:`take_frame`)."""
+        cycles = self._take(t, can_id, data, is_extended, False)
+        return cycles[0] if cycles else None
 
     def expire(self, now: float) -> Cycle | None:
         """Close the open cycle if ``now`` [s] (frame time) is past its opening time +
-        ``deadline_s``; its measurement is read at opening time + ``deadline_s``."""
-        opened = self._opened_s
-        if opened is None or not now > opened + self.deadline_s:
-            return None
-        return self._close(opened, opened + self.deadline_s, "deadline")
+        ``deadline_s``; its measurement is read at opening time + ``deadline_s``
+        (:func:`expire_cycle`)."""
+        if not _expired(now, self._c_f[CF_OPENED], self.deadline_s):
+            return None  # the rule's plain body: the same answer without a compiled call
+        flags = expire_cycle(
+            self._m_i, self._m_f, self._s_f, self._g_f, self._c_i, self._c_f, float(now)
+        )
+        cycles = self._report(flags, now, b"")
+        return cycles[0] if cycles else None
 
-    def _open(self, name: str, t: float) -> float:
-        """Count ``name`` as heard from in the open cycle (opened at t if none is);
-        returns the cycle's opening time [s]."""
-        if self._opened_s is None:
-            self._opened_s = t
-        self._heard.add(name)
-        return self._opened_s
+    def take(self, t: float, can_id: int, data: bytes, is_extended: bool = True) -> list[Cycle]:
+        """One recorded frame as :func:`replay` takes it (:func:`take_frame`): the cycles
+        it closed, by its deadline and by the frame (0, 1 or 2)."""
+        return self._take(t, can_id, data, is_extended, True)
 
-    def _close(self, opened: float, t: float, closed_by: ClosedBy) -> Cycle | None:
-        """Close the cycle opened at ``opened`` [s], its measurement read at t [s]
-        (None: merged, no measurement). Its opening time is no later than t: one first
-        frame stamped ahead does not move the cycle (nor the estimator's time)."""
-        opened = min(opened, t)
-        dt, self._clock_s = _estimator_step(opened, self._clock_s, self.cycle_s)
-        self._opened_s = None
-        self._heard.clear()
-        self.closed[closed_by] += 1
-        if dt == 0.0:
-            self.merged += 1
+    def _take(
+        self, t: float, can_id: int, data: bytes, is_extended: bool, replayed: bool
+    ) -> list[Cycle]:
+        flags = take_frame(
+            self._m_i,
+            self._m_f,
+            self._s_i,
+            self._s_f,
+            self._g_i,
+            self._g_f,
+            self._c_i,
+            self._c_f,
+            float(t),
+            can_id,
+            bool(is_extended),
+            len(data),
+            payload_int(data),
+            replayed,
+        )
+        return self._report(flags, t, data) if flags != EV_TAKEN else []
+
+    def _report(self, flags: int, t: float, data: bytes) -> list[Cycle]:
+        """Log from ``flags`` (the parser's, and merged cycles); the closed cycles."""
+        self._parser.report(flags, t, data)
+        if flags & CY_MERGED:
             # a sender's burst merges a cycle or two (counted; a flood raises its DTC)
             _log.log(logging.INFO, "merged", "cycles within half a cycle of the last: merged")
-            return None
-        return Cycle(measurement(self._parser, t, self.needs), dt, closed_by, opened)
+        if not flags & CY_CLOSED:
+            return []
+        rows = self._c_f[CF_OUT:].reshape(MAX_ROWS, OUT_N)
+        return [cycle_of(rows[k].tolist()) for k in range(int(self._c_i[CI_ROWS]))]
+
+
+_expired = plain(expired)
 
 
 def measurement(parser: FrameParser, t: float, needs: Iterable[str] = MOTION_INPUTS) -> Measurement:
-    """The measurement of the cycle ending at t [s] (the parser's timebase).
+    """The measurement of the cycle ending at t [s] (the parser's timebase), by
+    :func:`read_measurement`.
 
     Timeouts are checked at t first, so a silent bus makes the measurement stale.
     ``fresh`` is True when every message of ``needs`` is valid; ``inputs_fresh``
     holds the validity of each of :data:`INPUT_MESSAGES` (False when untracked).
     """
     parser.check_timeouts(t)
-    health = parser.health
-    q = np.array([health[msg].values.get(sig, math.nan) * k for msg, sig, k in Q_SIGNALS])
-    ay = health[AY_SIGNAL[0]].values.get(AY_SIGNAL[1], math.nan)
-    speed_kmh = health[SPEED_SIGNAL[0]].values.get(SPEED_SIGNAL[1], math.nan)
-    inputs_fresh = tuple(name in health and health[name].valid for name in INPUT_MESSAGES)
-    fresh = all(health[msg].valid for msg in needs)
-    return Measurement(t, q, ay, speed_kmh / KMH_PER_MS, fresh, inputs_fresh)
+    out = np.zeros(OUT_N)
+    m_i, _, _, s_f, _, _ = parser.state
+    read_measurement(m_i, s_f, cycle_table(parser, needs), out)
+    out[OUT_T] = t
+    return cycle_of(out.tolist()).measurement
 
 
 def replay(
@@ -275,18 +536,13 @@ def replay(
 
     Before each frame ``expire`` at its time (its stamp if finite and not far from the
     frame time, :func:`~service.can.parser.time_gate`, as
-    :meth:`~service.can.parser.FrameParser.frame_time` gives it), then ``feed``; at the end
-    the open cycle, if any, is closed by its deadline. The same cycles as the live
-    service gets from the same frames.
+    :meth:`~service.can.parser.FrameParser.frame_time` gives it), then ``feed``
+    (:meth:`CycleAssembler.take`); at the end the open cycle, if any, is closed by its
+    deadline. The same cycles as the live service gets from the same frames.
     """
+    take = assembler.take
     for t, can_id, data, is_extended in frames:
-        if t - t == 0.0 and assembler.parser.time_verdict(t) != TIME_FAR:
-            cycle = assembler.expire(assembler.parser.frame_time(t))
-            if cycle is not None:
-                yield cycle
-        cycle = assembler.feed(t, can_id, data, is_extended)
-        if cycle is not None:
-            yield cycle
+        yield from take(t, can_id, data, is_extended)
     cycle = assembler.expire(math.inf)
     if cycle is not None:
         yield cycle

@@ -1,11 +1,10 @@
 """How the service calls its compiled rules from Python.
 
-Each rule of the frame chain (the time gate, the plausibility limits, the estimator's
-time) is one function, compiled with numba for the analysis kernels that loop over
-blocks. Called once per frame from Python, the compiled form costs more in dispatch
-(argument boxing: about 0.35 µs) than its body does in plain Python on plain floats
-and lists (about 0.1 µs), so the live objects call the same body uncompiled:
-:func:`plain`. One definition either way; the kernels' parity tests hold both.
+Each rule is one function, compiled with numba. The live objects call the compiled
+form where it works on the packed state arrays (a frame's whole parse and cycle step
+is one call). A small rule on plain floats called from Python costs more in dispatch
+(argument boxing: about 0.2-0.4 µs an argument) than its body does uncompiled (about
+0.1 µs); such a caller takes :func:`plain` of it. One definition either way.
 """
 
 from __future__ import annotations

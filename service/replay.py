@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Mapping
 
+from numba import njit
+
 from service.can import FrameParser, load_database
 from service.can.address_claim import ADDRESS_CLAIM_PGN, REQUEST_PGN
 from service.can.j1939 import pgn_of
@@ -21,13 +23,21 @@ from service.inputs import INPUT_MESSAGES, MAX_STEPS
 from service.params import Vehicle
 from service.pipeline import CycleResult, RolloverPipeline
 
-MANAGEMENT_PGNS = frozenset((ADDRESS_CLAIM_PGN, REQUEST_PGN))
+MANAGEMENT_PGNS = (ADDRESS_CLAIM_PGN, REQUEST_PGN)
 """J1939 network-management PGNs: answered by the service, never sensor input."""
 
 
+@njit(cache=True)
 def is_management(can_id: int, is_extended: bool) -> bool:
-    """True for a J1939 address claim or request frame."""
-    return is_extended and pgn_of(can_id) in MANAGEMENT_PGNS
+    """True for a J1939 address claim or request frame (compiled: the analysis loops
+    skip them too)."""
+    if not is_extended:
+        return False
+    pgn = pgn_of(can_id)
+    for management in MANAGEMENT_PGNS:  # noqa: SIM110 (numba compiles no generator)
+        if pgn == management:
+            return True
+    return False
 
 
 def service_parser(source_addresses: Mapping[str, int] | None = None) -> FrameParser:

@@ -5,10 +5,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.estimator import Estimate, Measurement
+from service.can import FrameEncoder
+from service.cycle import CycleAssembler
+from service.estimator import MOTION_INPUTS, Estimate, Measurement
+from service.inputs import INPUT_MESSAGES
 from service.model import model_arrays
 from service.params import load_vehicle
 from service.pipeline import RolloverPipeline
+from service.replay import is_management, service_parser
 from service.roadstats import RoadStats
 
 
@@ -17,7 +21,9 @@ def warm_up() -> None:
     first cycle needs it: the pipeline's stages on a quiet measurement, then the TTR's
     model propagation on an estimate near rollover, which a quiet drive never reaches
     (compiled mid-drive, it once cost the HIL guest the warning), and the road
-    statistics' compiled Sayers loop."""
+    statistics' compiled Sayers loop; first the frame rules (parser, E2E, cycle
+    assembler), on two cycles of contract frames and a deadline."""
+    _warm_up_frames()
     vehicle = load_vehicle()
     pipe = RolloverPipeline(vehicle)
     for k in range(3):
@@ -39,6 +45,28 @@ def warm_up() -> None:
     road = RoadStats()
     for _ in range(5):  # 1 m: the road profile reaches the compiled Sayers loop
         road.update(near, 20.0, 0.01)
-    # the warning's entry confirmation (a valid estimate); the frame rules (time gate,
-    # plausibility, the estimator's time) run as plain Python live (service.jit)
+    # the warning's entry confirmation (a valid estimate)
     pipe.warning.update(0.04, np.full(3, 0.8), None, True)
+
+
+def _warm_up_frames() -> None:
+    """The compiled frame rules the live loop calls (service.can.parser, service.cycle),
+    on a parser and an assembler of their own: frames, a deadline, a timeout check, a
+    step back (nothing logged)."""
+    parser = service_parser()
+    assembler = CycleAssembler(parser, needs=MOTION_INPUTS)
+    encoder = FrameEncoder(parser.database)
+    for k in range(2):
+        t = 0.01 * k
+        for name in INPUT_MESSAGES:
+            can_id, data = encoder.encode_frame(name, {}, fill_missing=True)
+            is_management(can_id, True)
+            parser.message_of(can_id)
+            parser.time_verdict(t)
+            assembler.expire(parser.frame_time(t))
+            assembler.feed(t, can_id, data)
+    assembler.feed(0.02, can_id, data)  # opens a cycle
+    assembler.expire(0.03)  # closes it by its deadline
+    parser.check_timeouts(0.03)
+    parser.health[INPUT_MESSAGES[0]].window.error_count  # noqa: B018 (loads its rule)
+    parser.rebase(0.0)

@@ -25,8 +25,8 @@ import pytest
 from filterpy.kalman import KalmanFilter
 
 from service.analysis.chains import ChainBlock
+from service.analysis.cycle_blocks import CycleArrays
 from service.analysis.drive import _WindowedSmoother
-from service.analysis.fast_cycles import CycleArrays
 from service.errors import ConfigError, EstimationError
 from service.estimator import Measurement
 from service.inputs import SPEED_INPUT

@@ -4,7 +4,7 @@ Two implementations of one chain (parser with its E2E, counter and timeout
 checks, cycle assembler, estimator, TTR, warning state machine):
 
 * :class:`CompiledChain`, for the onboard estimator (``smo``): the compiled
-  stages :class:`~service.analysis.fast_cycles.FastCycles` and
+  stages :class:`~service.analysis.cycle_blocks.BlockCycles` and
   :class:`~service.analysis.fast_pipeline.FastPipeline`, each tested equal to the
   Python code it mirrors; what ``analyze`` runs by default;
 * :class:`PythonChain`, any registered estimator: the live service's own objects
@@ -26,7 +26,7 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
-from service.analysis.fast_cycles import CLOSED_BY, CycleArrays, FastCycles
+from service.analysis.cycle_blocks import CLOSED_BY, BlockCycles, CycleArrays
 from service.analysis.fast_pipeline import FastPipeline, PipelineArrays
 from service.analysis.readers import FrameSource
 from service.can.parser import ParserStats
@@ -212,7 +212,7 @@ class CompiledChain:
         deadline_s: float,
         input_addresses: Mapping[str, int] | None = None,
     ) -> None:
-        self._cycles = FastCycles(deadline_s=deadline_s, input_addresses=input_addresses)
+        self._cycles = BlockCycles(deadline_s=deadline_s, input_addresses=input_addresses)
         self._pipeline = FastPipeline(vehicle, warning_horizon=True)  # analyze reports no TTR
         self.frames = 0
         self.times = FrameTimes()

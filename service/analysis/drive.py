@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from service.analysis.accuracy import TRUTH_FIELDS, AccuracySums, TruthCursor
 from service.analysis.chains import ChainBlock, joined, make_chain, rows
-from service.analysis.fast_cycles import CycleArrays
+from service.analysis.cycle_blocks import CycleArrays
 from service.analysis.readers import FrameSource
 from service.analysis.summary import DriveTotals, drive_summary
 from service.analysis.weighing import WeightLimits

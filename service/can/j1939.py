@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from typing import Final
 
+from numba import njit
+
 from service.errors import EncodeError
 
 ID_MASK: Final = 0x1FFFFFFF
@@ -26,10 +28,12 @@ PDU2_MIN_PF: Final = 240
 """PDU format values from 240 up are PDU2 (broadcast, PS is a group extension)."""
 
 
+@njit(cache=True)
 def pgn_of(can_id: int) -> int:
     """The PGN of a 29-bit identifier, priority and source address masked.
 
-    For PDU1 identifiers the destination address (PS) is masked as well.
+    For PDU1 identifiers the destination address (PS) is masked as well (compiled: the
+    frame parser's identifier match calls it too).
     """
     pgn = (can_id >> 8) & PGN_MASK
     if ((pgn >> 8) & 0xFF) < PDU2_MIN_PF:

@@ -1,29 +1,36 @@
-"""The compiled frames → cycles stage (service/analysis/fast_cycles.py) equals the
-service's Python chain (Replay over FrameSource.frames) on real simulated drives,
-exactly, with every kind of bad traffic edited into the frames, and whatever the
-block boundaries."""
+"""The frames → cycles stage over blocks (service/analysis/cycle_blocks.py): what the
+rules of the parser and the cycle assembler make of every kind of bad traffic edited
+into a simulated drive's frames (floods, jitter, steps of the stamps, gaps, E2E and DLC
+faults, foreign senders), whatever the block boundaries; its loop equals the service's
+own replay (Replay over FrameSource.frames, one frame at a time), and so does the chain
+with numba's JIT disabled (plain Python)."""
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
 import logging
+import os
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from service.analysis.fast_cycles import CLOSED_BY, CycleArrays, FastCycles
+from service.analysis.cycle_blocks import CLOSED_BY, BlockCycles, CycleArrays
 from service.analysis.readers import FrameSource
 from service.can import load_database
 from service.can.address_claim import ADDRESS_CLAIM_PGN, REQUEST_PGN
 from service.can.database import MessageLayout
 from service.can.e2e import p01_crc
 from service.can.j1939 import make_can_id, pgn_of
+from service.cycle import CycleAssembler, replay, take_frame
 from service.errors import ConfigError
+from service.estimator import MOTION_INPUTS
 from service.params import Vehicle
-from service.replay import Replay
+from service.replay import Replay, service_parser
 from service.runtime import ServiceConfig
 from service.topics import FrameBlock
 from sim.offline import write_drive
@@ -80,7 +87,7 @@ class BlockSource(FrameSource):
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory: pytest.TempPathFactory, vehicle: Vehicle) -> dict[str, Path]:
     """A 20 s lane change, simulated, as MCAP and candump."""
-    tmp = tmp_path_factory.mktemp("fast_cycles")
+    tmp = tmp_path_factory.mktemp("cycle_blocks")
     run = get_scenario("lane-change").build(5, 20.0)
     write_drive(run, vehicle, tmp / "d.mcap", candump=tmp / "d.log")
     return {"mcap": tmp / "d.mcap", "log": tmp / "d.log"}
@@ -103,22 +110,23 @@ def _python(source: FrameSource, vehicle: Vehicle) -> tuple[Replay, list, int]:
     return chain, cycles, source.skipped
 
 
-def _fast(blocks: Iterator[FrameBlock] | list[FrameBlock]) -> tuple[FastCycles, CycleArrays]:
-    fast = FastCycles(deadline_s=DEADLINE_S)
-    parts = [fast.feed(b) for b in blocks]
-    parts.append(fast.finish())
+def _blocks(blocks: Iterator[FrameBlock] | list[FrameBlock]) -> tuple[BlockCycles, CycleArrays]:
+    chain = BlockCycles(deadline_s=DEADLINE_S)
+    parts = [chain.feed(b) for b in blocks]
+    parts.append(chain.finish())
     joined = CycleArrays(
         *(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(parts[0]))
     )
-    return fast, joined
+    return chain, joined
 
 
 def assert_same(
     source: FrameSource, blocks: list[FrameBlock] | Iterator[FrameBlock], vehicle: Vehicle
 ) -> tuple[Replay, list, CycleArrays]:
-    """FastCycles over ``blocks`` equals the Python chain over ``source.frames()``."""
+    """The block loop over ``blocks`` equals the service's replay over ``source.frames()``
+    (the same rules, called from two loops: the glue of each, skipping, payloads, rows)."""
     chain, cycles, skipped = _python(source, vehicle)
-    fast, got = _fast(blocks)
+    blocked, got = _blocks(blocks)
     m = [c.measurement for c in cycles]
     assert len(got) == len(cycles)
     np.testing.assert_array_equal(got.t, np.array([x.t for x in m], np.float64))
@@ -134,22 +142,17 @@ def assert_same(
     np.testing.assert_array_equal(
         [CLOSED_BY[b] for b in got.closed_by], [c.closed_by for c in cycles]
     )
-    assert fast.stats == chain.parser.stats
-    assert fast.closed == chain.assembler.closed
-    assert fast.merged == chain.assembler.merged
-    assert fast.management == chain.management
-    assert fast.skipped == skipped
+    assert blocked.stats == chain.parser.stats
+    assert blocked.closed == chain.assembler.closed
+    assert blocked.merged == chain.assembler.merged
+    assert blocked.management == chain.management
+    assert blocked.skipped == skipped
     return chain, cycles, got
 
 
-def check(frames: Frames, vehicle: Vehicle, seed: int = 0) -> tuple[Replay, CycleArrays]:
-    """Edited frames: the Python chain over them in one piece vs FastCycles over the same
-    frames in blocks of random sizes."""
-    whole = frames.blocks()
-    chain, _, got = assert_same(
-        BlockSource(whole), frames.blocks(np.random.default_rng(seed), 700), vehicle
-    )
-    return chain, got
+def check(frames: Frames, seed: int = 0) -> tuple[BlockCycles, CycleArrays]:
+    """Edited frames through the chain in blocks of random sizes."""
+    return _blocks(frames.blocks(np.random.default_rng(seed), 700))
 
 
 def _layout(can_id: int) -> MessageLayout:
@@ -196,27 +199,27 @@ def test_block_boundaries_do_not_matter(frames: Frames, vehicle: Vehicle) -> Non
         frames.data[k] = bytes([frames.data[k][0] ^ 0x01]) + frames.data[k][1:]
     del frames.t[3000:3300], frames.ids[3000:3300], frames.ext[3000:3300]
     del frames.err[3000:3300], frames.data[3000:3300]
-    _, whole = _fast(frames.blocks())
+    _, whole = _blocks(frames.blocks())
     for seed, most in ((2, 1), (3, 7), (4, 300), (5, 5000)):
-        _, got = _fast(frames.blocks(np.random.default_rng(seed), most))
+        _, got = _blocks(frames.blocks(np.random.default_rng(seed), most))
         for f in dataclasses.fields(whole):
             np.testing.assert_array_equal(getattr(got, f.name), getattr(whole, f.name))
-    check(frames, vehicle, seed=6)
+    assert_same(BlockSource(frames.blocks()), frames.blocks(np.random.default_rng(6), 700), vehicle)
 
 
-def test_bad_crc(frames: Frames, vehicle: Vehicle) -> None:
+def test_bad_crc(frames: Frames) -> None:
     rows = _e2e_rows(frames)
     rng = np.random.default_rng(7)
     bad = set(rng.choice(rows, 60, replace=False).tolist())
     burst = [k for k in rows if _layout(frames.ids[k]).name == "BodyMotion"][500:520]
     for k in sorted(bad | set(burst)):
         frames.data[k] = frames.data[k][:5] + bytes([frames.data[k][5] ^ 0x40]) + frames.data[k][6:]
-    chain, got = check(frames, vehicle)
+    chain, got = check(frames)
     assert chain.parser.stats.crc_errors == len(bad | set(burst))
     assert not got.fresh.all() and got.fresh[-1]  # the burst made BodyMotion invalid, for a while
 
 
-def test_counter_jumps_repeats_and_15(frames: Frames, vehicle: Vehicle) -> None:
+def test_counter_jumps_repeats_and_15(frames: Frames) -> None:
     rows = [k for k in _e2e_rows(frames) if _layout(frames.ids[k]).name == "SuspensionLevelTrailer"]
     for k in rows[100:103]:  # repeated: the same counter as the frame before
         _set_counter(frames, k, frames.data[rows[99]][1] & 0x0F)
@@ -226,12 +229,12 @@ def test_counter_jumps_repeats_and_15(frames: Frames, vehicle: Vehicle) -> None:
         _set_counter(frames, k, 15)
     for k in rows[900:905]:  # a lost frame (step 2) is fine
         _set_counter(frames, k, ((frames.data[k][1] & 0x0F) + 1) % 15)
-    chain, got = check(frames, vehicle)
+    chain, got = check(frames)
     assert chain.parser.stats.counter_errors >= 20
     assert not got.inputs_fresh[:, 1].all()
 
 
-def test_wrong_dlc(frames: Frames, vehicle: Vehicle) -> None:
+def test_wrong_dlc(frames: Frames) -> None:
     rows = _e2e_rows(frames)
     for k in rows[200:260:2]:
         frames.data[k] = frames.data[k][:7]
@@ -240,11 +243,11 @@ def test_wrong_dlc(frames: Frames, vehicle: Vehicle) -> None:
     vdc2 = [k for k, i in enumerate(frames.ids) if _layout(i).name == "VDC2"]
     for k in vdc2[50:60]:
         frames.data[k] = frames.data[k][:6]
-    chain, _ = check(frames, vehicle)
+    chain, _ = check(frames)
     assert chain.parser.stats.wrong_dlc == 30 + 14 + 10
 
 
-def test_sna_and_error_values(frames: Frames, vehicle: Vehicle) -> None:
+def test_sna_and_error_values(frames: Frames) -> None:
     rng = np.random.default_rng(8)
     targets = [
         ("SuspensionLevelTractor", "LevelRearLeft"),
@@ -262,12 +265,12 @@ def test_sna_and_error_values(frames: Frames, vehicle: Vehicle) -> None:
             _set_raw(frames, k, signal, int(raw if raw is not None else s.raw_max + 1))
         for k in rng.choice(rows, 3, replace=False).tolist():  # the valid range's ends
             _set_raw(frames, k, signal, s.raw_max if rng.random() < 0.5 else s.raw_min)
-    _, got = check(frames, vehicle)
+    _, got = check(frames)
     assert np.isnan(got.q).any() and np.isnan(got.ay_meas).any() and np.isnan(got.speed).any()
     assert got.fresh[3:].all()  # valid after 3 good frames; a missing value is no failure
 
 
-def test_dropped_frames_and_missing_cycles(frames: Frames, vehicle: Vehicle) -> None:
+def test_dropped_frames_and_missing_cycles(frames: Frames) -> None:
     rng = np.random.default_rng(9)
     keep = rng.random(len(frames.t)) > 0.1
     for a, b in ((4.0, 4.03), (7.0, 7.011), (9.0, 9.05), (12.0, 12.021)):  # whole cycles
@@ -279,22 +282,22 @@ def test_dropped_frames_and_missing_cycles(frames: Frames, vehicle: Vehicle) -> 
         if 15.0 < t < 16.0 and rows[n - 1][0] < t and rows[n + 3][0] == t:
             rows[n + 3] = (t + DEADLINE_S, *rows[n + 3][1:])
             late += 1
-    _, got = check(Frames.of(rows), vehicle)
+    _, got = check(Frames.of(rows))
     assert {0, 2} <= set(got.closed_by.tolist()) and got.dt.max() >= 0.05 and late > 20
     assert np.any((got.closed_by == 0) & (got.t == got.opened + DEADLINE_S))  # not expired
 
 
-def test_gap_timeouts_stale_and_valid_again(frames: Frames, vehicle: Vehicle) -> None:
+def test_gap_timeouts_stale_and_valid_again(frames: Frames) -> None:
     rows = [r for r in frames.rows() if not 5.0 <= r[0] < 6.5]  # 1.5 s of silence
     rows = [r for r in rows if not (_layout(r[1]).name == "VDC2" and 10.0 <= r[0] < 10.06)]
-    chain, got = check(Frames.of(rows), vehicle)
+    chain, got = check(Frames.of(rows))
     assert chain.parser.stats.timeouts == 6  # five in the gap, VDC2 alone after it
     stale = np.flatnonzero(~got.fresh)
     assert stale.size and got.fresh[stale[-1] + 1 :].all() and got.fresh[-1]
     assert not got.inputs_fresh[:, 4].all()
 
 
-def test_timeouts_are_checked_every_half_cycle(frames: Frames, vehicle: Vehicle) -> None:
+def test_timeouts_are_checked_every_half_cycle(frames: Frames) -> None:
     """CCVS1 silent for 0.3505 s (timeout 0.35 s), its frames 3 ms off the cycles' times:
     the silence ends 3.5 ms after a cycle's check, before the next check (5 ms of frame
     time later), so the message is not stale; checked at every frame, it would be."""
@@ -304,21 +307,21 @@ def test_timeouts_are_checked_every_half_cycle(frames: Frames, vehicle: Vehicle)
     moved = [(t0, *rows[speed[50]][1:]), (t0 + 0.3505, *rows[speed[51]][1:])]
     rows = [r for n, r in enumerate(rows) if n not in speed[50:55]] + moved
     rows.sort(key=lambda r: r[0])
-    chain, _ = check(Frames.of(rows), vehicle)
+    chain, _ = check(Frames.of(rows))
     assert chain.parser.health["CCVS1"].timeouts == 0
     assert chain.parser.health["CCVS1"].good_frames == len(speed) - 3
 
 
 @pytest.mark.parametrize("back_s", [0.3, 1.012, 5.0])
-def test_a_step_of_the_stamps_back(frames: Frames, vehicle: Vehicle, back_s: float) -> None:
+def test_a_step_of_the_stamps_back(frames: Frames, back_s: float) -> None:
     """The stamps step back at 10 s by less than the time gate, just more, and far more
-    (confirmed): both chains alike keep the estimator stepping (no merged cycles)."""
+    (confirmed): the estimator keeps stepping (no merged cycles)."""
     rows = [(t - back_s if t >= 10.0 else t, *rest) for t, *rest in frames.rows()]
-    chain, got = check(Frames.of(rows), vehicle)
+    chain, got = check(Frames.of(rows))
     assert chain.assembler.merged == 0 and set(got.dt.tolist()) == {0.01}
 
 
-def test_bad_and_backwards_timestamps(frames: Frames, vehicle: Vehicle) -> None:
+def test_bad_and_backwards_timestamps(frames: Frames) -> None:
     rng = np.random.default_rng(10)
     rows = rng.choice(len(frames.t), 40, replace=False).tolist()
     for n, k in enumerate(rows):
@@ -327,12 +330,12 @@ def test_bad_and_backwards_timestamps(frames: Frames, vehicle: Vehicle) -> None:
         frames.t[k] -= 0.003  # earlier than the frame before, within a cycle
     for k in range(6000, 6012):
         frames.t[k] -= 0.5  # a step back by half a second
-    chain, _ = check(frames, vehicle)
+    chain, _ = check(frames)
     stats = chain.parser.stats
     assert stats.bad_timestamp == 40 and stats.time_backwards > 12
 
 
-def test_foreign_ids_sources_and_standard_frames(frames: Frames, vehicle: Vehicle) -> None:
+def test_foreign_ids_sources_and_standard_frames(frames: Frames) -> None:
     rows = frames.rows()
     out = []
     for n, (t, can_id, ext, err, data) in enumerate(rows):
@@ -349,12 +352,12 @@ def test_foreign_ids_sources_and_standard_frames(frames: Frames, vehicle: Vehicl
         if n % 131 == 0:
             ext = False  # a tracked identifier as a standard frame: foreign
         out.append((t, can_id, ext, err, data))
-    chain, _ = check(Frames.of(out), vehicle)
+    chain, _ = check(Frames.of(out))
     assert chain.parser.stats.unknown_id > 300
     assert chain.parser.stats.other_sender > 1500
 
 
-def test_error_and_management_frames(frames: Frames, vehicle: Vehicle) -> None:
+def test_error_and_management_frames(frames: Frames) -> None:
     claim = make_can_id(6, ADDRESS_CLAIM_PGN, 0x80, 0xFF)
     request = make_can_id(6, REQUEST_PGN, 0x00, 0x80)
     out = []
@@ -368,7 +371,7 @@ def test_error_and_management_frames(frames: Frames, vehicle: Vehicle) -> None:
         if n % 43 == 0:
             out.append((t, 0x20000080, True, True, bytes(8)))  # a bus error frame
         out.append((t, can_id, ext, err or n % 101 == 0, data))  # a tracked one flagged error
-    chain, _ = check(Frames.of(out), vehicle)
+    chain, _ = check(Frames.of(out))
     assert chain.management > 200
 
 
@@ -393,14 +396,16 @@ def test_everything_at_once_in_random_blocks(frames: Frames, vehicle: Vehicle) -
         out.append((t, can_id, ext, err, data))
     edited = Frames.of(out)
     for seed in (12, 13, 14):
-        check(edited, vehicle, seed=seed)
+        assert_same(
+            BlockSource(edited.blocks()), edited.blocks(np.random.default_rng(seed), 700), vehicle
+        )
 
 
-def test_a_flood_of_copies_and_jitter(frames: Frames, vehicle: Vehicle) -> None:
+def test_a_flood_of_copies_and_jitter(frames: Frames) -> None:
     """Copies of the genuine VDC2 frame at 7 600 frames/s for 0.5 s and of BodyMotion at
     2 000 frames/s (their E2E counters repeated), then every frame jittered by up to
-    ±4 ms: the cycles each copy opens are merged alike (:func:`service.cycle.
-    estimator_step`), and the steps add up to the frames' time, as in the clean drive."""
+    ±4 ms: the cycles each copy opens are merged (:func:`service.cycle.estimator_step`),
+    and the steps add up to the frames' time, as in the clean drive."""
     rows = frames.rows()
     out = []
     latest: dict[str, tuple[int, bool, bool, bytes]] = {}
@@ -417,9 +422,9 @@ def test_a_flood_of_copies_and_jitter(frames: Frames, vehicle: Vehicle) -> None:
         jitter = float(rng.uniform(-0.004, 0.004)) if 12.0 <= t < 14.0 else 0.0
         out.append((t + jitter, can_id, ext, err, data))
     out.sort(key=lambda r: r[0])
-    chain, got = check(Frames.of(out), vehicle)
+    chain, got = check(Frames.of(out))
     assert chain.assembler.merged >= 3800 + 1000 - 110
-    _, clean = _fast(frames.blocks())
+    _, clean = _blocks(frames.blocks())
     assert abs(float(got.dt.sum()) - float(clean.dt.sum())) <= 0.053 * 1.0 + 0.02
 
 
@@ -430,7 +435,7 @@ def _gap_frames(frames: Frames) -> Frames:
 @pytest.mark.parametrize(
     ("edit", "level", "needle"),
     [
-        (lambda f: f, logging.DEBUG, "fast cycles: "),
+        (lambda f: f, logging.DEBUG, "cycles: "),
         (_gap_frames, logging.WARNING, "BodyMotion: 0 frames rejected"),
     ],
 )
@@ -441,8 +446,8 @@ def test_health_summary_is_logged(
     level: int,
     needle: str,
 ) -> None:
-    with caplog.at_level(logging.DEBUG, logger="service.analysis.fast_cycles"):
-        _fast(edit(frames).blocks())
+    with caplog.at_level(logging.DEBUG, logger="service.analysis.cycle_blocks"):
+        _blocks(edit(frames).blocks())
     hits = [r for r in caplog.records if needle in r.getMessage()]
     assert hits and hits[0].levelno == level
     if level == logging.DEBUG:  # a clean drive: nothing for the analyst
@@ -454,4 +459,63 @@ def test_health_summary_is_logged(
 @pytest.mark.parametrize("deadline_s", [0.0, -0.001, 0.02, float("nan")])
 def test_bad_deadline_is_refused(deadline_s: float) -> None:
     with pytest.raises(ConfigError, match="deadline_s"):
-        FastCycles(deadline_s=deadline_s)
+        BlockCycles(deadline_s=deadline_s)
+
+
+def both_paths(frames_npz: str, out_npz: str) -> None:
+    """The frames of ``frames_npz`` (a FrameBlock's columns) through the live objects'
+    replay, one frame at a time, and through the block loop; their cycles' columns and
+    counters into ``out_npz``, and whether numba compiled the frame rules."""
+    with np.load(frames_npz) as z:
+        block = FrameBlock(*(z[c] for c in ("t", "ids", "extended", "error", "dlc", "data")))
+    assembler = CycleAssembler(service_parser(), needs=MOTION_INPUTS, deadline_s=DEADLINE_S)
+    columns = (block.t.tolist(), block.ids.tolist(), block.payloads(), block.extended.tolist())
+    cycles = list(replay(zip(*columns, strict=True), assembler))
+    blocked, got = _blocks([block])
+    np.savez(
+        out_npz,
+        compiled=hasattr(take_frame, "py_func"),
+        live=np.array([[c.measurement.t, c.dt, c.opened_s, *c.measurement.q] for c in cycles]),
+        live_fresh=np.array([(c.measurement.fresh, *c.measurement.inputs_fresh) for c in cycles]),
+        blocks=np.column_stack([got.t, got.dt, got.opened, got.q]),
+        blocks_fresh=np.column_stack([got.fresh, got.inputs_fresh]),
+        stats=np.array([dataclasses.astuple(s) for s in (assembler.parser.stats, blocked.stats)]),
+    )
+
+
+def test_the_chain_runs_as_plain_python_with_the_same_cycles(
+    frames: Frames, tmp_path: Path
+) -> None:
+    """NUMBA_DISABLE_JIT=1 (for debugging): the same functions run as plain Python, in a
+    subprocess, over 3 s of the drive with bad CRCs, a wrong DLC and a gap that times the
+    inputs out, and give the same cycles and counters, live and over blocks, as
+    compiled here."""
+    rows = [r for r in frames.rows() if r[0] < 3.0 and not 1.0 <= r[0] < 1.2]
+    edited = Frames.of(rows)
+    for k in range(0, len(edited.t), 37):
+        edited.data[k] = edited.data[k][:5] + bytes([edited.data[k][5] ^ 0x40]) + edited.data[k][6:]
+    edited.data[100] = edited.data[100][:6]
+    b = edited.blocks()[0]
+    np.savez(tmp_path / "frames.npz", t=b.t, ids=b.ids, extended=b.extended, error=b.error,
+             dlc=b.dlc, data=b.data)  # fmt: skip
+    code = (
+        "import importlib.util, sys\n"
+        "spec = importlib.util.spec_from_file_location('blocks', sys.argv[1])\n"
+        "module = sys.modules['blocks'] = importlib.util.module_from_spec(spec)\n"
+        "spec.loader.exec_module(module)\n"
+        "module.both_paths(sys.argv[2], sys.argv[3])\n"
+    )
+    env = {**os.environ, "NUMBA_DISABLE_JIT": "1"}
+    args = [__file__, str(tmp_path / "frames.npz"), str(tmp_path / "plain.npz")]
+    done = subprocess.run(
+        [sys.executable, "-c", code, *args], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    both_paths(str(tmp_path / "frames.npz"), str(tmp_path / "compiled.npz"))
+    with np.load(tmp_path / "plain.npz") as plain, np.load(tmp_path / "compiled.npz") as jit:
+        assert not plain["compiled"] and jit["compiled"]
+        assert len(jit["live"]) > 250 and not jit["live_fresh"][:, 0].all()  # the gap
+        assert jit["stats"][0, 4] > 15  # crc_errors
+        for key in ("live", "live_fresh", "blocks", "blocks_fresh", "stats"):
+            np.testing.assert_array_equal(plain[key], jit[key], err_msg=key)
+        np.testing.assert_array_equal(jit["live"], jit["blocks"])
