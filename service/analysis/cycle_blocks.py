@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from service.can.e2e import payload_of
 from service.can.parser import (
     MI_COUNTER,
     MI_CRC,
@@ -131,10 +132,7 @@ def run_block(
             counts[MANAGEMENT] += 1
             continue
         n = dlc[f]
-        raw = np.int64(0)
-        if n <= 8:  # the payload's little-endian int, as service.cycle.payload_int
-            for b in range(n):
-                raw |= np.int64(data[f, b]) << (8 * b)
+        raw = payload_of(data[f], n) if n <= 8 else 0  # as service.cycle.payload_int
         take_frame(m_i, m_f, s_i, s_f, g_i, g_f, c_i, c_f, t[f], ids[f], extended[f], n, raw, True)
         for r in range(c_i[CI_ROWS]):
             out[k] = c_f[CF_OUT + r * OUT_N : CF_OUT + (r + 1) * OUT_N]

@@ -185,8 +185,9 @@ def data_id_register(data_id: int) -> int:
 
 
 def p01_crc(data: bytes | bytearray | memoryview, data_id: int) -> int:
-    """The Profile 1 CRC of a frame: data ID (low, high), then bytes 1..n-1."""
-    return crc8(data[1:], data_id_register(data_id))
+    """The Profile 1 CRC of a frame (2..8 bytes): data ID (low, high), then bytes 1..n-1
+    (:func:`p01_crc_of`)."""
+    return crc_function(data_id, len(data))(bytes(data))
 
 
 def p01_crc_ok(data: bytes | bytearray | memoryview, data_id: int) -> bool:
@@ -197,33 +198,6 @@ def p01_crc_ok(data: bytes | bytearray | memoryview, data_id: int) -> bool:
 def next_counter(counter: int) -> int:
     """The alive counter after ``counter``: +1, wrapping 14 -> 0."""
     return (counter + 1) % COUNTER_MODULO
-
-
-def crc_function(data_id: int, length: int = 8) -> Callable[[bytes], int]:
-    """A fast ``f(frame) -> crc`` for frames of ``length`` bytes and one data ID.
-
-    The data ID part of the register is precomputed and, for 8-byte frames,
-    the table walk over bytes 1..7 is unrolled (about 0.2 us a frame in
-    CPython instead of about 1 us for the loop). The caller guarantees
-    ``len(frame) == length``.
-    """
-    start = data_id_register(data_id)
-    t = CRC8_TABLE
-    if length == 8:
-
-        def crc_8(frame: bytes) -> int:
-            _, b1, b2, b3, b4, b5, b6, b7 = frame
-            return t[t[t[t[t[t[t[start ^ b1] ^ b2] ^ b3] ^ b4] ^ b5] ^ b6] ^ b7]
-
-        return crc_8
-
-    def crc_n(frame: bytes) -> int:
-        crc = start
-        for byte in frame[1:]:
-            crc = t[crc ^ byte]
-        return crc
-
-    return crc_n
 
 
 @njit(cache=True)
@@ -336,15 +310,45 @@ class P01Receiver:
         )
 
 
-def crc_batch(data_id: int, frames: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
-    """Profile 1 CRCs of many frames at once: ``frames`` is (n, length) uint8."""
-    frames = np.asarray(frames, dtype=np.uint8)
-    if frames.ndim != 2 or frames.shape[1] < 2:
-        raise DecodeError(f"frames must be an (n, length >= 2) uint8 array, got {frames.shape}")
-    crc = np.full(frames.shape[0], data_id_register(data_id), dtype=np.uint8)
-    for column in range(1, frames.shape[1]):
-        crc = CRC8_TABLE_NP[crc ^ frames[:, column]]
+def crc_function(data_id: int, length: int = 8) -> Callable[[bytes], int]:
+    """``f(frame) -> crc`` for frames of ``length`` bytes (2..8) and one data ID, by
+    :func:`p01_crc_of` (the data ID's register precomputed). The caller guarantees
+    ``len(frame) == length``."""
+    if not 2 <= length <= 8:
+        raise DecodeError(f"E2E frames are 2..8 bytes, got {length}")
+    start = data_id_register(data_id)
+
+    def crc(frame: bytes) -> int:
+        return int(p01_crc_of(int.from_bytes(frame, "little", signed=True), length, start))
+
     return crc
+
+
+@njit(cache=True)
+def payload_of(row: np.ndarray, n: int) -> int:
+    """The little-endian int of the first ``n`` (<= 8) bytes of a uint8 row, bytes wrapped
+    into the sign bit (int64): as ``int.from_bytes(row[:n], "little", signed=True)``."""
+    raw = np.int64(0)
+    for b in range(n):
+        raw |= np.int64(row[b]) << (8 * b)
+    return raw
+
+
+@njit(cache=True)
+def _crc_rows(frames: np.ndarray, start: int) -> np.ndarray:
+    out = np.empty(frames.shape[0], np.uint8)
+    for r in range(frames.shape[0]):
+        out[r] = p01_crc_of(payload_of(frames[r], frames.shape[1]), frames.shape[1], start)
+    return out
+
+
+def crc_batch(data_id: int, frames: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+    """Profile 1 CRCs of many frames at once: ``frames`` is (n, length) uint8, length
+    2..8 (:func:`p01_crc_of` row by row, compiled)."""
+    frames = np.ascontiguousarray(frames, dtype=np.uint8)
+    if frames.ndim != 2 or not 2 <= frames.shape[1] <= 8:
+        raise DecodeError(f"frames must be an (n, 2..8) uint8 array, got {frames.shape}")
+    return _crc_rows(frames, data_id_register(data_id))
 
 
 class E2EState(enum.IntEnum):
