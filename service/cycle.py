@@ -179,7 +179,7 @@ CY_CLOSED, CY_MERGED = 1 << 12, 1 << 13
 (``CI_ROWS`` of them), a cycle merged."""
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def read_measurement(m_i: np.ndarray, s_f: np.ndarray, c_i: np.ndarray, out: np.ndarray) -> None:
     """The measurement of the parser's state into a closed cycle's row ``out`` (OUT_N,):
     q, a_y, speed, fresh (every needed message valid), each input's validity."""
@@ -200,7 +200,7 @@ def read_measurement(m_i: np.ndarray, s_f: np.ndarray, c_i: np.ndarray, out: np.
         out[OUT_INPUTS + j] = r >= 0 and m_i[r, MI_VALID] != 0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _close(
     m_i: np.ndarray,
     m_f: np.ndarray,
@@ -245,7 +245,7 @@ def expired(now: float, opened: float, deadline_s: float) -> bool:
     return now > opened + deadline_s  # False for NaN
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _expire(
     m_i: np.ndarray,
     m_f: np.ndarray,
@@ -278,7 +278,7 @@ def expire_cycle(
     return _expire(m_i, m_f, s_f, g_f, c_i, c_f, now)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def take_frame(
     m_i: np.ndarray,
     m_f: np.ndarray,

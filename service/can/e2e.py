@@ -139,7 +139,7 @@ def new_e2e_state(rows: int = 1) -> tuple[np.ndarray, np.ndarray]:
     return e_i, np.full((rows, E2E_F_N), -np.inf)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sequence_status(delta: int, max_delta: int) -> int:
     """The :class:`P01Status` value of a counter step ``delta = (counter - previous) mod
     15`` [-]: 0 ``REPEATED``, 1 ``OK``, 2..``max_delta`` ``OK_SOME_LOST``, more
@@ -200,7 +200,7 @@ def next_counter(counter: int) -> int:
     return (counter + 1) % COUNTER_MODULO
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def p01_crc_of(raw: int, length: int, start: int) -> int:
     """The Profile 1 CRC of a frame of ``length`` bytes given as its little-endian payload
     int ``raw`` (int64, bytes wrapped into the sign bit), from the data ID's register
@@ -211,7 +211,7 @@ def p01_crc_of(raw: int, length: int, start: int) -> int:
     return crc
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def p01_check(
     e_i: np.ndarray,
     e_f: np.ndarray,
@@ -422,7 +422,7 @@ class E2EWindowConfig:
         )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _bit_count(x: int) -> int:
     """Set bits of x (int64; a negative one has its sign bit counted) [-]."""
     n = 0
@@ -432,7 +432,7 @@ def _bit_count(x: int) -> int:
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _advance(e_i: np.ndarray, w: np.ndarray) -> bool:
     """The E2E_SM's transition after one frame's result went into the window."""
     if e_i[E2E_SEEN] < w[W_SIZE]:
@@ -456,7 +456,7 @@ def _advance(e_i: np.ndarray, w: np.ndarray) -> bool:
     return state == _VALID
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def window_ok(e_i: np.ndarray, w: np.ndarray) -> bool:
     """One accepted frame into the E2E_SM of state ``e_i`` (E2E_I_N,), configuration
     ``w`` (W_N,); returns whether the message is valid."""
@@ -468,7 +468,7 @@ def window_ok(e_i: np.ndarray, w: np.ndarray) -> bool:
     return _advance(e_i, w)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def window_error(e_i: np.ndarray, w: np.ndarray) -> bool:
     """One rejected frame (CRC, counter, DLC, time, plausibility) into the E2E_SM of
     state ``e_i``, configuration ``w``; returns whether the message is valid."""
@@ -476,7 +476,7 @@ def window_error(e_i: np.ndarray, w: np.ndarray) -> bool:
     return _advance(e_i, w)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def window_reset(e_i: np.ndarray) -> None:
     """Forget the window of state ``e_i`` (a timeout, a restart): ``NODATA``."""
     e_i[E2E_STATE] = _NODATA

@@ -234,7 +234,7 @@ _LAST_ACCEPTED: Final = int(P01Status.INITIAL)
 _WRONG_CRC: Final = int(P01Status.WRONG_CRC)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def resolve(m_i: np.ndarray, can_id: int) -> int:
     """The row of the tracked message of identifier ``can_id`` (-1: none; -2 - row: a
     frame of that message's PGN from another source address), J1939 style: on the PGN,
@@ -250,7 +250,7 @@ def resolve(m_i: np.ndarray, can_id: int) -> int:
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def decode_signal(raw: int, s_i: np.ndarray, s_f: np.ndarray, s: int) -> float:
     """Signal ``s`` of a payload int ``raw`` [DBC unit]: NaN when its raw value is outside
     its valid range (not available, error, out of range)."""
@@ -261,7 +261,7 @@ def decode_signal(raw: int, s_i: np.ndarray, s_f: np.ndarray, s: int) -> float:
     return math.nan
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def expire_inputs(m_i: np.ndarray, m_f: np.ndarray, g_f: np.ndarray, now: float) -> int:
     """Time out the messages with no good frame for their timeout at ``now`` [s] (finite):
     stale, invalid, their E2E window restarted (``NODATA``); returns how many [-]."""
@@ -280,7 +280,7 @@ def expire_inputs(m_i: np.ndarray, m_f: np.ndarray, g_f: np.ndarray, now: float)
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def rebase(m_f: np.ndarray, g_f: np.ndarray, t: float) -> None:
     """The frames' clock went back to t [s] (a wall-clock step): the times kept (latest
     frame, next timeout check, each message's last good, authentic and other sender's
@@ -294,7 +294,7 @@ def rebase(m_f: np.ndarray, g_f: np.ndarray, t: float) -> None:
         m_f[i, MF_OTHER_S] = min(m_f[i, MF_OTHER_S], t)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _reject(m_i: np.ndarray, g_i: np.ndarray, i: int, column: int, reason: int, detail: int) -> int:
     """Message ``i``'s frame rejected: counted in ``column``, one failure in its window;
     returns the flags."""
@@ -308,7 +308,7 @@ def _reject(m_i: np.ndarray, g_i: np.ndarray, i: int, column: int, reason: int, 
     return EV_REJECTED
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def parse_frame(
     m_i: np.ndarray,
     m_f: np.ndarray,
