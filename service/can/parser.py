@@ -104,15 +104,16 @@ TIME_OK, TIME_FAR, TIME_STEP_FORWARD, TIME_STEP_BACK = range(4)
 frame time stepped forward / back to it."""
 TG_LATEST, TG_CANDIDATE, TG_AGREED = range(3)
 TG_N = 3
-"""The gate's state (TG_N,) float64: the latest frame time [s] (-inf: none yet), the
-first far frame's time [s], how many far frames in a row agree with it [-]."""
+"""The gate's state, the first TG_N entries of the parser's float state (``GF_*``): the
+latest frame time [s] (-inf: none yet), the first far frame's time [s], how many far
+frames in a row agree with it [-]."""
 
 
 @njit(cache=True)
-def time_gate(g: np.ndarray | list[float], t: float, commit: bool) -> int:
+def time_gate(g: np.ndarray, t: float, commit: bool) -> int:
     """The verdict on a frame stamped t [s] (finite), given the gate's state g (TG_N,);
     with ``commit`` the state follows it (without: a query, g unchanged). The one rule
-    of the live parser and the analysis kernel (the module docstring, "Time")."""
+    of the live parser and the analysis loops (the module docstring, "Time")."""
     latest = g[TG_LATEST]
     if abs(t - latest) <= TIME_GATE_S or latest == -math.inf:
         if commit:
@@ -141,7 +142,7 @@ since its last frame, so that one frame stamped ahead times no other input out."
 
 
 @njit(cache=True)
-def corroborated(g: np.ndarray | list[float], t: float) -> float:
+def corroborated(g: np.ndarray, t: float) -> float:
     """The time [s] a frame stamped t [s] (finite) gives the clocks that time out inputs
     and open, close and expire cycles, given the time gate's state g (TG_N,) before
     the frame: its stamp, but no more than :data:`AHEAD_S` after the latest stamp
