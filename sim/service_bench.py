@@ -35,6 +35,7 @@ from typing import Any
 import can
 
 from service.params import load_vehicle
+from service.warmup import warm_up
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 from sim.service_load import run_load, slots
@@ -60,6 +61,7 @@ def bench_service(quick: bool = False) -> dict[str, Any]:
     seconds = 2.0 if quick else 5.0
     frames = _frames(seconds)
     ladder_slots = slots(frames)
+    warm_up()  # the kernels loaded before the bus, as ``rollover run`` does
     nominal = run_load(ladder_slots, 0, None)
     best = 0.0
     dropped = 0
