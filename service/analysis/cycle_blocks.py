@@ -26,18 +26,7 @@ import numpy as np
 from numba import njit
 
 from service.can.e2e import payload_of
-from service.can.parser import (
-    MI_COUNTER,
-    MI_CRC,
-    MI_DLC,
-    MI_IMPLAUSIBLE,
-    MI_INVALIDATED,
-    MI_REVALIDATED,
-    MI_TIMEOUTS,
-    MI_TIMESTAMP,
-    FrameParser,
-    ParserStats,
-)
+from service.can.parser import FrameParser, ParserStats
 from service.cycle import (
     CF_OUT,
     CI_ROWS,
@@ -234,24 +223,20 @@ class BlockCycles:
             log.warning(
                 "cycles: %d cycles opened within half a cycle of the last: merged", self.merged
             )
-        m_i = self.parser.state[0]
-        for row, name in enumerate(self.parser.names):
-            mi = m_i[row]
-            rejected = mi[MI_DLC] + mi[MI_CRC] + mi[MI_COUNTER] + mi[MI_TIMESTAMP]
-            rejected += mi[MI_IMPLAUSIBLE]
-            if rejected or mi[MI_TIMEOUTS] or mi[MI_INVALIDATED]:
+        for name, h in self.parser.health.items():
+            if h.rejected or h.timeouts or h.invalidated:
                 log.warning(
                     "%s: %d frames rejected (DLC %d, CRC %d, counter %d, timestamp %d), "
                     "%d timeouts, invalid by its E2E window %d times, valid %d times",
                     name,
-                    rejected,
-                    mi[MI_DLC],
-                    mi[MI_CRC],
-                    mi[MI_COUNTER],
-                    mi[MI_TIMESTAMP],
-                    mi[MI_TIMEOUTS],
-                    mi[MI_INVALIDATED],
-                    mi[MI_REVALIDATED],
+                    h.rejected,
+                    h.wrong_dlc,
+                    h.crc_errors,
+                    h.counter_errors,
+                    h.bad_timestamp,
+                    h.timeouts,
+                    h.invalidated,
+                    h.revalidated,
                 )
 
 

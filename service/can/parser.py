@@ -572,6 +572,16 @@ class MessageHealth:
         return None if sa < 0 else sa
 
     @property
+    def invalidated(self) -> int:
+        """Times its E2E window made it invalid [-]."""
+        return int(self._i[MI_INVALIDATED])
+
+    @property
+    def revalidated(self) -> int:
+        """Times it became valid (again) [-]."""
+        return int(self._i[MI_REVALIDATED])
+
+    @property
     def frames(self) -> int:
         """Frames of this message received (good or not)."""
         return self.good_frames + self.rejected
