@@ -246,22 +246,6 @@ def expired(now: float, opened: float, deadline_s: float) -> bool:
 
 
 @njit(cache=True, inline="always")
-def _expire(
-    m_i: np.ndarray,
-    m_f: np.ndarray,
-    s_f: np.ndarray,
-    g_f: np.ndarray,
-    c_i: np.ndarray,
-    c_f: np.ndarray,
-    now: float,
-) -> int:
-    opened = c_f[CF_OPENED]
-    if not expired(now, opened, c_f[CF_DEADLINE]):
-        return 0
-    return _close(m_i, m_f, s_f, g_f, c_i, c_f, opened, opened + c_f[CF_DEADLINE], CLOSED_DEADLINE)
-
-
-@njit(cache=True)
 def expire_cycle(
     m_i: np.ndarray,
     m_f: np.ndarray,
@@ -275,7 +259,10 @@ def expire_cycle(
     deadline; its measurement is read at opening time + deadline. Returns the flags;
     the closed cycle, if any, is row 0."""
     c_i[CI_ROWS] = 0
-    return _expire(m_i, m_f, s_f, g_f, c_i, c_f, now)
+    opened = c_f[CF_OPENED]
+    if not expired(now, opened, c_f[CF_DEADLINE]):
+        return 0
+    return _close(m_i, m_f, s_f, g_f, c_i, c_f, opened, opened + c_f[CF_DEADLINE], CLOSED_DEADLINE)
 
 
 @njit(cache=True, inline="always")
@@ -308,7 +295,7 @@ def take_frame(
     timed = t - t == 0.0 and time_gate(g_f, t, False) != TIME_FAR  # finite, not far
     flags = 0
     if replayed and timed:
-        flags = _expire(m_i, m_f, s_f, g_f, c_i, c_f, corroborated(g_f, t))
+        flags = expire_cycle(m_i, m_f, s_f, g_f, c_i, c_f, corroborated(g_f, t))
     if i < 0 or not extended or not (c_i[CI_MEMBERS] >> i) & 1 or not timed:
         # not a cycle frame, or one the parser rejects for its time
         return flags | parse_frame(m_i, m_f, s_i, s_f, g_i, g_f, t, can_id, extended, dlc, raw)
