@@ -16,8 +16,10 @@ import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
+from service_harness import Harness
 
 from service.analysis.cycle_blocks import CLOSED_BY, BlockCycles, CycleArrays
 from service.analysis.readers import FrameSource
@@ -27,12 +29,13 @@ from service.can.database import MessageLayout
 from service.can.e2e import p01_crc
 from service.can.j1939 import make_can_id, pgn_of
 from service.cycle import CycleAssembler, replay, take_frame
+from service.drivelog import DriveLogReader
 from service.errors import ConfigError
 from service.estimator import MOTION_INPUTS
 from service.params import Vehicle
 from service.replay import Replay, service_parser
 from service.runtime import ServiceConfig
-from service.topics import FrameBlock
+from service.topics import FrameBlock, record_to_frame
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 
@@ -499,7 +502,8 @@ def test_the_chain_runs_as_plain_python_with_the_same_cycles(
     np.savez(tmp_path / "frames.npz", t=b.t, ids=b.ids, extended=b.extended, error=b.error,
              dlc=b.dlc, data=b.data)  # fmt: skip
     code = (
-        "import importlib.util, sys\n"
+        "import importlib.util, os, sys\n"
+        "sys.path.insert(0, os.path.dirname(sys.argv[1]))  # as pytest's rootdir-relative import\n"
         "spec = importlib.util.spec_from_file_location('blocks', sys.argv[1])\n"
         "module = sys.modules['blocks'] = importlib.util.module_from_spec(spec)\n"
         "spec.loader.exec_module(module)\n"
@@ -519,3 +523,54 @@ def test_the_chain_runs_as_plain_python_with_the_same_cycles(
         for key in ("live", "live_fresh", "blocks", "blocks_fresh", "stats"):
             np.testing.assert_array_equal(plain[key], jit[key], err_msg=key)
         np.testing.assert_array_equal(jit["live"], jit["blocks"])
+
+
+def test_live_service_cycles_equal_the_block_stage_on_its_recorded_frames(
+    frames: Frames, tmp_path: Path
+) -> None:
+    """The live service (its own loop, deadlines on its clock) over 8 s of the drive with
+    bus trouble (bad CRCs, wrong DLCs, lost frames and cycles, a gap that times every
+    input out, a stamp far off, stamps jittered back, another sender), recorded: the
+    block stage of ``analyze`` on the recorded /can/rx gives a cycle for every /estimate,
+    at the same time, and no valid estimate where its measurement was not fresh."""
+    rng = np.random.default_rng(16)
+    rows = []
+    for t, can_id, _ext, _err, data in frames.rows():
+        if t >= 8.0 or 3.0 <= t < 3.4 or rng.random() < 0.03:
+            continue
+        u = rng.random()
+        if u < 0.02:
+            data = data[:5] + bytes([data[5] ^ 0x40]) + data[6:]
+        elif u < 0.03:
+            data = data[:6]
+        elif u < 0.04:
+            t -= 0.003
+        elif u < 0.045:
+            can_id = (can_id & ~0xFF) | 0x42
+        rows.append((t, can_id, data))
+    half = len(rows) // 2
+    h = Harness(record=tmp_path / "service.mcap")
+    h.play(rows[:half])
+    t_far, far_id, far_data = rows[half][0] + 1e6, *rows[half][1:]
+    h.sender.send(can.Message(timestamp=t_far, arbitration_id=far_id, data=far_data))
+    h.drain()  # the harness's clock does not follow this stamp (Harness.send would)
+    h.play(rows[half + 1 :])
+    h.advance(rows[-1][0] + 0.2)
+    h.close()
+    with DriveLogReader(tmp_path / "service.mcap") as r:
+        live = [m for _, _, m in r.messages(["/estimate"])]
+        rx = [record_to_frame(m) for _, _, m in r.messages(["/can/rx"])]
+    block = FrameBlock.from_columns(
+        [f.timestamp_s for f in rx],
+        [f.arbitration_id for f in rx],
+        [f.is_extended for f in rx],
+        [f.is_error for f in rx],
+        [f.data for f in rx],
+    )
+    blocked, got = _blocks([block])
+    stats = blocked.stats
+    assert stats.crc_errors > 20 and stats.wrong_dlc > 20 and stats.other_sender > 10
+    assert stats.bad_timestamp == 1 and stats.time_backwards > 10 and stats.timeouts >= 5
+    assert len(live) > 600 and not got.fresh.all()
+    np.testing.assert_array_equal([m["t"] for m in live], got.t)
+    assert not any(m["valid"] and not fresh for m, fresh in zip(live, got.fresh, strict=True))
