@@ -4,9 +4,11 @@ Two implementations of one chain (parser with its E2E, counter and timeout
 checks, cycle assembler, estimator, TTR, warning state machine):
 
 * :class:`CompiledChain`, for the onboard estimator (``smo``): the compiled
-  stage :class:`~service.analysis.fast_cycles.FastCycles`, tested equal to the
-  Python code it mirrors, and the pipeline's own block loop
-  (:meth:`service.pipeline.RolloverPipeline.run`); what ``analyze`` runs by default;
+  frame stage :class:`~service.analysis.cycle_blocks.BlockCycles` (the service's own
+  parser and cycle assembler, their compiled rules in one loop over a block of frames)
+  and the pipeline's own block loop (:meth:`service.pipeline.RolloverPipeline.run`):
+  the same functions the service calls one frame and one cycle at a time; what
+  ``analyze`` runs by default;
 * :class:`PythonChain`, any registered estimator: the live service's own objects
   (:class:`service.replay.Replay`), one frame and one cycle at a time.
 
@@ -26,7 +28,7 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
-from service.analysis.fast_cycles import CLOSED_BY, CycleArrays, FastCycles
+from service.analysis.cycle_blocks import CLOSED_BY, BlockCycles, CycleArrays
 from service.analysis.readers import FrameSource
 from service.can.parser import ParserStats
 from service.cycle import Cycle
@@ -213,7 +215,7 @@ class CompiledChain:
         deadline_s: float,
         input_addresses: Mapping[str, int] | None = None,
     ) -> None:
-        self._cycles = FastCycles(deadline_s=deadline_s, input_addresses=input_addresses)
+        self._cycles = BlockCycles(deadline_s=deadline_s, input_addresses=input_addresses)
         horizon = warning_horizon_s(  # analyze reports no TTR
             TtrConfig.from_vehicle(vehicle), WarningConfig.from_vehicle(vehicle)
         )
