@@ -85,6 +85,7 @@ from service.can.parser import (
     MI_VALID,
     SF_VALUE,
     TIME_FAR,
+    TIME_STEP_BACK,
     FrameParser,
     RateLimitedLog,
     corroborated,
@@ -146,23 +147,26 @@ SLOT_AY, SLOT_SPEED = N_Q, N_Q + 1
 N_SLOTS: Final = N_Q + 2
 """The signals a measurement reads: q1..q6, z, θ (:data:`~service.inputs.Q_SIGNALS`),
 then a_y and the speed."""
-CI_HEARD, CI_MEMBERS, CI_NEEDS, CI_ROWS, CI_MERGED = range(5)
-CI_CLOSED: Final = 5
+CI_HEARD, CI_MEMBERS, CI_NEEDS, CI_ROWS, CI_MERGED, CI_RESTART = range(6)
+CI_CLOSED: Final = 6
 CI_INPUTS: Final = CI_CLOSED + len(CLOSED_BY)
 CI_SLOTS: Final = CI_INPUTS + N_INPUTS
 CI_N: Final = CI_SLOTS + N_SLOTS
 """The assembler's int state (CI_N,) int64: bits (by message row) of the cycle messages
 heard from in the open cycle, of all cycle messages, of the messages the estimator
-needs; cycles closed by the latest call (rows ``OUT_*``), cycles merged; from CI_CLOSED
+needs; cycles closed by the latest call (rows ``OUT_*``), cycles merged, 1 when the
+frames' clock stepped back since the last closed cycle (the next one restarts the
+estimation: :attr:`Cycle.restart`); from CI_CLOSED
 on the cycles closed each way (``CLOSED_*``); from CI_INPUTS the message rows of
 :data:`~service.inputs.INPUT_MESSAGES` (-1: untracked); from CI_SLOTS the signal rows of
 the measurement's signals (-1: untracked)."""
-OUT_T, OUT_DT, OUT_OPENED, OUT_BY, OUT_AY, OUT_SPEED, OUT_FRESH = range(7)
-OUT_INPUTS: Final = 7
+OUT_T, OUT_DT, OUT_OPENED, OUT_BY, OUT_AY, OUT_SPEED, OUT_FRESH, OUT_RESTART = range(8)
+OUT_INPUTS: Final = 8
 OUT_Q: Final = OUT_INPUTS + N_INPUTS
 OUT_N: Final = OUT_Q + N_Q
 """A closed cycle's row (OUT_N,) float64: measurement time [s], dt [s], opening time
-[s], how it closed (``CLOSED_*``), a_y [m/s²], speed [m/s], fresh (1/0), from OUT_INPUTS
+[s], how it closed (``CLOSED_*``), a_y [m/s²], speed [m/s], fresh (1/0), restart (1/0:
+:attr:`Cycle.restart`), from OUT_INPUTS
 each input message's validity (1/0), from OUT_Q q [m, m, rad] (NaN: missing)."""
 CF_OPENED, CF_CLOCK, CF_DEADLINE, CF_CYCLE = range(4)
 CF_OUT: Final = 4
@@ -235,6 +239,8 @@ def _close(
     out[OUT_DT] = dt
     out[OUT_OPENED] = opened
     out[OUT_BY] = closed_by
+    out[OUT_RESTART] = c_i[CI_RESTART]
+    c_i[CI_RESTART] = 0
     return flags
 
 
@@ -292,10 +298,15 @@ def take_frame(
     expired one first) are rows 0, 1."""
     c_i[CI_ROWS] = 0
     i = resolve(m_i, can_id)
-    timed = t - t == 0.0 and time_gate(g_f, t, False) != TIME_FAR  # finite, not far
+    verdict = time_gate(g_f, t, False) if t - t == 0.0 else TIME_FAR
+    timed = verdict != TIME_FAR  # finite, not far
     flags = 0
     if replayed and timed:
         flags = expire_cycle(m_i, m_f, s_f, g_f, c_i, c_f, corroborated(g_f, t))
+    if verdict == TIME_STEP_BACK and i >= 0 and extended:
+        # the frames' clock stepped back (the parser rebases on this frame): every cycle
+        # from this frame on restarts the estimation, whose timers count on frame time
+        c_i[CI_RESTART] = 1
     if i < 0 or not extended or not (c_i[CI_MEMBERS] >> i) & 1 or not timed:
         # not a cycle frame, or one the parser rejects for its time
         return flags | parse_frame(m_i, m_f, s_i, s_f, g_i, g_f, t, can_id, extended, dlc, raw)
@@ -327,13 +338,16 @@ class Cycle:
     dt: the estimator's step [s], from the sensor cycle (clock policy);
     closed_by: ``"complete"``, ``"next"`` or ``"deadline"`` (module docstring);
     opened_s: the cycle's opening time, its first frame's stamp but no later than
-    it closed [s].
+    it closed [s]; restart: the frames' clock stepped back since the last cycle (a
+    frame of a tracked input confirmed the step), so the pipeline starts over before
+    this cycle (:meth:`service.pipeline.RolloverPipeline.reset`), live and offline.
     """
 
     measurement: Measurement
     dt: float
     closed_by: ClosedBy
     opened_s: float
+    restart: bool = False
 
 
 def cycle_table(parser: FrameParser, needs: Iterable[str]) -> np.ndarray:
@@ -361,7 +375,9 @@ def cycle_of(row: list[float]) -> Cycle:
         row[OUT_FRESH] != 0.0,
         tuple(x != 0.0 for x in row[OUT_INPUTS : OUT_INPUTS + N_INPUTS]),
     )
-    return Cycle(m, row[OUT_DT], CLOSED_BY[int(row[OUT_BY])], row[OUT_OPENED])
+    return Cycle(
+        m, row[OUT_DT], CLOSED_BY[int(row[OUT_BY])], row[OUT_OPENED], row[OUT_RESTART] != 0.0
+    )
 
 
 class CycleAssembler:

@@ -377,8 +377,12 @@ class RolloverPipeline:
         nan3 = out[S_LTR]
         return CycleResult(est, None, self.warning.state_of(t, nan3, None, axle, math.nan))
 
-    def step(self, m: Measurement, dt: float) -> CycleResult:
-        """One sensor cycle of length dt [s] (:attr:`service.cycle.Cycle.dt`)."""
+    def step(self, m: Measurement, dt: float, *, restart: bool = False) -> CycleResult:
+        """One sensor cycle of length dt [s] (:attr:`service.cycle.Cycle.dt`); restart:
+        start over first (:meth:`reset`; :attr:`service.cycle.Cycle.restart`: the frames'
+        clock stepped back)."""
+        if restart:
+            self.reset()
         t0 = time.perf_counter()
         diverged = False
         try:

@@ -90,7 +90,7 @@ class Replay:
         service computed them; J1939 management frames are skipped and counted."""
         step = self.pipeline.step
         for cycle in replay(self._inputs(frames), self.assembler):
-            yield cycle, step(cycle.measurement, cycle.dt)
+            yield cycle, step(cycle.measurement, cycle.dt, restart=cycle.restart)
 
     def _inputs(
         self, frames: Iterable[tuple[float, int, bytes, bool]]

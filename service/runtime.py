@@ -365,9 +365,9 @@ class RolloverService:
         log.warning("frame clock stepped back to %.3f s; schedules and the estimator restarted", t)
         self.outputs.restart_schedules()
         self.dm1.restart_schedule()
-        # the estimators' timers count on frame time too: restart them (the estimate is
-        # invalid for the observer's convergence time, ~0.1 s)
-        self.pipeline.reset()
+        # the estimators' timers count on frame time too: the next cycle restarts them
+        # (Cycle.restart, as offline; the estimate is invalid for the observer's
+        # convergence time)
         self._next_status_t = self._road_next_t = -math.inf
         self._last_cycle_t = t
         self._started_t = min(self._started_t, t)
@@ -396,7 +396,7 @@ class RolloverService:
         m = cycle.measurement
         self.closed_by[cycle.closed_by] += 1
         t0 = time.perf_counter()
-        result = self.pipeline.step(m, cycle.dt)
+        result = self.pipeline.step(m, cycle.dt, restart=cycle.restart)
         if result.diverged:
             self._diverged_t = m.t
         self._after_cycle(m.t, result, m.inputs_fresh, fresh=m.fresh, needed_missing=cycle)

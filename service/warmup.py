@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from service.can import FrameEncoder
+from service.can.j1939 import pgn_of
 from service.cycle import CycleAssembler
 from service.estimator import MOTION_INPUTS, Estimate, Measurement
 from service.inputs import INPUT_MESSAGES
@@ -67,7 +68,9 @@ def _warm_up_frames() -> None:
         t = 0.01 * k
         for name in INPUT_MESSAGES:
             can_id, data = encoder.encode_frame(name, {}, fill_missing=True)
+            can_id = int(can_id)  # as python-can hands it over
             is_management(can_id, True)
+            pgn_of(can_id)  # the runtime's test for its own warning frame
             parser.message_of(can_id)
             parser.time_verdict(t)
             assembler.expire(parser.frame_time(t))

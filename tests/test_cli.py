@@ -272,6 +272,8 @@ def test_warm_up_leaves_no_kernel_for_the_drive_to_compile():
 import sys
 from numba.core.registry import CPUDispatcher
 from service.warmup import warm_up
+from service_harness import Harness, scenario_frames
+frames = scenario_frames("j-turn", 4.0)  # the simulator's own kernels (not the service's)
 warm_up()
 def compiled():
     return {
@@ -282,8 +284,6 @@ def compiled():
         if isinstance(v, CPUDispatcher)
     }
 before = compiled()
-from service_harness import Harness, scenario_frames
-frames = scenario_frames("j-turn", 4.0)
 h = Harness()
 h.play(frames)
 h.advance(frames[-1][0] + 0.2)

@@ -70,6 +70,11 @@ def troubled(tmp_path_factory: pytest.TempPathFactory) -> dict:
 def test_the_drive_has_its_troubles(troubled: dict) -> None:
     svc = troubled["h"].service
     assert svc.clock_steps == 1
+    # the step back restarted the estimation: invalid until the observer converged again
+    t = [m["t"] for m in troubled["live"]]
+    back = next(k for k in range(1, len(t)) if t[k] < t[k - 1] - 1.0)
+    assert not any(m["valid"] for m in troubled["live"][back : back + 10])
+    assert troubled["live"][back - 1]["valid"]
     assert svc.pipeline.divergences == 0 and svc.pipeline.estimator.restarts >= 1
     assert max(e["level"] for e in troubled["events"]) == 3
 
@@ -91,10 +96,48 @@ def test_analyze_gives_the_services_estimates_and_levels(troubled: dict, compile
         got = np.concatenate([getattr(r, key) for r in res])
         want = np.array([[math.nan if v is None else v for v in m[key]] for m in live])
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-9, err_msg=key)
-    # the level of every cycle: the live events' level at its time
+    # the warnings: every level change of the chain is one of the live /warning events,
+    # in order and at the same cycle's time; the live service's other events are its
+    # silent cycles (no cycle for the silence time: here only after the last frame)
     level = np.concatenate([r.level for r in res])
-    ev_t = np.array([e["t"] for e in troubled["events"]])
-    ev_level = np.array([e["level"] for e in troubled["events"]])
-    idx = np.searchsorted(ev_t, t, side="right") - 1
-    want_level = np.where(idx >= 0, ev_level[np.maximum(idx, 0)], 0)
-    np.testing.assert_array_equal(level, want_level)
+    changes = [
+        (float(t[k]), int(level[k]))
+        for k in range(t.size)
+        if level[k] != (level[k - 1] if k else 0)
+    ]
+    cycle_times = {m["t"] for m in live}
+    events = [(e["t"], e["level"]) for e in troubled["events"]]
+    assert changes == [e for e in events if e[0] in cycle_times]
+    silent = [e for e in events if e[0] not in cycle_times]
+    assert silent == [(silent[0][0], 0)] and silent[0][0] > t.max()
+    assert len(changes) > 10 and {lv for _, lv in changes} == {0, 1, 2, 3}
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="analyze has no silent cycles: a silence of the bus while a level is active "
+    "resets the live warning (None at once, the level raised again only after its "
+    "confirmation), the recorded frames give the chain no cycle to do it in",
+)
+def test_a_silence_during_a_warning_gives_analyze_the_live_levels(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    tmp = tmp_path_factory.mktemp("silence")
+    frames = [f for f in scenario_frames("ramp-turn") if not 27.0 <= f[0] < 27.1]
+    h = Harness(record=tmp / "service.mcap")
+    h.play(frames)
+    h.close()
+    with DriveLogReader(tmp / "service.mcap") as r:
+        cycle_times = {m["t"] for _, _, m in r.messages(["/estimate"])}
+        events = [(m["t"], m["level"]) for _, _, m in r.messages(["/warning"])]
+    assert any(lv == 0 and 27.0 < t < 27.1 for t, lv in events), "the silence dropped it"
+    chain = make_chain(load_vehicle(), "smo", deadline_s=ServiceConfig().deadline_s, compiled=True)
+    blocks = list(chain.blocks(FrameSource(tmp / "service.mcap")))
+    t = np.concatenate([b.cycles.t for b in blocks])
+    level = np.concatenate([b.results.level for b in blocks])
+    changes = [
+        (float(t[k]), int(level[k]))
+        for k in range(t.size)
+        if level[k] != (level[k - 1] if k else 0)
+    ]
+    assert changes == [e for e in events if e[0] in cycle_times]

@@ -405,8 +405,8 @@ def test_a_drive_replayed_at_half_speed_gives_the_same_estimates() -> None:
         got: list = []
         step = h.service.pipeline.step  # every stepped cycle's result, in order
 
-        def record(m, dt, step=step, got=got):  # type: ignore[no-untyped-def]
-            got.append(step(m, dt))
+        def record(m, dt, step=step, got=got, **kw):  # type: ignore[no-untyped-def]
+            got.append(step(m, dt, **kw))
             return got[-1]
 
         h.service.pipeline.step = record  # type: ignore[method-assign]

@@ -255,6 +255,7 @@ def _windowed(vehicle: Vehicle, ms: list[Measurement], dts) -> np.ndarray:
         dt=np.asarray(dts, float),
         opened=np.zeros(n),
         closed_by=np.zeros(n, np.int8),
+        restart=np.zeros(n, bool),
     )
     smoother = _WindowedSmoother(vehicle)
     smoother.push(ChainBlock(cycles, None))  # type: ignore[arg-type]  # results unused

@@ -33,7 +33,13 @@ from service.analysis.readers import FrameSource
 from service.can.parser import ParserStats
 from service.cycle import Cycle
 from service.params import Vehicle
-from service.pipeline import CycleResult, PipelineArrays, RolloverPipeline
+from service.pipeline import (
+    KIND_RESTART,
+    KIND_STEP,
+    CycleResult,
+    PipelineArrays,
+    RolloverPipeline,
+)
 from service.replay import Replay
 from service.ttr import TtrConfig, warning_horizon_s
 from service.warning import WarningConfig
@@ -239,7 +245,9 @@ class CompiledChain:
         yield self._run(self._cycles.finish())
 
     def _run(self, c: CycleArrays) -> ChainBlock:
-        return ChainBlock(c, self._pipeline.run(c.t, c.q, c.ay_meas, c.valid_speed, c.fresh, c.dt))
+        kind = np.where(c.restart, KIND_RESTART, KIND_STEP).astype(np.int8)
+        results = self._pipeline.run(c.t, c.q, c.ay_meas, c.valid_speed, c.fresh, c.dt, kind)
+        return ChainBlock(c, results)
 
     @property
     def stats(self) -> ParserStats:
@@ -360,6 +368,7 @@ def _block(rows: list[tuple[Cycle, CycleResult]]) -> ChainBlock:
         dt=np.array([c.dt for c, _ in rows], float),
         opened=np.array([c.opened_s for c, _ in rows], float),
         closed_by=np.array([code[c.closed_by] for c, _ in rows], np.int8),
+        restart=np.array([c.restart for c, _ in rows], bool),
     )
     results = PipelineArrays(
         q=np.array([e.q for e in es], float).reshape(-1, 8),

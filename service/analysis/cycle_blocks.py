@@ -42,6 +42,7 @@ from service.cycle import (
     OUT_N,
     OUT_OPENED,
     OUT_Q,
+    OUT_RESTART,
     OUT_SPEED,
     OUT_T,
     CycleAssembler,
@@ -82,6 +83,8 @@ class CycleArrays:
     """(n,) Cycle.opened_s [s]."""
     closed_by: np.ndarray
     """(n,) int8: 0 complete, 1 next, 2 deadline (:data:`service.cycle.CLOSED_BY`)."""
+    restart: np.ndarray
+    """(n,) bool, Cycle.restart: the pipeline starts over before the cycle."""
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -252,4 +255,5 @@ def _arrays(rows: np.ndarray) -> CycleArrays:
         dt=rows[:, OUT_DT].copy(),
         opened=rows[:, OUT_OPENED].copy(),
         closed_by=rows[:, OUT_BY].astype(np.int8),
+        restart=rows[:, OUT_RESTART] != 0.0,
     )
