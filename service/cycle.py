@@ -120,7 +120,8 @@ CLOSED_COMPLETE, CLOSED_NEXT, CLOSED_DEADLINE = range(3)
 FOLLOW_GAIN: Final = 0.1
 """After its step, the estimator's time moves this fraction of the way to the cycle's
 opening time [-]: it follows a sender's phase (after a gap, a clock's drift) within a
-few cycles, while a flood that opens a cycle with every frame gains it at most 5 %."""
+few cycles, while a flood that opens a cycle with every frame barely moves it
+(tests/test_cycle.py holds how little)."""
 
 
 @njit(cache=True)

@@ -89,8 +89,8 @@ CLAIM_RETRY_S = 1.0
 ERROR_LOG_EVERY_S = 10.0
 """Rate limit of the loop's unexpected-error log [s]."""
 ROAD_STATS_PERIOD_S = 0.1
-"""How often the road roughness and DLC sent on the bus are re-read [s] (each read
-costs tens of µs; they are window figures over 100 m and 10 s)."""
+"""How often the road roughness and DLC sent on the bus are re-read [s] (a read walks
+the windows; they are window figures over 100 m and 10 s, slow to change)."""
 
 
 class Publisher(Protocol):
