@@ -80,6 +80,7 @@ import numpy as np
 from numba import njit
 
 from service.can.parser import (
+    EV_STEP_BACK,
     EV_TAKEN,
     EV_TIMEOUTS,
     MI_VALID,
@@ -430,6 +431,9 @@ class CycleAssembler:
         self._c_f[CF_DEADLINE] = deadline_s
         self._c_f[CF_CYCLE] = cycle_s
         self._m_i, self._m_f, self._s_i, self._s_f, self._g_i, self._g_f = parser.state
+        self.steps_back = 0
+        """Confirmed steps back of the frames' clock seen (a tracked frame's, the ones the
+        parser rebases on and :attr:`Cycle.restart` follows) [-]."""
 
     @property
     def state(self) -> tuple[np.ndarray, np.ndarray]:
@@ -503,8 +507,11 @@ class CycleAssembler:
         return self._report(flags, t, data) if flags != EV_TAKEN else []
 
     def _report(self, flags: int, t: float, data: bytes) -> list[Cycle]:
-        """Log from ``flags`` (the parser's, and merged cycles); the closed cycles."""
+        """Log from ``flags`` (the parser's, and merged cycles), count a step back; the
+        closed cycles."""
         self._parser.report(flags, t, data)
+        if flags & EV_STEP_BACK:
+            self.steps_back += 1
         if flags & CY_MERGED:
             # a sender's burst merges a cycle or two (counted; a flood raises its DTC)
             _log.log(logging.INFO, "merged", "cycles within half a cycle of the last: merged")

@@ -58,7 +58,7 @@ from service.can.address_claim import (
 from service.can.dm1 import Dm1Transmitter
 from service.can.e2e import E2EState
 from service.can.j1939 import pgn_of
-from service.can.parser import TIME_FAR, TIME_GATE_S, TIME_STEP_BACK, MessageHealth
+from service.can.parser import TIME_FAR, TIME_GATE_S, MessageHealth
 from service.cycle import Cycle, CycleAssembler
 from service.errors import ConfigError
 from service.faults import Fault, FaultMonitor
@@ -328,8 +328,6 @@ class RolloverService:
             # the stamps made every cycle "silent" after a step back of less than the
             # gate: no warning at all); the output schedules do not
             self._offset = now - time.monotonic() * self.config.speedup
-            if verdict == TIME_STEP_BACK and self._gated(msg):
-                self._clock_stepped_back(t)
         data = bytes(msg.data)
         if self.recorder is not None and math.isfinite(t) and not msg.is_remote_frame:
             self.recorder.put_frame(
@@ -345,17 +343,14 @@ class RolloverService:
         closed = self.assembler.expire(now) if verdict != TIME_FAR else None
         if closed is not None:
             self._run_cycle(closed)
+        steps_back = self.assembler.steps_back
         closed = self.assembler.feed(t, msg.arbitration_id, data, msg.is_extended_id)
+        if self.assembler.steps_back != steps_back:  # the step the cycles restart on
+            self._clock_stepped_back(t)
         if closed is not None:
             self._run_cycle(closed)
         elif self.assembler.merged != merged:
             self._merged_cycle()
-
-    def _gated(self, msg: can.Message) -> bool:
-        """Whether the parser's time gate takes ``msg`` (a frame of a tracked input)."""
-        if msg.is_error_frame or msg.is_remote_frame:
-            return False
-        return self.parser.message_of(msg.arbitration_id, msg.is_extended_id) is not None
 
     def _clock_stepped_back(self, t: float) -> None:
         """The frames' timebase stepped back (the wall clock was set back; the parser

@@ -145,6 +145,7 @@ def assert_same(
     np.testing.assert_array_equal(
         [CLOSED_BY[b] for b in got.closed_by], [c.closed_by for c in cycles]
     )
+    np.testing.assert_array_equal(got.restart, [c.restart for c in cycles])
     assert blocked.stats == chain.parser.stats
     assert blocked.closed == chain.assembler.closed
     assert blocked.merged == chain.assembler.merged
@@ -322,6 +323,9 @@ def test_a_step_of_the_stamps_back(frames: Frames, back_s: float) -> None:
     rows = [(t - back_s if t >= 10.0 else t, *rest) for t, *rest in frames.rows()]
     chain, got = check(Frames.of(rows))
     assert chain.assembler.merged == 0 and set(got.dt.tolist()) == {0.01}
+    # a confirmed step (beyond the gate) restarts the estimation once, at its first cycle
+    stepped = np.flatnonzero(np.diff(got.t) < -0.5) + 1
+    assert np.flatnonzero(got.restart).tolist() == (stepped.tolist() if back_s > 1.0 else [])
 
 
 def test_bad_and_backwards_timestamps(frames: Frames) -> None:

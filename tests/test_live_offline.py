@@ -70,11 +70,17 @@ def troubled(tmp_path_factory: pytest.TempPathFactory) -> dict:
 def test_the_drive_has_its_troubles(troubled: dict) -> None:
     svc = troubled["h"].service
     assert svc.clock_steps == 1
-    # the step back restarted the estimation: invalid until the observer converged again
+    # the step back restarted the estimation, at its first cycle only: invalid for the
+    # observer's convergence time (0.5 s: 50 cycles) after it, valid before it
     t = [m["t"] for m in troubled["live"]]
     back = next(k for k in range(1, len(t)) if t[k] < t[k - 1] - 1.0)
-    assert not any(m["valid"] for m in troubled["live"][back : back + 10])
+    assert not any(m["valid"] for m in troubled["live"][back : back + 45])
     assert troubled["live"][back - 1]["valid"]
+    cycles = make_chain(
+        load_vehicle(), "smo", deadline_s=ServiceConfig().deadline_s, compiled=True
+    ).blocks(FrameSource(troubled["log"]))
+    restart = np.concatenate([b.cycles.restart for b in cycles])
+    assert np.flatnonzero(restart).tolist() == [back]
     assert svc.pipeline.divergences == 0 and svc.pipeline.estimator.restarts >= 1
     assert max(e["level"] for e in troubled["events"]) == 3
 

@@ -487,6 +487,10 @@ class MessageHealth:
         self.window = E2EStateMachine(parser.window, self._i[:E2E_I_N])
         """The E2E_SM over this message's frame results (every check, not only E2E)."""
 
+    def forget_values(self) -> None:
+        """Drop the cached values (the parser's state was reset)."""
+        self._values_at = -1
+
     @property
     def values(self) -> dict[str, float]:
         """Signal name -> latest good value [DBC unit] (NaN if missing); the same dict
@@ -1042,3 +1046,5 @@ class FrameParser:
         self._g_f[GF_CHECK_PERIOD] = period
         self._timeouts = [0] * len(self.names)
         """Each message's timeouts when last reported [-]."""
+        for health in getattr(self, "health", {}).values():  # none yet while constructing
+            health.forget_values()
