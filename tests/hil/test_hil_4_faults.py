@@ -35,7 +35,7 @@ def test_link_down_degrades_rebuilds_the_bus_and_warning_resumes(
     # takes on a busy host): frames sent before that are lost, not the point here
     wait_for(
         "the service rebuilds its bus",
-        lambda: "CAN bus rebuilt" in rig.service.stderr(),
+        lambda: "CAN bus rebuilt" in rig.service.stderr,
         30.0 * SLOW,
         [rig.service],
     )
