@@ -43,7 +43,7 @@ def test_any_source_change_gives_another_folder(
     monkeypatch.setattr(service, "_PACKAGE", copy)
     before = service.source_digest()
     assert before == service.source_digest()
-    observer = copy / "observer.py"
+    observer = copy / "observer" / "cycle.py"
     observer.write_text(observer.read_text() + "\n# changed\n")
     assert service.source_digest() != before
     after = service.source_digest()
