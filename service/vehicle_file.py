@@ -1,22 +1,22 @@
 """The vehicle file as the commands load it: the parameter set and every table of it
 that another module owns, each built once so that a bad key fails on load.
 
-:mod:`service.params` reads the parameter set and keeps the ``[observer]``,
+:mod:`service.vehicle.params` reads the parameter set and keeps the ``[observer]``,
 ``[warning]``, ``[warning.ttr]``, ``[ukf]`` and ``[smoother]`` tables raw; their
 owners build their configurations from them. This module sits above those owners
-(they import :mod:`service.params`, never the other way round).
+(they import :mod:`service.vehicle.params`, never the other way round).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from service.observer.gains import ObserverGains
-from service.params import Vehicle, load_vehicle
-from service.smoother import smoother_config
-from service.ttr import TtrConfig
-from service.ukf_config import ukf_config
-from service.warning import WarningConfig
+from service.analysis.smoother import smoother_config
+from service.estimation.observer.gains import ObserverGains
+from service.estimation.ttr import TtrConfig
+from service.estimation.ukf_config import ukf_config
+from service.estimation.warning import WarningConfig
+from service.vehicle.params import Vehicle, load_vehicle
 
 
 def validate_sections(v: Vehicle) -> None:
@@ -35,7 +35,7 @@ def validate_sections(v: Vehicle) -> None:
 
 
 def load_vehicle_file(path: str | Path | None = None) -> Vehicle:
-    """:func:`service.params.load_vehicle` and :func:`validate_sections`: the vehicle
+    """:func:`service.vehicle.params.load_vehicle` and :func:`validate_sections`: the vehicle
     file (default: the packaged 40 t vehicle) with every table checked."""
     vehicle = load_vehicle(path)
     validate_sections(vehicle)

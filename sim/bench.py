@@ -25,20 +25,20 @@ from typing import Any
 
 import can
 
+from service.chain.pipeline import RolloverPipeline
+from service.chain.replay import Replay
 from service.drivelog import read_topic_arrays
-from service.estimator import (
+from service.drivelog.topics import TOPICS
+from service.estimation.estimator import (
     ESTIMATORS,
     Estimator,
     Measurement,
     make_estimator,
 )
-from service.observer.cycle import SlidingModeObserver
-from service.observer.gains import ObserverGains
-from service.params import load_vehicle
-from service.pipeline import RolloverPipeline
-from service.replay import Replay
-from service.runtime import ServiceConfig
-from service.topics import TOPICS
+from service.estimation.observer.cycle import SlidingModeObserver
+from service.estimation.observer.gains import ObserverGains
+from service.onboard.runtime import ServiceConfig
+from service.vehicle.params import load_vehicle
 from sim.can_bench import bench_decode
 from sim.offline import simulate_scenario, write_drive
 from sim.scenarios import get_scenario
@@ -107,7 +107,7 @@ def bench_can(quick: bool = False) -> dict[str, float]:
 
 def bench_chain(quick: bool = False) -> dict[str, float]:
     """The service's whole chain for one cycle, frames in → warning decided
-    (:class:`service.replay.Replay`: the service's parser, cycle assembler and pipeline,
+    (:class:`service.chain.replay.Replay`: the service's parser, cycle assembler and pipeline,
     fed the frames of a simulated ramp turn, 30 s; quick: 15 s; read into memory first),
     timed from one cycle's result to the next, after a warm-up pass.
 
@@ -191,7 +191,7 @@ _ANALYZE_CHILD = """
 import json, sys, time
 from pathlib import Path
 from service.analysis.drive import analyze_drive
-from service.params import load_vehicle
+from service.vehicle.params import load_vehicle
 v = load_vehicle()
 compiled = sys.argv[4] == "1"
 analyze_drive(Path(sys.argv[2]), vehicle=v, compiled=compiled)  # compile / warm caches

@@ -53,11 +53,11 @@ from typing import Any
 
 import numpy as np
 
-from service.estimator import ESTIMATORS
-from service.model import ltr
-from service.params import Vehicle, load_vehicle
-from service.pipeline import RolloverPipeline
-from service.warning import WarningConfig, WarningLevel
+from service.chain.pipeline import RolloverPipeline
+from service.estimation.estimator import ESTIMATORS
+from service.estimation.warning import WarningConfig, WarningLevel
+from service.vehicle.model import ltr
+from service.vehicle.params import Vehicle, load_vehicle
 from sim.floor import FLOOR_SCENARIOS, floor_nrmse, floor_study, training_runs
 from sim.metrics import fn_nrmse_output, fn_rel_sigma, ltr_band, oracle_leads
 from sim.scenarios import SCENARIOS

@@ -2,7 +2,7 @@
 its own axle group's 100 Hz bus samples.
 
 **Regressors** (:data:`FEATURES`) of axle group j (wheels 2j, 2j+1) at cycle k: the
-decoded measurements that eval's estimators see (:class:`service.estimator.Measurement`:
+decoded measurements that eval's estimators see (:class:`service.estimation.estimator.Measurement`:
 bias, quantisation, latency and dropouts included) of cycles k, k−1, …, k−taps+1 —
 the group's two levels q_2j, q_2j+1 [m], heave z [m], roll θ [rad] and the lateral
 specific force a_y,meas [m/s²] — and a constant: a multi-input FIR of ``taps``
@@ -44,8 +44,8 @@ from typing import Any
 import numpy as np
 
 from service.errors import SimulationError
-from service.model import ITH
-from service.params import Vehicle
+from service.vehicle.model import ITH
+from service.vehicle.params import Vehicle
 from sim.metrics import rms_over
 from sim.sensed import EstimationData, simulate
 

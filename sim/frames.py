@@ -25,8 +25,8 @@ message in the chunk, bit-identical to :meth:`~service.can.FrameEncoder.encode`)
 
 :meth:`SensorFrameEncoder.encode_batch` gives a chunk's frames as columns
 (:class:`FrameBatch`); :meth:`SensorFrameEncoder.encode` as
-:class:`service.topics.Frame` tuples, ready for
-:func:`service.topics.frame_to_record` (``/can/tx``) or a python-can
+:class:`service.drivelog.topics.Frame` tuples, ready for
+:func:`service.drivelog.topics.frame_to_record` (``/can/tx``) or a python-can
 ``Message`` (:func:`to_can_message`, e.g. for a candump ``-L`` log).
 """
 
@@ -42,9 +42,9 @@ import numpy.typing as npt
 
 from service.can import CanDatabase, FrameEncoder
 from service.can.encoder import payload_bytes
+from service.drivelog.topics import Frame
 from service.errors import EncodeError
-from service.inputs import INPUT_MESSAGES
-from service.topics import Frame
+from service.estimation.inputs import INPUT_MESSAGES
 from sim.sensors import MessageSamples
 
 log = logging.getLogger(__name__)
@@ -67,7 +67,7 @@ class FrameBatch:
         return len(self.data)
 
     def frames(self) -> list[Frame]:
-        """The frames as :class:`~service.topics.Frame` tuples."""
+        """The frames as :class:`~service.drivelog.topics.Frame` tuples."""
         return [
             Frame(t, can_id, True, False, data)
             for t, can_id, data in zip(

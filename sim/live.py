@@ -66,10 +66,10 @@ import numpy.typing as npt
 from service.can import CanDatabase, FrameParser, load_database
 from service.can.parser import RateLimitedLog
 from service.drivelog import DriveLogWriter, encode_json
+from service.drivelog.topics import frame_to_record
 from service.errors import ConfigError
-from service.params import Vehicle, load_vehicle
-from service.topics import frame_to_record
-from service.warning import AXLE_NONE, LEVEL_NAMES
+from service.estimation.warning import AXLE_NONE, LEVEL_NAMES
+from service.vehicle.params import Vehicle, load_vehicle
 from sim.frames import SensorFrameEncoder
 from sim.offline import (
     BLOCK_S,

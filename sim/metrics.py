@@ -32,7 +32,7 @@ import numpy as np
 from scipy import signal
 
 from service.errors import SimulationError
-from service.model import ltr
+from service.vehicle.model import ltr
 from sim.sensed import CYCLE, EstimationData, LoadSeries
 
 BAND_HZ = 2.0

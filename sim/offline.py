@@ -27,10 +27,10 @@ from can.io import CanutilsLogWriter
 
 from service.can import CanDatabase, load_database
 from service.drivelog import DriveLogWriter, encode_json
+from service.drivelog.topics import encode_columns, encode_frame_block, frame_to_record
 from service.errors import LogError
-from service.model import ltr
-from service.params import Vehicle
-from service.topics import encode_columns, encode_frame_block, frame_to_record
+from service.vehicle.model import ltr
+from service.vehicle.params import Vehicle
 from sim.frames import SensorFrameEncoder, to_can_message
 from sim.plant import Plant, PlantChunk, RunLog
 from sim.scenarios import ScenarioRun
@@ -105,7 +105,7 @@ def time_slices(times_ns: np.ndarray) -> list[slice]:
 
 def truth_columns(c: PlantChunk) -> tuple[list[int], list[bytes]]:
     """(log times [ns] of their first samples, ``/truth_raw`` messages): the chunk's truth
-    as column blocks of :data:`BLOCK_S` each (:func:`service.topics.encode_columns`),
+    as column blocks of :data:`BLOCK_S` each (:func:`service.drivelog.topics.encode_columns`),
     the same numbers as its ``/truth`` messages, with their log times."""
     axles, veh = ltr(c.fn)
     times = _times_ns(c.t)

@@ -5,7 +5,7 @@ stops are kinks in the force law, and at 1 kHz RK4 loses 0.1 % of the energy
 over 10 s of violent free motion, at 2 kHz 0.03 %) inside one compiled loop per
 chunk; road and lateral inputs are given on the half-step grid so that RK4's
 midpoint stages see the inputs of their own instant. Tyre lift-off is part of the
-force law (Fn = max(0, …), :mod:`service.model`); the run stops cleanly with a
+force law (Fn = max(0, …), :mod:`service.vehicle.model`); the run stops cleanly with a
 ``rolled_over`` event when |θ| passes the rollover limit.
 
 Outputs are sampled at the sensors' rate (100 Hz), at t0 + k·Ts.
@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from service.errors import SimulationError
-from service.model import (
+from service.vehicle.model import (
     BUMP,
     CS_BOUND,
     CS_REBOUND,
@@ -37,7 +37,7 @@ from service.model import (
     model_arrays,
     rk4_advance,
 )
-from service.params import N_WHEELS, Vehicle
+from service.vehicle.params import N_WHEELS, Vehicle
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ suspension or tyre can bring a loaded semitrailer back (UMTRI tilt-table tests).
 
 def plant_arrays(v: Vehicle) -> ModelArrays:
     """The kernel tables of the plant: the nominal model plus the simulator-only
-    refinements of ``[plant]`` (:class:`~service.params.PlantExtras`).
+    refinements of ``[plant]`` (:class:`~service.vehicle.params.PlantExtras`).
 
     Per wheel of group j: bound / rebound damping 2·cs/(1 + r) and 2·cs·r/(1 + r)
     [N·s/m] (mean rate cs, r = ``rebound_ratio``), tyre damping ct_j [N·s/m], the

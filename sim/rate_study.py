@@ -26,11 +26,11 @@ from typing import Any
 import numpy as np
 
 from service.errors import ConfigError, SimulationError
-from service.estimator import Measurement
-from service.model import ITH, specific_force
-from service.observer.cycle import SlidingModeObserver
-from service.observer.gains import ObserverGains
-from service.params import Vehicle, load_vehicle
+from service.estimation.estimator import Measurement
+from service.estimation.observer.cycle import SlidingModeObserver
+from service.estimation.observer.gains import ObserverGains
+from service.vehicle.model import ITH, specific_force
+from service.vehicle.params import Vehicle, load_vehicle
 from sim.evaluation import AFTER_S
 from sim.plant import Plant, PlantChunk
 from sim.scenarios import get_scenario

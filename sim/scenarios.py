@@ -17,8 +17,8 @@ from importlib import resources
 import numpy as np
 
 from service.errors import ScenarioError
-from service.estimator import NOMINAL_CYCLE_S
-from service.params import Vehicle
+from service.estimation.estimator import NOMINAL_CYCLE_S
+from service.vehicle.params import Vehicle
 from sim import manoeuvre as mv
 from sim.plant import DriveInputs, InputSource
 from sim.road import (

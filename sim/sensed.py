@@ -6,8 +6,8 @@ refinements); the sensor model samples every input message from it (noise, bias,
 DBC quantisation, dropouts, latency of :class:`sim.sensors.SensorSpec`); the samples
 are encoded into CAN frames and decoded by the service's own live parser (E2E,
 counters, timeouts) and grouped into sensor cycles by the service's own cycle
-loop (:func:`service.cycle.replay`), each cycle one
-:class:`service.estimator.Measurement` with its dt (SI units), paired with the
+loop (:func:`service.chain.cycle.replay`), each cycle one
+:class:`service.estimation.estimator.Measurement` with its dt (SI units), paired with the
 plant's truth at the instant the frames measured.
 
 Alignment: the sensors of one cycle all sample the plant at t_k and send ``latency_s``
@@ -39,12 +39,12 @@ from typing import Protocol
 import numpy as np
 
 from service.can import CanDatabase, FrameParser, load_database
-from service.cycle import CYCLE_S, CycleAssembler, replay
+from service.chain.cycle import CYCLE_S, CycleAssembler, replay
 from service.errors import SimulationError
-from service.estimator import MOTION_INPUTS, Estimate, Estimator, Measurement
-from service.inputs import INPUT_MESSAGES
-from service.model import ltr, model_arrays
-from service.params import Vehicle, load_vehicle
+from service.estimation.estimator import MOTION_INPUTS, Estimate, Estimator, Measurement
+from service.estimation.inputs import INPUT_MESSAGES
+from service.vehicle.model import ltr, model_arrays
+from service.vehicle.params import Vehicle, load_vehicle
 from sim.frames import FrameBatch, SensorFrameEncoder
 from sim.plant import InputSource, Plant, PlantChunk, RunLog, concat_chunks
 from sim.scenarios import get_scenario
@@ -66,7 +66,7 @@ def output_latency_s(spec: SensorSpec) -> float:
 
     The sensors send ``spec.latency_s`` after sampling (CAN.md's inputs, 5 ms by
     default), and the cycle loop closes a complete cycle with its last frame, which
-    is stamped at the same instant (:mod:`service.cycle`), so no further wait: the
+    is stamped at the same instant (:mod:`service.chain.cycle`), so no further wait: the
     output latency is ``spec.latency_s``. Not included: a cycle with a dropped frame,
     closed by the 8 ms deadline (0.1 % of frames, scored at the same latency), the
     chain's compute time (below 1 ms) and the output frames' 20 ms schedule (a
@@ -182,7 +182,7 @@ def measurements_via_can(
     """The sensor samples of ``chunk`` as the service sees them: encoded into frames
     (E2E counters running), decoded and supervised by the live
     :class:`~service.can.parser.FrameParser`, grouped into cycles by
-    :func:`service.cycle.replay` (``needs``: the estimator's needed inputs) —
+    :func:`service.chain.cycle.replay` (``needs``: the estimator's needed inputs) —
     through exactly the code the onboard service runs. Returns one measurement and
     one dt [s] per plant sample; ``tamper`` may change the frames on their way to
     the parser (fault injection in tests); a plant sample whose cycle has no frame at all

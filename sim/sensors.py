@@ -22,9 +22,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from service.can.database import load_database
-from service.inputs import INPUT_MESSAGES, LEVEL_SIGNALS
-from service.model import ITH, specific_force
-from service.params import Vehicle
+from service.estimation.inputs import INPUT_MESSAGES, LEVEL_SIGNALS
+from service.vehicle.model import ITH, specific_force
+from service.vehicle.params import Vehicle
 from sim.manoeuvre import Manoeuvre
 from sim.plant import PlantChunk
 

@@ -20,7 +20,7 @@ The service runs its own loop in a second thread (:meth:`RolloverService.poll`).
 * ``latency_ms_p99_contended``: ``latency_ms_p99`` with a CPU-bound process on every
   core (a gateway also runs telematics), the bench process at the unit's ``Nice=``;
   ``latency_ms_p99_contended_normal`` and ``_fifo``: the same at nice 0 and under
-  SCHED_FIFO (:mod:`service.scheduling` says why the unit does not use it); None where
+  SCHED_FIFO (:mod:`service.onboard.scheduling` says why the unit does not use it); None where
   the policy was refused; ``contended_scheduling``: what each run's loop ran under. The
   sender shares the process (and the interpreter lock) with the service here, which a
   truck's kernel socket does not: an upper bound.
@@ -42,9 +42,9 @@ from typing import Any
 
 import can
 
-from service.params import load_vehicle
-from service.scheduling import POLICIES, apply
-from service.warmup import warm_up
+from service.onboard.scheduling import POLICIES, apply
+from service.onboard.warmup import warm_up
+from service.vehicle.params import load_vehicle
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 from sim.service_load import run_load, slots
@@ -123,7 +123,7 @@ def _contended(
     ladder_slots: list[list[tuple[int, bytes]]], policy: str
 ) -> tuple[float | None, str]:
     """latency_ms_p99 at the nominal load with a CPU-bound process on every core this
-    process may use, the bench process under ``policy`` (:func:`service.scheduling.apply`
+    process may use, the bench process under ``policy`` (:func:`service.onboard.scheduling.apply`
     before the service's thread starts: it and the sender inherit it, as every thread
     of the unit's process gets the unit's setting). Returns the p99 [ms] (None when the
     policy was refused) and what the loop ran under, with the cycles it lost."""

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import can
 
-from service.params import load_vehicle
-from service.recorder import Recorder
-from service.runtime import RolloverService
-from service.scheduling import policy_name
+from service.onboard.recorder import Recorder
+from service.onboard.runtime import RolloverService
+from service.onboard.scheduling import policy_name
+from service.vehicle.params import load_vehicle
 
 FOREIGN_ID = 0x18FEEE00
 """A foreign J1939 frame (engine temperature, PGN 65262) the service filters out."""
@@ -40,7 +40,7 @@ def slots(frames: list[tuple[float, int, bytes]]) -> list[list[tuple[int, bytes]
 def run_load(slots: list[list[tuple[int, bytes]]], total_fps: float, record: Path | None) -> dict:
     """One run of the service under ``total_fps`` [frames/s]; its figures (``policy``:
     the scheduling the service's loop thread ran under, inherited from the caller)."""
-    from service.runtime import open_link
+    from service.onboard.runtime import open_link
 
     channel = f"bench-{os.getpid()}-{total_fps}-{time.monotonic_ns()}"
     link = open_link("virtual", channel, None)

@@ -8,7 +8,7 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from service.params import Vehicle, load_vehicle
+from service.vehicle.params import Vehicle, load_vehicle
 from sim.sensed import EstimationData, SensorSpec, simulate
 
 

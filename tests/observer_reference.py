@@ -1,6 +1,6 @@
 """Numpy references of the observer's compiled cycles, the test oracles of
 ``tests/test_observer.py``: one operation per line of the equations, the M(θ) solve of
-:func:`service.model.accelerations_reference`; nothing in ``service/`` runs them."""
+:func:`service.vehicle.model.accelerations_reference`; nothing in ``service/`` runs them."""
 
 from __future__ import annotations
 
@@ -8,7 +8,19 @@ import math
 
 import numpy as np
 
-from service.model import (
+from service.estimation.observer.design import _STEER
+from service.estimation.observer.layout import (
+    _NA_D,
+    _NA_S,
+    _NA_U,
+    N_NA,
+    N_NA_PV,
+    NA_EPS,
+    NA_KNP,
+    NA_RHO,
+    NA_WC,
+)
+from service.vehicle.model import (
     GEO,
     ITH,
     KT,
@@ -22,19 +34,7 @@ from service.model import (
     jacobian,
     wheel_positions,
 )
-from service.observer.design import _STEER
-from service.observer.layout import (
-    _NA_D,
-    _NA_S,
-    _NA_U,
-    N_NA,
-    N_NA_PV,
-    NA_EPS,
-    NA_KNP,
-    NA_RHO,
-    NA_WC,
-)
-from service.params import N_WHEELS
+from service.vehicle.params import N_WHEELS
 
 
 def smo_cycle_reference(
@@ -53,10 +53,11 @@ def smo_cycle_reference(
     road_bw: float,
     m: ModelArrays,
 ) -> np.ndarray:
-    """:func:`service.observer.model_form.smo_cycle` written with numpy vectors and the M(θ)
+    """:func:`service.estimation.observer.model_form.smo_cycle` written with numpy vectors and the
+    M(θ)
     reference solve.
 
-    f comes from :func:`service.model.accelerations_reference` with the road under
+    f comes from :func:`service.vehicle.model.accelerations_reference` with the road under
     the wheels at the road states û_r and the a_y whose specific force is the
     measured one; without the road model (road_bw = 0) the tyre terms are
     neutralised instead: a road that follows the wheel (u = z_w, u̇ = ż_w, so
@@ -106,11 +107,12 @@ def na_cycle_reference(
     g: np.ndarray,
     m: ModelArrays,
 ) -> tuple[np.ndarray, np.ndarray, float]:
-    """:func:`service.observer.noise_aware.na_cycle` with numpy vectors, on the stacked state
+    """:func:`service.estimation.observer.noise_aware.na_cycle` with numpy vectors, on the stacked
+    state
     x = [q̂, q̂̇, û_r, u̇_r, d_z, d_θ, b] (34,), the preview yp (4,) and whether it
     starts, which it returns updated with the wheel loads F̂n (6,) [N] and the mean
     square steer level innovation [m²]: the accelerations from
-    :func:`service.model.accelerations_reference` (the M(θ) solve) plus
+    :func:`service.vehicle.model.accelerations_reference` (the M(θ) solve) plus
     M(θ)-consistent body accelerations, RK4 written out."""
     ts = dt / n_sub
     wc = g[NA_WC, 0]

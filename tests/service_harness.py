@@ -15,9 +15,9 @@ from pathlib import Path
 
 import can
 
-from service.params import Vehicle, load_vehicle
-from service.recorder import Recorder
-from service.runtime import RolloverService, ServiceConfig, open_link
+from service.onboard.recorder import Recorder
+from service.onboard.runtime import RolloverService, ServiceConfig, open_link
+from service.vehicle.params import Vehicle, load_vehicle
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 

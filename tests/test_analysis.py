@@ -25,9 +25,9 @@ from service.analysis.drive import analyze_drive
 from service.analysis.readers import FrameSource, find_logs, read_candump
 from service.analysis.summary import fleet_summary
 from service.drivelog import DriveLogReader, DriveLogWriter
+from service.drivelog.topics import decode_frame_block, encode_frame_block
 from service.errors import ConfigError, LogError
-from service.params import Vehicle
-from service.topics import decode_frame_block, encode_frame_block
+from service.vehicle.params import Vehicle
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 

@@ -17,7 +17,7 @@ from service.can import load_database
 from service.can.address_claim import ADDRESS_CLAIM_PGN, SELF_CONFIG_RANGE
 from service.can.j1939 import pgn_of
 from service.drivelog import DriveLogReader
-from service.status import ServiceState
+from service.onboard.status import ServiceState
 
 DB = load_database()
 NULL = 0xFE

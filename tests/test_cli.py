@@ -271,7 +271,7 @@ def test_warm_up_leaves_no_kernel_for_the_drive_to_compile():
     code = """
 import sys
 from numba.core.registry import CPUDispatcher
-from service.warmup import warm_up
+from service.onboard.warmup import warm_up
 from service_harness import Harness, scenario_frames
 frames = scenario_frames("j-turn", 4.0)  # the simulator's own kernels (not the service's)
 warm_up()
@@ -291,7 +291,7 @@ h.close()
 assert h.service.max_abs_ltr > 0.9, h.service.max_abs_ltr
 # the rare cycles the loop can reach: silent, reset, diverged, of no length
 import numpy as np
-from service.estimator import Measurement
+from service.estimation.estimator import Measurement
 pipe = h.service.pipeline
 pipe.silent(10.0)
 pipe.reset()

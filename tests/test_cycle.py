@@ -1,4 +1,4 @@
-"""The service's cycle loop (service.cycle): how cycles close, and the clock policy."""
+"""The service's cycle loop (service.chain.cycle): how cycles close, and the clock policy."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from service.can import FrameEncoder, FrameParser, load_database
-from service.cycle import CycleAssembler, estimator_step, replay
+from service.chain.cycle import CycleAssembler, estimator_step, replay
 from service.errors import ConfigError
-from service.estimator import MOTION_INPUTS
-from service.inputs import INPUT_MESSAGES
+from service.estimation.estimator import MOTION_INPUTS
+from service.estimation.inputs import INPUT_MESSAGES
 
 DB = load_database()
 FAST = ("SuspensionLevelTractor", "SuspensionLevelTrailer", "BodyMotion", "VDC2")

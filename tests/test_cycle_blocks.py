@@ -28,14 +28,14 @@ from service.can.address_claim import ADDRESS_CLAIM_PGN, REQUEST_PGN
 from service.can.database import MessageLayout
 from service.can.e2e import p01_crc
 from service.can.j1939 import make_can_id, pgn_of
-from service.cycle import CycleAssembler, replay, take_frame
+from service.chain.cycle import CycleAssembler, replay, take_frame
+from service.chain.replay import Replay, service_parser
 from service.drivelog import DriveLogReader
+from service.drivelog.topics import FrameBlock, record_to_frame
 from service.errors import ConfigError
-from service.estimator import MOTION_INPUTS
-from service.params import Vehicle
-from service.replay import Replay, service_parser
-from service.runtime import ServiceConfig
-from service.topics import FrameBlock, record_to_frame
+from service.estimation.estimator import MOTION_INPUTS
+from service.onboard.runtime import ServiceConfig
+from service.vehicle.params import Vehicle
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 
@@ -411,7 +411,7 @@ def test_everything_at_once_in_random_blocks(frames: Frames, vehicle: Vehicle) -
 def test_a_flood_of_copies_and_jitter(frames: Frames) -> None:
     """Copies of the genuine VDC2 frame at 7 600 frames/s for 0.5 s and of BodyMotion at
     2 000 frames/s (their E2E counters repeated), then every frame jittered by up to
-    ±4 ms: the cycles each copy opens are merged (:func:`service.cycle.estimator_step`),
+    ±4 ms: the cycles each copy opens are merged (:func:`service.chain.cycle.estimator_step`),
     and the steps add up to the frames' time, as in the clean drive."""
     rows = frames.rows()
     out = []

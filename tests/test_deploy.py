@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from service.cli import build_parser
-from service.scheduling import UNIT_NICE
+from service.onboard.scheduling import UNIT_NICE
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 UNIT = DEPLOY / "rollover.service"

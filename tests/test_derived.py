@@ -6,14 +6,14 @@ import math
 import numpy as np
 import pytest
 
-from service.derived import (
+from service.vehicle.derived import (
     derived_figures,
     modes,
     quasi_static,
     roll_stiffness,
     stiffness_matrix,
 )
-from service.model import ARB, ITH, IZ, KS, KT, Y, mass_matrix, model_arrays
+from service.vehicle.model import ARB, ITH, IZ, KS, KT, Y, mass_matrix, model_arrays
 
 
 def test_stiffness_matrix_has_the_analytic_diagonal(vehicle):

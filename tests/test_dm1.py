@@ -25,8 +25,8 @@ from service.can.dm1 import (
     bam_frames,
     dm1_payload,
 )
+from service.can.faults import ActiveDtc, Fault, FaultMonitor, Lamps
 from service.errors import CanError, EncodeError
-from service.faults import ActiveDtc, Fault, FaultMonitor, Lamps
 
 DB = load_database()
 AMBER = Lamps(amber_warning=1)

@@ -38,14 +38,14 @@ from service.drivelog import (
     encode_json,
     read_topic_arrays,
 )
-from service.errors import LogError
-from service.topics import (
+from service.drivelog.topics import (
     JSON_SCHEMA_DIALECT,
     TOPICS,
     frame_to_record,
     record_to_frame,
 )
-from service.warning import LEVEL_NAMES as WARNING_NAMES
+from service.errors import LogError
+from service.estimation.warning import LEVEL_NAMES as WARNING_NAMES
 
 REPO = Path(__file__).parent.parent
 COMPRESSIONS = ["zstd", "lz4", "none"]
@@ -201,7 +201,7 @@ def _has_type(value: Any, name: str) -> bool:
 
 def validation_errors(value: Any, schema: dict[str, Any], where: str = "$") -> list[str]:
     """The subset of JSON Schema validation that the drive-log schemas use, plus the
-    project's one convention (service.topics): ``"default": null`` admits null."""
+    project's one convention (service.drivelog.topics): ``"default": null`` admits null."""
     if value is None and "default" in schema and schema["default"] is None:
         return []
     types = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
@@ -907,7 +907,7 @@ def test_a_failed_run_leaves_an_unfinished_log_with_its_messages(
 def test_binary_topics_get_chunks_of_their_own(tmp_path: Path) -> None:
     """Raw-frame and column blocks never share a chunk with JSON messages (analyze reads
     only them), and every message still comes back in the order written."""
-    from service.topics import encode_columns, encode_frame_block
+    from service.drivelog.topics import encode_columns, encode_frame_block
 
     path = tmp_path / "mixed.mcap"
     json_messages = sample_messages(40)
@@ -948,7 +948,7 @@ def test_binary_topics_get_chunks_of_their_own(tmp_path: Path) -> None:
 def test_interleaved_binary_blocks_end_no_chunk_by_default(tmp_path: Path) -> None:
     """The service's recorder pattern (JSON frames with a raw block every few hundred):
     without ``binary_chunks`` the chunks are ended by size and sync only."""
-    from service.topics import encode_frame_block
+    from service.drivelog.topics import encode_frame_block
 
     path = tmp_path / "recorder.mcap"
     with DriveLogWriter(path, flush_interval_s=3600.0) as log:

@@ -113,7 +113,7 @@ def test_a_chunk_lying_about_its_size_is_never_decompressed_beyond_it(
 @pytest.fixture(scope="module")
 def sim_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 20 s simulator log (``rollover sim``'s writer)."""
-    from service.params import load_vehicle
+    from service.vehicle.params import load_vehicle
     from sim.offline import write_drive
     from sim.scenarios import get_scenario
 

@@ -8,7 +8,7 @@ import pytest
 from vehicles import with_observer
 
 from service.errors import ConfigError
-from service.estimator import (
+from service.estimation.estimator import (
     ESTIMATORS,
     MOTION_INPUTS,
     Estimate,
@@ -16,9 +16,9 @@ from service.estimator import (
     Measurement,
     make_estimator,
 )
-from service.inputs import INPUT_MESSAGES
-from service.model import specific_force
-from service.observer.gains import ObserverGains
+from service.estimation.inputs import INPUT_MESSAGES
+from service.estimation.observer.gains import ObserverGains
+from service.vehicle.model import specific_force
 
 
 @pytest.mark.parametrize("theta", [-0.1, 0.0, 0.05, 0.2])

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.estimator import ESTIMATORS, make_estimator
-from service.pipeline import RolloverPipeline
-from service.warning import WarningLevel
+from service.chain.pipeline import RolloverPipeline
+from service.estimation.estimator import ESTIMATORS, make_estimator
+from service.estimation.warning import WarningLevel
 from sim.evaluation import AFTER_S, _convergence, mismatched, robustness, score
 from sim.sensed import run_estimator, simulate
 

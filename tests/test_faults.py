@@ -5,7 +5,7 @@ import re
 import pytest
 
 from service.can import j1939, load_database
-from service.faults import OCCURRENCE_MAX, ActiveDtc, Fault, FaultMonitor, Lamps
+from service.can.faults import OCCURRENCE_MAX, ActiveDtc, Fault, FaultMonitor, Lamps
 
 
 def test_faults_equal_the_dbc_dm1_comment():

@@ -12,7 +12,7 @@ import pytest
 from service.analysis.fleet import analyze_many
 from service.analysis.summary import fleet_summary
 from service.errors import ConfigError, LogError
-from service.params import Vehicle
+from service.vehicle.params import Vehicle
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 

@@ -1,4 +1,4 @@
-"""service.foxglove_live against a real Foxglove WebSocket client (``websockets``).
+"""service.onboard.foxglove_live against a real Foxglove WebSocket client (``websockets``).
 
 Protocol v1 (subprotocol ``foxglove.sdk.v1``, formerly ``foxglove.websocket.v1``; a
 client offers both, as the Foxglove app does): the server sends JSON text messages
@@ -22,9 +22,14 @@ import numpy as np
 import pytest
 from websockets.asyncio.client import ClientConnection, connect
 
+from service.drivelog.topics import SCHEMA_ENCODING, TOPICS
 from service.errors import ConfigError
-from service.foxglove_live import LEGACY_SUBPROTOCOL, SUBPROTOCOL, FoxgloveLive, parse_endpoint
-from service.topics import SCHEMA_ENCODING, TOPICS
+from service.onboard.foxglove_live import (
+    LEGACY_SUBPROTOCOL,
+    SUBPROTOCOL,
+    FoxgloveLive,
+    parse_endpoint,
+)
 
 TIMEOUT_S = 10.0
 OFFERED = [SUBPROTOCOL, LEGACY_SUBPROTOCOL]

@@ -14,7 +14,7 @@ from service_harness import Harness, scenario_frames
 from test_dm1 import decode, dtcs_of
 
 from service.can import load_database
-from service.faults import Fault
+from service.can.faults import Fault
 
 DB = load_database()
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from service.can import FrameEncoder, FrameParser, load_database
-from service.cycle import measurement
-from service.inputs import INPUT_MESSAGES
+from service.chain.cycle import measurement
+from service.estimation.inputs import INPUT_MESSAGES
 
 VALUES = {
     "SuspensionLevelTractor": {

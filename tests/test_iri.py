@@ -1,4 +1,4 @@
-"""Tests of service.iri: the Sayers golden-car IRI against analytic results."""
+"""Tests of service.road.iri: the Sayers golden-car IRI against analytic results."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from service.errors import RoadError
-from service.iri import IriStream, iri, iri_from_time_series, rectified_slope
+from service.road.iri import IriStream, iri, iri_from_time_series, rectified_slope
 from sim.road import iso8608_road
 
 V = 80.0 / 3.6  # golden car speed [m/s]

@@ -17,8 +17,8 @@ from service.analysis.chains import make_chain
 from service.analysis.readers import FrameSource
 from service.can import load_database
 from service.drivelog import DriveLogReader
-from service.params import load_vehicle
-from service.runtime import ServiceConfig
+from service.onboard.runtime import ServiceConfig
+from service.vehicle.params import load_vehicle
 
 DB = load_database()
 STEP_BACK_AT_S, STEP_BACK_S = 18.0, 3.0

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from service.errors import SimulationError
-from service.model import ltr
+from service.vehicle.model import ltr
 from sim.metrics import (
     BAND_HZ,
     BAND_ORDER,

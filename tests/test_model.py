@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from service.model import (
+from service.vehicle.model import (
     FC,
     GEO,
     MU,

@@ -11,9 +11,21 @@ import numpy as np
 import pytest
 
 from service.errors import EstimationError
-from service.estimator import Estimator, Measurement, make_estimator
-from service.model import ARB, CS_BOUND, GEO, KS, MU, PARTNER, S, Y, ltr, ltr_into, model_arrays
-from service.naive import DEFAULT_TAU_S, NaiveEstimator
+from service.estimation.estimator import Estimator, Measurement, make_estimator
+from service.estimation.naive import DEFAULT_TAU_S, NaiveEstimator
+from service.vehicle.model import (
+    ARB,
+    CS_BOUND,
+    GEO,
+    KS,
+    MU,
+    PARTNER,
+    S,
+    Y,
+    ltr,
+    ltr_into,
+    model_arrays,
+)
 from sim.sensed import EstimationData, run_estimator, simulate, stack
 from sim.sensors import SensorSpec
 

@@ -1,4 +1,5 @@
-"""service.notify: sd_notify datagrams on real AF_UNIX sockets (path and abstract), and from a
+"""service.onboard.notify: sd_notify datagrams on real AF_UNIX sockets (path and abstract), and
+from a
 real subprocess with the sender credentials that systemd's NotifyAccess=main checks."""
 
 import logging
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from service.notify import SystemdNotifier
+from service.onboard.notify import SystemdNotifier
 
 TIMEOUT_S = 10.0
 REPO = Path(__file__).resolve().parent.parent
@@ -101,11 +102,11 @@ def test_disabled_without_socket(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_send_error_is_counted_and_logged_once(caplog: pytest.LogCaptureFixture) -> None:
     with tempfile.TemporaryDirectory(prefix="sdn") as tmp:
         notifier = SystemdNotifier(os.path.join(tmp, "nobody-listens"))
-        with caplog.at_level(logging.WARNING, logger="service.notify"):
+        with caplog.at_level(logging.WARNING, logger="service.onboard.notify"):
             results = [notifier.watchdog() for _ in range(5)]
     assert results == [False] * 5
     assert notifier.send_errors == 5
-    warnings = [r for r in caplog.records if r.name == "service.notify"]
+    warnings = [r for r in caplog.records if r.name == "service.onboard.notify"]
     assert len(warnings) == 1, [r.getMessage() for r in warnings]
 
 
@@ -137,7 +138,7 @@ def test_subprocess_ready_with_credentials(which: str, request: pytest.FixtureRe
     address, sock = request.getfixturevalue(which)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_PASSCRED, 1)
     code = (
-        "from service.notify import SystemdNotifier\n"
+        "from service.onboard.notify import SystemdNotifier\n"
         "n = SystemdNotifier()\n"
         "assert n.enabled\n"
         "assert n.ready('up')\n"
@@ -227,8 +228,8 @@ def test_the_watchdog_stops_when_the_loop_stalls(path_socket: tuple[str, socket.
     """The pings come from the loop itself: while one turn of the loop hangs (here a
     slow live-view hook, as any stuck call would), no WATCHDOG=1 goes out even though
     other threads run; once it returns, the pings resume."""
-    from service.params import load_vehicle
-    from service.runtime import RolloverService, ServiceConfig, open_link
+    from service.onboard.runtime import RolloverService, ServiceConfig, open_link
+    from service.vehicle.params import load_vehicle
 
     address, sock = path_socket
     entered, release, stop = threading.Event(), threading.Event(), threading.Event()

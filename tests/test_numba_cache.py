@@ -43,10 +43,10 @@ def test_any_source_change_gives_another_folder(
     monkeypatch.setattr(service, "_PACKAGE", copy)
     before = service.source_digest()
     assert before == service.source_digest()
-    observer = copy / "observer" / "cycle.py"
+    observer = copy / "estimation" / "observer" / "cycle.py"
     observer.write_text(observer.read_text() + "\n# changed\n")
     assert service.source_digest() != before
     after = service.source_digest()
-    params = copy / "params.py"  # no kernel, but constants the kernels read (N_WHEELS)
+    params = copy / "vehicle" / "params.py"  # no kernel, but constants the kernels read (N_WHEELS)
     params.write_text(params.read_text() + "\n# changed\n")
     assert service.source_digest() != after

@@ -13,11 +13,11 @@ import scipy.linalg
 from observer_reference import na_cycle_reference, smo_cycle_reference
 from vehicles import noise_aware, with_observer
 
+from service.chain.pipeline import RolloverPipeline
 from service.errors import ConfigError, EstimationError
-from service.estimator import Measurement, make_estimator
-from service.model import GEO, Q0, ltr, model_arrays
-from service.observer.cycle import SlidingModeObserver
-from service.observer.design import (
+from service.estimation.estimator import Measurement, make_estimator
+from service.estimation.observer.cycle import SlidingModeObserver
+from service.estimation.observer.design import (
     _linear_model,
     corner_frequency,
     na_gain_table,
@@ -25,9 +25,9 @@ from service.observer.design import (
     road_inputs,
     start_gains,
 )
-from service.observer.gains import ObserverGains
-from service.observer.identification import onboard_table
-from service.observer.layout import (
+from service.estimation.observer.gains import ObserverGains
+from service.estimation.observer.identification import onboard_table
+from service.estimation.observer.layout import (
     N_GRID,
     N_NA,
     N_NA_PV,
@@ -42,9 +42,9 @@ from service.observer.layout import (
     WM,
     YP,
 )
-from service.observer.model_form import smo_cycle
-from service.observer.noise_aware import _interpolate_design, na_cycle
-from service.pipeline import RolloverPipeline
+from service.estimation.observer.model_form import smo_cycle
+from service.estimation.observer.noise_aware import _interpolate_design, na_cycle
+from service.vehicle.model import GEO, Q0, ltr, model_arrays
 from sim.evaluation import CONVERGED_FRACTION, WRONG_START, mismatched
 from sim.metrics import ltr_band
 from sim.rate_study import gains_for_rate, smo_fn_nrmse

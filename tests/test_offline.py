@@ -68,7 +68,7 @@ def test_the_truth_twin_holds_the_json_truth(tmp_path) -> None:
     """/truth_raw (one column block a chunk) gives every /truth field and log time exactly;
     the reader uses it for /truth arrays, and a log without it still reads the JSON."""
     from service.drivelog import DriveLogReader, DriveLogWriter
-    from service.params import load_vehicle
+    from service.vehicle.params import load_vehicle
 
     path = tmp_path / "d.mcap"
     write_drive(get_scenario("pothole").build(1, 3.0), load_vehicle(), path)

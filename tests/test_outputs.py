@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 
 from service.can import load_database
+from service.chain.pipeline import CycleResult
+from service.drivelog.topics import TOPICS
 from service.errors import ConfigError
-from service.estimator import Estimate, Measurement
-from service.outputs import OUTPUT_PERIODS_S, OutputScheduler
-from service.pipeline import CycleResult
-from service.status import INPUT_NAMES, ServiceState, ServiceStatus
-from service.topics import TOPICS
-from service.warning import WarningLevel, WarningState
+from service.estimation.estimator import Estimate, Measurement
+from service.estimation.warning import WarningLevel, WarningState
+from service.onboard.outputs import OUTPUT_PERIODS_S, OutputScheduler
+from service.onboard.status import INPUT_NAMES, ServiceState, ServiceStatus
 
 DBC = Path(__file__).parent.parent / "dbc" / "rollover.dbc"
 PGN = {

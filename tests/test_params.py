@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 
 from service.config import MAX_FILE_BYTES, Bounds, check_fields, table_to_dataclass
-from service.derived import derived_figures
 from service.errors import ConfigError
-from service.params import load_vehicle, vehicle_from_dict, vehicle_to_dict
+from service.vehicle.derived import derived_figures
+from service.vehicle.params import load_vehicle, vehicle_from_dict, vehicle_to_dict
 from service.vehicle_file import load_vehicle_file
 
 DEFAULT = Path(__file__).parents[1] / "service" / "vehicle.toml"

@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from service.chain.pipeline import RolloverPipeline
 from service.errors import EstimationError
-from service.estimator import Measurement
-from service.observer.cycle import SlidingModeObserver
-from service.observer.gains import ObserverGains
-from service.pipeline import RolloverPipeline
-from service.warning import WarningLevel
+from service.estimation.estimator import Measurement
+from service.estimation.observer.cycle import SlidingModeObserver
+from service.estimation.observer.gains import ObserverGains
+from service.estimation.warning import WarningLevel
 from sim.frames import FrameBatch
 from sim.sensed import simulate
 

@@ -18,11 +18,7 @@ import numpy as np
 import pytest
 
 from service.analysis.readers import FrameSource
-from service.errors import EstimationError
-from service.estimator import Measurement
-from service.inputs import fresh_speed
-from service.observer.gains import ObserverGains
-from service.pipeline import (
+from service.chain.pipeline import (
     KIND_RESTART,
     KIND_SILENT,
     KIND_STEP,
@@ -31,10 +27,14 @@ from service.pipeline import (
     PipelineArrays,
     RolloverPipeline,
 )
-from service.replay import Replay
-from service.runtime import ServiceConfig
-from service.ttr import TtrConfig, warning_horizon_s
-from service.warning import WarningConfig
+from service.chain.replay import Replay
+from service.errors import EstimationError
+from service.estimation.estimator import Measurement
+from service.estimation.inputs import fresh_speed
+from service.estimation.observer.gains import ObserverGains
+from service.estimation.ttr import TtrConfig, warning_horizon_s
+from service.estimation.warning import WarningConfig
+from service.onboard.runtime import ServiceConfig
 from sim.offline import write_drive
 from sim.scenarios import get_scenario
 

@@ -12,16 +12,16 @@ from pathlib import Path
 
 import numpy as np
 
-from service.estimator import Measurement
-from service.pipeline import RolloverPipeline
+from service.chain.pipeline import RolloverPipeline
+from service.estimation.estimator import Measurement
 from sim.sensed import simulate
 
 CHILD = """
 import sys
 import numba
 import numpy as np
-from service.params import load_vehicle
-from service.pipeline import RolloverPipeline
+from service.vehicle.params import load_vehicle
+from service.chain.pipeline import RolloverPipeline
 sys.path.insert(0, sys.argv[3])
 from test_plain_python import run_rows
 assert numba.config.DISABLE_JIT

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from service.derived import bounce_and_hop, derived_figures, modes, quasi_static
-from service.model import (
+from service.vehicle.derived import bounce_and_hop, derived_figures, modes, quasi_static
+from service.vehicle.model import (
     ARB,
     BUMP,
     CS_BOUND,

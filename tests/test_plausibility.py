@@ -22,10 +22,10 @@ from service.can import load_database
 from service.can.e2e import p01_crc
 from service.can.j1939 import pgn_of
 from service.can.plausibility import implausible
-from service.inputs import INPUT_MESSAGES, MAX_STEPS
-from service.params import Vehicle
-from service.replay import Replay
-from service.runtime import ServiceConfig
+from service.chain.replay import Replay
+from service.estimation.inputs import INPUT_MESSAGES, MAX_STEPS
+from service.onboard.runtime import ServiceConfig
+from service.vehicle.params import Vehicle
 
 ROOT = Path(__file__).parent.parent
 DB = load_database()
@@ -90,7 +90,7 @@ def compiled_levels(frames: list[Frame], vehicle: Vehicle) -> tuple[int, Compile
             self.skipped = 0
 
         def blocks(self):
-            from service.topics import FrameBlock
+            from service.drivelog.topics import FrameBlock
 
             t, ids, data, ext = zip(*frames, strict=True)
             yield FrameBlock.from_columns(t, ids, ext, [False] * len(t), data)
@@ -271,7 +271,7 @@ def test_the_service_drops_a_forged_frame_and_raises_implausible_input(frames):
     frame counts as dropped in RolloverStatus."""
     from service_harness import Harness
 
-    from service.faults import Fault
+    from service.can.faults import Fault
 
     bad = edited(frames, "VDC2", "LateralAcceleration", 3.0, lambda v: 4.0)
     h = Harness()
@@ -298,8 +298,8 @@ def test_the_service_reports_a_second_sender_and_ignores_it(frames, caplog):
     Critical): foreign, logged, DTC 'two senders' while it lasts and a second after."""
     from service_harness import Harness
 
-    from service.faults import Fault
-    from service.status import ServiceState
+    from service.can.faults import Fault
+    from service.onboard.status import ServiceState
 
     vdc2 = DB.message("VDC2")
     out = []
@@ -329,7 +329,7 @@ def test_an_input_address_by_configuration(frames):
     from service_harness import Harness
 
     from service.cli.options import input_addresses
-    from service.runtime import ServiceConfig
+    from service.onboard.runtime import ServiceConfig
 
     vdc2 = DB.message("VDC2")
     moved = [

@@ -8,19 +8,18 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from service.inputs import SPEED_INPUT
-from service.model import model_arrays
-from service.observer.cycle import SlidingModeObserver
-from service.observer.design import (
+from service.estimation.inputs import SPEED_INPUT
+from service.estimation.observer.cycle import SlidingModeObserver
+from service.estimation.observer.design import (
     _design_model,
     filter_riccati,
     noise_aware_design,
     preview_design,
     road_inputs,
 )
-from service.observer.gains import ObserverGains
-from service.observer.layout import N_NA
-from service.preview import (
+from service.estimation.observer.gains import ObserverGains
+from service.estimation.observer.layout import N_NA
+from service.estimation.preview import (
     PV_COUNT,
     PV_LAG,
     PV_RING,
@@ -31,6 +30,7 @@ from service.preview import (
     preview_smooth,
     preview_state,
 )
+from service.vehicle.model import model_arrays
 from sim.sensed import fn_nrmse, run_estimator, simulate
 
 NOISE_AWARE = ObserverGains(form="noise-aware")

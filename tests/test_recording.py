@@ -27,9 +27,9 @@ import pytest
 from service_harness import Harness
 from test_dm1 import decode, dtcs_of
 
+from service.can.faults import Fault
 from service.drivelog import DriveLogReader
-from service.faults import Fault
-from service.recorder import Recorder
+from service.onboard.recorder import Recorder
 
 REPO = Path(__file__).parent.parent
 DTC_LINE = "DTC active: RECORDING_FAILURE"

@@ -1,4 +1,4 @@
-"""RoadStats against the offline IRI (service.iri) and the analytic DLC of a sinusoid."""
+"""RoadStats against the offline IRI (service.road.iri) and the analytic DLC of a sinusoid."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from service.errors import ConfigError
-from service.estimator import Estimate, Measurement
-from service.iri import iri, rectified_slope
-from service.roadstats import RoadStats, road_stress_factor
+from service.estimation.estimator import Estimate, Measurement
+from service.road.iri import iri, rectified_slope
+from service.road.roadstats import RoadStats, road_stress_factor
 from sim.road import iso8608_road
 
 DT = 0.01

@@ -28,20 +28,20 @@ from hypothesis import strategies as st
 from service_harness import Harness, scenario_frames
 from test_dm1 import decode, dtcs_of
 
-from service.busio import BusLink
 from service.can import load_database
 from service.can.database import default_dbc_path
 from service.can.dm1 import TP_CM_PGN, TP_DT_PGN
+from service.can.faults import Fault
 from service.can.j1939 import pgn_of
+from service.chain.replay import Replay, is_management, replay_results
 from service.drivelog import DriveLogReader
-from service.faults import Fault
-from service.notify import SystemdNotifier
-from service.params import load_vehicle
-from service.replay import Replay, is_management, replay_results
-from service.runtime import RolloverService, ServiceConfig, open_link
-from service.status import ServiceState
-from service.topics import record_to_frame
-from service.warmup import warm_up
+from service.drivelog.topics import record_to_frame
+from service.onboard.busio import BusLink
+from service.onboard.notify import SystemdNotifier
+from service.onboard.runtime import RolloverService, ServiceConfig, open_link
+from service.onboard.status import ServiceState
+from service.onboard.warmup import warm_up
+from service.vehicle.params import load_vehicle
 
 DBC = cantools.database.load_file(str(default_dbc_path()))
 DB = load_database()
@@ -355,7 +355,7 @@ def test_a_foxglove_client_receives_the_services_estimates() -> None:
 
     from websockets.asyncio.client import connect
 
-    from service.foxglove_live import LEGACY_SUBPROTOCOL, SUBPROTOCOL, FoxgloveLive
+    from service.onboard.foxglove_live import LEGACY_SUBPROTOCOL, SUBPROTOCOL, FoxgloveLive
 
     live = FoxgloveLive("127.0.0.1", 0)
     h = Harness(publisher=live)
@@ -642,7 +642,7 @@ def test_a_flood_of_valid_vdc2_frames_keeps_the_estimators_time() -> None:
     payload) at 7 600 frames/s for 0.5 s on a straight drive. Each copy was "a second
     frame first" and closed a cycle stepped 10 ms (the estimator's time ran 76 times
     too fast: 52 estimator resets). The cycles that open within half a cycle of the
-    estimator's time are merged (:func:`service.cycle.estimator_step`): about 50 cycles
+    estimator's time are merged (:func:`service.chain.cycle.estimator_step`): about 50 cycles
     run in the 0.5 s, no reset, no level; VDC2 (no E2E) stays valid, and the flood is
     reported while it lasts (merged cycles before three stepped ones in a row: DTC
     "implausible input")."""

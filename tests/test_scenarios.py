@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from service.errors import ScenarioError
-from service.model import ltr
+from service.vehicle.model import ltr
 from sim.plant import Plant
 from sim.scenarios import MAX_DURATION_S, MIN_DURATION_S, SCENARIOS, get_scenario
 

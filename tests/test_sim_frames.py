@@ -19,9 +19,9 @@ import pytest
 
 from service.can import FrameEncoder, FrameParser, load_database
 from service.drivelog import DriveLogReader
+from service.drivelog.topics import record_to_frame
 from service.errors import EncodeError
-from service.params import load_vehicle
-from service.topics import record_to_frame
+from service.vehicle.params import load_vehicle
 from sim.frames import INPUT_MESSAGES, SensorFrameEncoder
 from sim.offline import simulate_scenario, write_drive
 from sim.scenarios import get_scenario

@@ -22,7 +22,7 @@ import pytest
 
 from service.can import FrameEncoder, FrameParser, load_database
 from service.drivelog import DriveLogReader
-from service.topics import record_to_frame
+from service.drivelog.topics import record_to_frame
 from sim.live import LiveSimulator, LiveSummary
 from sim.offline import simulate_scenario, write_drive
 from sim.scenarios import get_scenario

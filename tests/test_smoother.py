@@ -27,13 +27,7 @@ from filterpy.kalman import KalmanFilter
 from service.analysis.chains import ChainBlock
 from service.analysis.cycle_blocks import CycleArrays
 from service.analysis.drive import _WindowedSmoother
-from service.errors import ConfigError, EstimationError
-from service.estimator import Measurement
-from service.inputs import SPEED_INPUT
-from service.model import GEO, ITH, IZ, N_DOF, S, centripetal_ay, derivatives, model_arrays
-from service.observer.cycle import SlidingModeObserver
-from service.params import Vehicle
-from service.smoother import (
+from service.analysis.smoother import (
     ID,
     IU,
     N_X,
@@ -47,6 +41,12 @@ from service.smoother import (
     smoother_config,
     usable_q,
 )
+from service.errors import ConfigError, EstimationError
+from service.estimation.estimator import Measurement
+from service.estimation.inputs import SPEED_INPUT
+from service.estimation.observer.cycle import SlidingModeObserver
+from service.vehicle.model import GEO, ITH, IZ, N_DOF, S, centripetal_ay, derivatives, model_arrays
+from service.vehicle.params import Vehicle
 from sim.sensed import EstimationData, fn_nrmse, run_estimator, simulate
 
 RUN_S = 20.0

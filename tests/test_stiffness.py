@@ -1,4 +1,4 @@
-"""The onboard identification of the spring rate (service/stiffness.py): on an exact
+"""The onboard identification of the spring rate (service/estimation/stiffness.py): on an exact
 heave law, on simulated drives with the file's rates off, its holds and restarts, and
 what it does for the rollover band under the mismatch table's ks −20 %."""
 
@@ -12,14 +12,13 @@ import numpy as np
 import pytest
 from vehicles import noise_aware
 
-from service.estimator import Measurement
-from service.model import GEO, K3, KS, Q0
-from service.observer.cycle import SlidingModeObserver
-from service.observer.gains import ObserverGains
-from service.observer.identification import onboard_table, weighed_mass
-from service.observer.layout import N_ST, SID, WM, YP
-from service.pipeline import RolloverPipeline
-from service.stiffness import (
+from service.chain.pipeline import RolloverPipeline
+from service.estimation.estimator import Measurement
+from service.estimation.observer.cycle import SlidingModeObserver
+from service.estimation.observer.gains import ObserverGains
+from service.estimation.observer.identification import onboard_table, weighed_mass
+from service.estimation.observer.layout import N_ST, SID, WM, YP
+from service.estimation.stiffness import (
     BETA,
     DC,
     DEADBAND,
@@ -37,6 +36,7 @@ from service.stiffness import (
     stiffness_table,
     stiffness_update,
 )
+from service.vehicle.model import GEO, K3, KS, Q0
 from sim.evaluation import mismatched
 from sim.sensed import run_estimator, simulate
 

@@ -7,9 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.errors import LogError
-from service.estimator import Estimate
-from service.topics import (
+from service.drivelog.topics import (
     JSON_SCHEMA_DIALECT,
     TOPICS,
     FrameBlock,
@@ -21,6 +19,8 @@ from service.topics import (
     frame_to_record,
     record_to_frame,
 )
+from service.errors import LogError
+from service.estimation.estimator import Estimate
 
 
 def _properties(name: str) -> set[str]:

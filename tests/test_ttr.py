@@ -8,18 +8,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.derived import derived_figures
 from service.errors import ConfigError
-from service.estimator import Estimate
-from service.model import FC, ltr, model_arrays
-from service.params import load_vehicle
-from service.ttr import (
+from service.estimation.estimator import Estimate
+from service.estimation.ttr import (
     SOURCE_MODEL,
     SOURCE_TREND,
     TrendFilter,
     TtrConfig,
     TtrPredictor,
 )
+from service.vehicle.derived import derived_figures
+from service.vehicle.model import FC, ltr, model_arrays
+from service.vehicle.params import load_vehicle
 from sim.plant import DriveInputs, Plant
 
 DT = 0.01  # estimator cycle [s]

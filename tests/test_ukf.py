@@ -31,11 +31,11 @@ import pytest
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from service.errors import ConfigError, EstimationError
-from service.estimator import Estimator, Measurement, make_estimator
-from service.model import KT, model_arrays
-from service.naive import NaiveEstimator
-from service.params import load_vehicle
-from service.ukf import N_X, UKF_DEFAULTS, UkfEstimator, propagate_sigmas, ukf_config
+from service.estimation.estimator import Estimator, Measurement, make_estimator
+from service.estimation.naive import NaiveEstimator
+from service.estimation.ukf import N_X, UKF_DEFAULTS, UkfEstimator, propagate_sigmas, ukf_config
+from service.vehicle.model import KT, model_arrays
+from service.vehicle.params import load_vehicle
 from sim.plant import DriveInputs, Plant
 from sim.sensed import (
     EstimationData,
@@ -262,7 +262,7 @@ def test_missing_entries_are_survived_and_reported(runs, vehicle, caplog):
         holes[k] = True
     n_nan_in = sum(int(np.isnan(m.q).sum()) for m in meas)
     est = UkfEstimator(vehicle)
-    with caplog.at_level(logging.INFO, logger="service.ukf"):
+    with caplog.at_level(logging.INFO, logger="service.estimation.ukf"):
         out = stack([est.step(m, DT) for m in meas])
     assert np.all(np.isfinite(out.fn))
     single &= ~np.isin(np.arange(len(meas)), np.arange(300, 330))

@@ -10,8 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.errors import ConfigError
-from service.params import load_vehicle
-from service.warning import (
+from service.estimation.warning import (
     AXLE_NONE,
     LEVEL_NAMES,
     WarningConfig,
@@ -19,6 +18,7 @@ from service.warning import (
     WarningLevel,
     WarningStateMachine,
 )
+from service.vehicle.params import load_vehicle
 
 DT = 0.01
 IMMEDIATE = WarningConfig(confirm_s=0.0)
@@ -218,7 +218,7 @@ def test_config_from_vehicle(vehicle):
 def test_packaged_tables_equal_the_defaults():
     """The [warning] and [warning.ttr] tables of service/vehicle.toml load and equal the
     code defaults (the file documents them; editing one side alone fails here)."""
-    from service.ttr import TtrConfig
+    from service.estimation.ttr import TtrConfig
 
     v = load_vehicle(ROOT / "service" / "vehicle.toml")
     assert "warning" in v.sections and "ttr" in v.sections["warning"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from service.params import Vehicle
+from service.vehicle.params import Vehicle
 
 
 def with_observer(vehicle: Vehicle, **keys: object) -> Vehicle:

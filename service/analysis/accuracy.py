@@ -27,8 +27,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from service.model import ltr
-from service.warning import WarningLevel
+from service.estimation.warning import WarningLevel
+from service.vehicle.model import ltr
 
 log = logging.getLogger(__name__)
 

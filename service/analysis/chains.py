@@ -6,11 +6,11 @@ checks, cycle assembler, estimator, TTR, warning state machine):
 * :class:`CompiledChain`, for the onboard estimator (``smo``): the compiled
   frame stage :class:`~service.analysis.cycle_blocks.BlockCycles` (the service's own
   parser and cycle assembler, their compiled rules in one loop over a block of frames)
-  and the pipeline's own block loop (:meth:`service.pipeline.RolloverPipeline.run`):
+  and the pipeline's own block loop (:meth:`service.chain.pipeline.RolloverPipeline.run`):
   the same functions the service calls one frame and one cycle at a time; what
   ``analyze`` runs by default;
 * :class:`PythonChain`, any registered estimator: the live service's own objects
-  (:class:`service.replay.Replay`), one frame and one cycle at a time.
+  (:class:`service.chain.replay.Replay`), one frame and one cycle at a time.
 
 Both hand out :class:`ChainBlock` s of :data:`BLOCK_CYCLES` cycles (the last one
 shorter) with the same columns, so that the reductions downstream do not
@@ -31,18 +31,18 @@ import numpy as np
 from service.analysis.cycle_blocks import CLOSED_BY, BlockCycles, CycleArrays
 from service.analysis.readers import FrameSource
 from service.can.parser import ParserStats
-from service.cycle import Cycle
-from service.params import Vehicle
-from service.pipeline import (
+from service.chain.cycle import Cycle
+from service.chain.pipeline import (
     KIND_RESTART,
     KIND_STEP,
     CycleResult,
     PipelineArrays,
     RolloverPipeline,
 )
-from service.replay import Replay
-from service.ttr import TtrConfig, warning_horizon_s
-from service.warning import WarningConfig
+from service.chain.replay import Replay
+from service.estimation.ttr import TtrConfig, warning_horizon_s
+from service.estimation.warning import WarningConfig
+from service.vehicle.params import Vehicle
 
 BLOCK_CYCLES = 4096
 """Cycles handed out at a time (41 s of drive) [-]."""

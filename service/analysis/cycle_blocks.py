@@ -1,14 +1,14 @@
 """Recorded frames → closed sensor cycles, block by block: the first stage of ``analyze``.
 
 :class:`BlockCycles` holds the service's own input parser
-(:func:`service.replay.service_parser`) and cycle assembler, and runs the frames of each
-:class:`~service.topics.FrameBlock` through them in one compiled loop (:func:`run_block`)
+(:func:`service.chain.replay.service_parser`) and cycle assembler, and runs the frames of each
+:class:`~service.drivelog.topics.FrameBlock` through them in one compiled loop (:func:`run_block`)
 that calls, frame by frame, the same function the live service and its replay call
-(:func:`service.cycle.take_frame`); the loop itself only skips error frames and J1939
-management frames (:func:`service.replay.is_management`), as
+(:func:`service.chain.cycle.take_frame`); the loop itself only skips error frames and J1939
+management frames (:func:`service.chain.replay.is_management`), as
 :meth:`FrameSource.frames <service.analysis.readers.FrameSource.frames>` and
 ``Replay._inputs`` do, and gathers the closed cycles' rows. The same cycles,
-measurements and parser counters as :class:`service.replay.Replay` by construction.
+measurements and parser counters as :class:`service.chain.replay.Replay` by construction.
 
 The parser's rate-limited warnings are not logged frame by frame;
 :meth:`BlockCycles.finish` logs what changed in the inputs' health (rejected frames,
@@ -27,7 +27,7 @@ from numba import njit
 
 from service.can.e2e import payload_of
 from service.can.parser import FrameParser, ParserStats
-from service.cycle import (
+from service.chain.cycle import (
     CF_OUT,
     CI_ROWS,
     CLOSED_BY,
@@ -48,10 +48,10 @@ from service.cycle import (
     CycleAssembler,
     take_frame,
 )
-from service.estimator import MOTION_INPUTS
-from service.inputs import fresh_speed
-from service.replay import is_management, service_parser
-from service.topics import FrameBlock
+from service.chain.replay import is_management, service_parser
+from service.drivelog.topics import FrameBlock
+from service.estimation.estimator import MOTION_INPUTS
+from service.estimation.inputs import fresh_speed
 
 __all__ = ["CLOSED_BY", "BlockCycles", "CycleArrays", "run_block"]
 
@@ -82,7 +82,7 @@ class CycleArrays:
     opened: np.ndarray
     """(n,) Cycle.opened_s [s]."""
     closed_by: np.ndarray
-    """(n,) int8: 0 complete, 1 next, 2 deadline (:data:`service.cycle.CLOSED_BY`)."""
+    """(n,) int8: 0 complete, 1 next, 2 deadline (:data:`service.chain.cycle.CLOSED_BY`)."""
     restart: np.ndarray
     """(n,) bool, Cycle.restart: the pipeline starts over before the cycle."""
 
@@ -92,7 +92,7 @@ class CycleArrays:
     @property
     def valid_speed(self) -> np.ndarray:
         """(n,) the speed [m/s] where CCVS1 is valid, NaN where the parser holds a stale
-        one (:func:`service.inputs.fresh_speed`): what the wheelbase previews of the
+        one (:func:`service.estimation.inputs.fresh_speed`): what the wheelbase previews of the
         observer and the smoother integrate."""
         return fresh_speed(self.speed, self.inputs_fresh)
 
@@ -110,7 +110,7 @@ def run_block(
     out: np.ndarray,
 ) -> int:
     """Every frame of one block (the arrays of a ``FrameBlock``) through
-    :func:`~service.cycle.take_frame`, in order, over ``state`` (the parser's
+    :func:`~service.chain.cycle.take_frame`, in order, over ``state`` (the parser's
     m_i, m_f, s_i, s_f, g_i, g_f and the assembler's c_i, c_f); error frames and J1939
     management frames skipped and counted in ``counts``. Writes the closed cycles' rows
     (``OUT_*``) into ``out`` from row 0 (room for two per frame); returns how many."""
@@ -124,7 +124,7 @@ def run_block(
             counts[MANAGEMENT] += 1
             continue
         n = dlc[f]
-        raw = payload_of(data[f], n) if n <= 8 else 0  # as service.cycle.payload_int
+        raw = payload_of(data[f], n) if n <= 8 else 0  # as service.chain.cycle.payload_int
         take_frame(m_i, m_f, s_i, s_f, g_i, g_f, c_i, c_f, t[f], ids[f], extended[f], n, raw, True)
         for r in range(c_i[CI_ROWS]):
             out[k] = c_f[CF_OUT + r * OUT_N : CF_OUT + (r + 1) * OUT_N]
@@ -140,11 +140,11 @@ def _column(a: np.ndarray, dtype: type) -> np.ndarray:
 class BlockCycles:
     """The frames → cycles stage over blocks (see the module docstring).
 
-    deadline_s: the cycle deadline [s] (:class:`service.runtime.ServiceConfig`);
-    input_addresses: the service parser's (:func:`service.replay.service_parser`).
+    deadline_s: the cycle deadline [s] (:class:`service.onboard.runtime.ServiceConfig`);
+    input_addresses: the service parser's (:func:`service.chain.replay.service_parser`).
     Feed the blocks of a drive in order with :meth:`feed`, then call :meth:`finish`
     once. Raises :class:`~service.errors.ConfigError` for a deadline outside
-    (0, cycle] as :class:`~service.cycle.CycleAssembler` does.
+    (0, cycle] as :class:`~service.chain.cycle.CycleAssembler` does.
     """
 
     def __init__(

@@ -14,7 +14,7 @@ the summary needs O(1) memory whatever the drive's length; the series
 (``keep_series``, the default, which the report needs) grows with the drive, a few
 hundred bytes a cycle.
 
-The smoothed estimate (:class:`service.smoother.Smoother`) runs over those blocks
+The smoothed estimate (:class:`service.analysis.smoother.Smoother`) runs over those blocks
 with :data:`SMOOTH_MARGIN_CYCLES` of overlap on both sides, which are dropped
 (the lag of a fixed-lag smoother is a fraction of the margin). Its wheel loads
 and road profile then give the weighing, DLC, road stress and IRI figures; the
@@ -38,15 +38,15 @@ from service.analysis.accuracy import TRUTH_FIELDS, AccuracySums, TruthCursor
 from service.analysis.chains import ChainBlock, joined, make_chain, rows
 from service.analysis.cycle_blocks import CycleArrays
 from service.analysis.readers import FrameSource
+from service.analysis.smoother import Smoother
 from service.analysis.summary import DriveTotals, drive_summary
 from service.analysis.weighing import WeightLimits
 from service.drivelog import DriveLogReader
 from service.errors import LogError
-from service.model import ITH, model_arrays
-from service.params import Vehicle
-from service.runtime import ServiceConfig
-from service.smoother import Smoother
-from service.warning import WarningConfig
+from service.estimation.warning import WarningConfig
+from service.onboard.runtime import ServiceConfig
+from service.vehicle.model import ITH, model_arrays
+from service.vehicle.params import Vehicle
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ class DriveSeries:
 
     t (n,) [s] from the drive's start (its first frame); ltr_axles (n, 3) and
     ltr_vehicle (n,) [-]; fn (n, 6) [N] the live estimate; fn_smoothed (n, 6) [N]
-    the smoothed one (:mod:`service.smoother`); roll (n,) [rad] measured θ; road (n, 6) [m]
+    the smoothed one (:mod:`service.analysis.smoother`); roll (n,) [rad] measured θ; road (n, 6) [m]
     the estimated road under each wheel; level (n,) the warning level;
     valid (n,) the estimate was valid; speed (n,) [m/s]; truth_fn (n, 6) [N] the
     simulator's truth, when the log has ``/truth``.

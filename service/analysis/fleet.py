@@ -28,7 +28,7 @@ from typing import Any
 from service.analysis.drive import analyze_drive
 from service.analysis.weighing import WeightLimits
 from service.errors import ConfigError, LogError, RolloverError
-from service.params import Vehicle
+from service.vehicle.params import Vehicle
 
 log = logging.getLogger(__name__)
 

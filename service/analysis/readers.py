@@ -10,7 +10,7 @@ python-can's :func:`can.LogReader` reads — candump ``-L`` ``.log``, Vector
   log with ``/truth`` these first, since ``sim --live`` records the service's output
   frames it received on ``/can/rx``);
   of each, the compact raw-frame twin (``/can/rx_raw``, ``/can/tx_raw``,
-  :data:`service.topics.RAW_TOPICS`) when the file has it — the same frames, read
+  :data:`service.drivelog.topics.RAW_TOPICS`) when the file has it — the same frames, read
   without one JSON decode per frame. A truncated or damaged file is salvaged by
   :class:`~service.drivelog.DriveLogReader` (a warning names what was recovered).
 * candump ``-L`` (``.log``, ``.log.gz``): :func:`read_candump`, a reader of its
@@ -43,8 +43,8 @@ from can.io.blf import BLFParseError
 from can.io.player import MESSAGE_READERS
 
 from service.drivelog import DriveLogReader
+from service.drivelog.topics import FrameBlock
 from service.errors import ConfigError, LogError
-from service.topics import FrameBlock
 
 log = logging.getLogger(__name__)
 

@@ -51,8 +51,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from service.errors import LogError
+from service.estimation.warning import LEVEL_NAMES
 from service.jsonsafe import json_safe
-from service.warning import LEVEL_NAMES
 
 if TYPE_CHECKING:
     from service.analysis.drive import DriveAnalysis, DriveSeries

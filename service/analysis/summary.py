@@ -8,10 +8,10 @@ wheel over the whole drive (MODEL.md §8: σ(Fn)/mean(Fn) over the valid cycles
 while moving, population σ) with its road stress factor, the distance from the
 speed, and the IRI per track (MODEL.md §7) of the estimated road profile:
 each wheel's elevation resampled at the distance travelled onto a 0.25 m grid
-and run through the Sayers recursion (:class:`service.iri.IriStream`, the offline
-:func:`service.iri.iri` step by step), the mean rectified slope of the whole
+and run through the Sayers recursion (:class:`service.road.iri.IriStream`, the offline
+:func:`service.road.iri.iri` step by step), the mean rectified slope of the whole
 drive per wheel, averaged over the three axles of each side (left, right) as
-:class:`service.roadstats.RoadStats` does over its window.
+:class:`service.road.roadstats.RoadStats` does over its window.
 
 :func:`fleet_summary` aggregates several drives' summaries (``"fleet"``).
 """
@@ -28,10 +28,10 @@ import numpy as np
 
 from service.analysis.weighing import WeightLimits, weigh
 from service.can.parser import ParserStats
-from service.iri import IriStream
 from service.jsonsafe import json_safe
-from service.params import Vehicle
-from service.roadstats import road_stress_factor
+from service.road.iri import IriStream
+from service.road.roadstats import road_stress_factor
+from service.vehicle.params import Vehicle
 
 DX_M = 0.25
 """IRI profile grid [m] (Sayers' spacing)."""

@@ -5,7 +5,7 @@ valid cycles of a drive, divided by g [kg]; the gross mass is their sum. Dynamic
 load transfer (turns, braking, the road) averages out over a drive; what stays
 is what the suspension carries at rest, plus the observer's bias.
 
-The vehicle model lumps the axles into three groups (service/params.py,
+The vehicle model lumps the axles into three groups (service/vehicle/params.py,
 vehicle.toml): the steer axle, the drive axle and the semitrailer's tri-axle
 group, so the figures are per group — the 5 axles of the combination are 3
 figures here, and an overloaded single axle inside the tridem is not seen.
@@ -24,7 +24,7 @@ and the ITF/OECD weights-and-dimensions tables), for a 2-axle tractor with a
   vehicle with a three-axle semi-trailer: 40 t.
 
 Other limits: ``analyze --weight-limits STEER,DRIVE,TRAILER,GROSS`` [kg] (the
-vehicle file has no table for them: service/params.py owns its keys).
+vehicle file has no table for them: service/vehicle/params.py owns its keys).
 """
 
 from __future__ import annotations

@@ -29,8 +29,8 @@ import math
 from collections.abc import Sequence
 from typing import Final
 
+from service.can.faults import ActiveDtc
 from service.errors import CanError, EncodeError
-from service.faults import ActiveDtc
 
 from . import j1939
 

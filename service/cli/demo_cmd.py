@@ -21,11 +21,11 @@ from pathlib import Path
 from typing import Any
 
 from service.errors import ConfigError
-from service.recorder import Recorder
-from service.runtime import LiveView, RolloverService, ServiceConfig, open_link
+from service.estimation.warning import WarningConfig
+from service.onboard.recorder import Recorder
+from service.onboard.runtime import LiveView, RolloverService, ServiceConfig, open_link
+from service.onboard.warmup import warm_up
 from service.vehicle_file import load_vehicle_file
-from service.warmup import warm_up
-from service.warning import WarningConfig
 
 from . import options
 from .live_view import PlainView, figure, logs_through, render

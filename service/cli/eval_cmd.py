@@ -6,7 +6,7 @@ import argparse
 from typing import Any
 
 from service.errors import ConfigError
-from service.estimator import ESTIMATORS
+from service.estimation.estimator import ESTIMATORS
 from service.vehicle_file import load_vehicle_file
 
 from . import options

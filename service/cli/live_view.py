@@ -1,6 +1,6 @@
 """The demo's live terminal view (rich), and its plain-line form for pipes and logs.
 
-It reads :class:`service.runtime.LiveView` snapshots, which the service replaces as
+It reads :class:`service.onboard.runtime.LiveView` snapshots, which the service replaces as
 a whole once per cycle, so the view never sees a half-updated cycle and never
 holds the service's loop.
 """
@@ -19,8 +19,8 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from service.runtime import LiveView
-from service.warning import LEVEL_NAMES, WarningConfig
+from service.estimation.warning import LEVEL_NAMES, WarningConfig
+from service.onboard.runtime import LiveView
 
 AXLES = ("steer", "drive", "trailer")
 WHEELS = ("steer L", "steer R", "drive L", "drive R", "trailer L", "trailer R")

@@ -6,7 +6,7 @@ import argparse
 import math
 
 from service.config import Bounds
-from service.inputs import INPUT_MESSAGES
+from service.estimation.inputs import INPUT_MESSAGES
 
 SPEEDUP = Bounds(0.1, 100.0)
 """The range of ``--speedup`` [-] (sensor seconds per wall second). The service waits

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from service.derived import derived_figures
-from service.params import vehicle_to_dict
+from service.vehicle.derived import derived_figures
+from service.vehicle.params import vehicle_to_dict
 from service.vehicle_file import load_vehicle_file
 
 HELP = "the vehicle parameter set and its derived figures (frequencies, roll gain, SRT)"

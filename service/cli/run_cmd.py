@@ -11,12 +11,12 @@ from pathlib import Path
 from typing import Any
 
 from service.errors import ConfigError
-from service.estimator import ESTIMATORS
-from service.recorder import Recorder
-from service.runtime import RolloverService, ServiceConfig, open_link
-from service.scheduling import policy_name
+from service.estimation.estimator import ESTIMATORS
+from service.onboard.recorder import Recorder
+from service.onboard.runtime import RolloverService, ServiceConfig, open_link
+from service.onboard.scheduling import policy_name
+from service.onboard.warmup import warm_up
 from service.vehicle_file import load_vehicle_file
-from service.warmup import warm_up
 
 from . import options
 from .live_view import figure
@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> dict[str, Any] | None:
     vehicle = load_vehicle_file(args.vehicle)
     publisher = None
     if args.foxglove is not None:
-        from service.foxglove_live import (
+        from service.onboard.foxglove_live import (
             DEFAULT_ORIGINS,
             FoxgloveLive,
             parse_endpoint,
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> dict[str, Any] | None:
             origins = parse_origins(args.foxglove_origin)
         publisher = FoxgloveLive(host, port, origins)
         log.info("Foxglove WebSocket on ws://%s:%d", host, publisher.port)
-    from service.notify import SystemdNotifier
+    from service.onboard.notify import SystemdNotifier
 
     notifier = SystemdNotifier()
     wd = notifier.watchdog_interval_s()

@@ -17,8 +17,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from service.busio import bus_factory
 from service.errors import ConfigError
+from service.onboard.busio import bus_factory
 from service.vehicle_file import load_vehicle_file
 
 from . import options

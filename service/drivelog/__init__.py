@@ -1,4 +1,4 @@
-"""The drive log: an MCAP file of JSON messages on the topics of :mod:`service.topics`.
+"""The drive log: an MCAP file of JSON messages on the topics of :mod:`service.drivelog.topics`.
 
 Split by concern: :mod:`.records` (record layout, JSON encoding), :mod:`.mcapfile`
 (the record layer of a chunked file), :mod:`.writer`, :mod:`.chunks` (chunks read
@@ -10,7 +10,7 @@ crash can lose: a background thread ends the open chunk and fsyncs the file
 every ``flush_interval_s`` of wall-clock time, and a chunk is also ended (and
 synced) as soon as it reaches ``chunk_size``. In the simulator's logs
 (``binary_chunks``) the messages of the binary topics (raw frames, column blocks:
-:data:`service.topics.RAW_TOPICS`, :data:`service.topics.COLUMN_TOPICS`) go into
+:data:`service.drivelog.topics.RAW_TOPICS`, :data:`service.drivelog.topics.COLUMN_TOPICS`) go into
 chunks of their own, so that ``analyze``, which reads only those, decompresses a
 tenth of the file. A process killed with SIGKILL
 therefore loses at most the last ``flush_interval_s`` of messages; a power

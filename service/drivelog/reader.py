@@ -33,8 +33,7 @@ from service.drivelog.chunks import (
     indexed_messages,
 )
 from service.drivelog.records import DATA_END, FOOTER, KNOWN_OPCODES, MAGIC, RECORD
-from service.errors import LogError
-from service.topics import (
+from service.drivelog.topics import (
     BINARY_ENCODINGS,
     COLUMN_TOPICS,
     RAW_TOPICS,
@@ -43,6 +42,7 @@ from service.topics import (
     decode_columns,
     decode_frame_block,
 )
+from service.errors import LogError
 
 logger = logging.getLogger(__name__)
 
@@ -126,7 +126,7 @@ class DriveLogReader:
     def frame_blocks(self, topic: str) -> Iterator[FrameBlock]:
         """The CAN frames of ``topic`` as blocks of arrays, in file order, streaming.
 
-        A raw-frame topic (:data:`service.topics.RAW_TOPICS`) gives one block per
+        A raw-frame topic (:data:`service.drivelog.topics.RAW_TOPICS`) gives one block per
         message; a JSON frame topic (``/can/rx``, ``/can/tx``) one block per chunk
         (its records decoded in one orjson call). The bulk path of ``analyze``.
 
@@ -229,7 +229,7 @@ class DriveLogReader:
 
     def array_blocks(self, topic: str, fields: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:
         """:meth:`arrays`, one chunk at a time (streaming: memory bounded by a chunk); from
-        the topic's column-block twin (:data:`service.topics.COLUMN_TOPICS`) when the file
+        the topic's column-block twin (:data:`service.drivelog.topics.COLUMN_TOPICS`) when the file
         has one, one block per twin message."""
         layout = self._layout(topic, fields)
         twin = next((raw for raw, json_topic in COLUMN_TOPICS.items() if json_topic == topic), None)

@@ -16,13 +16,13 @@ from mcap.writer import LIBRARY_IDENTIFIER
 from service import __version__
 from service.drivelog.mcapfile import ChunkedMcapFile
 from service.drivelog.records import COMPRESSIONS, BadLogTime, Compression, encode_json
-from service.errors import LogError
-from service.topics import (
+from service.drivelog.topics import (
     BINARY_ENCODINGS,
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,
     TOPICS,
 )
+from service.errors import LogError
 
 logger = logging.getLogger(__name__)
 
@@ -131,7 +131,7 @@ class DriveLogWriter:
         NaN and ±∞ are written as ``null`` (JSON has no such numbers); the
         schemas mark the fields where that is expected (``"default": null``).
 
-        :param topic: one of :data:`service.topics.TOPICS`.
+        :param topic: one of :data:`service.drivelog.topics.TOPICS`.
         :param log_time_ns: log (and publish) time [ns], an integer 0 ≤ t < 2⁶⁴.
         :raises LogError: unknown topic, bad time, a value JSON cannot hold,
             a closed writer or a failed disk write.
@@ -142,7 +142,7 @@ class DriveLogWriter:
         """Append ``(topic, log_time_ns, message)`` items in order, as :meth:`write` does each.
 
         A message given as ``bytes`` is written as it is (a raw-frame block of
-        :func:`service.topics.encode_frame_block`, or JSON already encoded).
+        :func:`service.drivelog.topics.encode_frame_block`, or JSON already encoded).
 
         One lock and one pass for the batch, and a chunk may end inside it as
         between :meth:`write` calls. On an error (see :meth:`write`) the items

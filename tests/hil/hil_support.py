@@ -74,7 +74,7 @@ def warm_up(tmp: Path) -> float:
     t0 = time.monotonic()
     if not _WARM:
         from service.cli import main
-        from service.warmup import warm_up as service_warm_up
+        from service.onboard.warmup import warm_up as service_warm_up
 
         service_warm_up()
         t1 = time.monotonic()
@@ -82,12 +82,13 @@ def warm_up(tmp: Path) -> float:
         rc = main(["sim", "--scenario", "j-turn", "--candump", str(log)])
         assert rc == 0, "offline sim of the warm-up failed"
         t2 = time.monotonic()
-        # the whole j-turn through the service's chain: service.warmup.warm_up leaves the model-
-        # based TTR (service.ttr.predict_ttr) uncompiled, and its first use near rollover
+        # the whole j-turn through the service's chain: service.onboard.warmup.warm_up leaves the
+        # model-
+        # based TTR (service.estimation.ttr.predict_ttr) uncompiled, and its first use near rollover
         # would otherwise compile it in the middle of a drive (minutes in the guest)
-        from service.params import load_vehicle
-        from service.replay import replay_results
-        from service.runtime import ServiceConfig
+        from service.chain.replay import replay_results
+        from service.onboard.runtime import ServiceConfig
+        from service.vehicle.params import load_vehicle
 
         frames = [(f.t, f.can_id, f.data, True) for f in read_candump(log)]
         deadline = ServiceConfig().deadline_s

@@ -11,11 +11,11 @@ import numpy as np
 from hil_support import SERVICE_SA, Spawner, read_candump
 from rig import clean_run, health, play, play_for, start_rig, summary_json
 
+from service.chain.replay import is_management, replay_results
 from service.drivelog import DriveLogReader
-from service.params import load_vehicle
-from service.replay import is_management, replay_results
-from service.runtime import ServiceConfig
-from service.topics import record_to_frame
+from service.drivelog.topics import record_to_frame
+from service.onboard.runtime import ServiceConfig
+from service.vehicle.params import load_vehicle
 
 
 def test_canplayer_replay_equals_the_offline_chain(

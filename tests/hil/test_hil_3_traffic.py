@@ -20,7 +20,7 @@ from rig import (
     summary_json,
 )
 
-from service.faults import Fault
+from service.can.faults import Fault
 
 LEVELS_TRACTOR = 0x0CFF102F
 LEVELS_TRAILER = 0x0CFF112F

@@ -11,7 +11,7 @@ from hil_support import IFACE, SERVICE_SA, SLOW, SPEEDUP, Spawner, decode, read_
 from rig import health, play, play_for, start_rig, summary_json
 
 from service.drivelog import DriveLogReader
-from service.topics import record_to_frame
+from service.drivelog.topics import record_to_frame
 
 
 def _ip(*args: str) -> None:
