@@ -21,7 +21,11 @@ from service.estimation.warning import (
 from service.vehicle.params import load_vehicle
 
 DT = 0.01
-IMMEDIATE = WarningConfig(confirm_s=0.0)
+RAW = WarningConfig(warning_ltr=0.7, critical_ltr=0.85, band_hz=0.0, liftoff_cycles=1)
+"""The state machine's rules on the raw LTR (no band, a lift-off counted at once), with
+the thresholds these traces were written for; the band and the lift-off persistence
+have tests of their own."""
+IMMEDIATE = dataclasses.replace(RAW, confirm_s=0.0)
 """The hold, release and hysteresis rules alone: a level raised at its first demanding
 cycle (the entry confirmation has tests of its own)."""
 ROOT = Path(__file__).parent.parent
@@ -76,7 +80,7 @@ def test_minimum_hold_after_a_spike():
 
 
 def test_hold_restarts_after_each_step_down():
-    cfg = WarningConfig(min_hold_s=0.3, release_s=0.0, confirm_s=0.0)  # the hold alone
+    cfg = dataclasses.replace(RAW, min_hold_s=0.3, release_s=0.0, confirm_s=0.0)  # the hold alone
     m = WarningStateMachine(cfg)
     states = run(m, [0.9] + [0.6] * 35 + [0.1] * 100)  # |LTR| 0.1 from t = 0.36 s
     changes = [(round(s.t, 6), s.level) for s in states if s.changed]
@@ -86,7 +90,8 @@ def test_hold_restarts_after_each_step_down():
 
 
 def test_ttr_triggers_warning_and_critical_at_low_ltr():
-    m = WarningStateMachine(WarningConfig(release_s=0.0, confirm_s=0.0))  # steps at the first cycle
+    # steps at the first cycle
+    m = WarningStateMachine(dataclasses.replace(RAW, release_s=0.0, confirm_s=0.0))
     s = m.update(0.0, [0.05, 0.1, 0.2], 1.4, True)
     assert s.level == W and s.ttr == 1.4 and s.axle == 2
     s = m.update(0.01, [0.05, 0.1, 0.2], 0.7, True)
@@ -239,7 +244,7 @@ samples = st.tuples(
 def test_never_steps_down_before_the_hold(segments, hold, with_faults):
     """A level is never left sooner than min_hold_s after its last change (rise or
     step-down), except by a sensor fault; and never below what the inputs demand."""
-    m = WarningStateMachine(WarningConfig(min_hold_s=hold, confirm_s=0.0))
+    m = WarningStateMachine(dataclasses.replace(RAW, min_hold_s=hold, confirm_s=0.0))
     c = m.config
     t, last_change, prev = 0.0, -math.inf, N
     for ltr_axles, ttr, repeat, valid in segments:
@@ -275,14 +280,14 @@ def test_never_steps_down_before_the_hold(segments, hold, with_faults):
 def test_a_demand_shorter_than_the_confirmation_raises_nothing(cycles):
     """One glitched frame moves the estimate for 1-3 cycles: |LTR| 0.95 (Critical) for
     less than confirm_s (0.05 s: five 10 ms cycles of credit) raises no level."""
-    m = WarningStateMachine()
+    m = WarningStateMachine(RAW)
     assert m.config.confirm_s == 0.05
     states = run(m, [0.1] * 10 + [0.95] * cycles + [0.1] * 100)
     assert all(s.level == N for s in states)
 
 
 def test_a_level_is_raised_once_demanded_for_the_confirmation_time():
-    m = WarningStateMachine()
+    m = WarningStateMachine(RAW)
     states = run(m, [0.1] * 10 + [0.95] * 20)
     first = next(k for k, s in enumerate(states) if s.level != N)
     assert first == 10 + 4  # cycles 10..14 each earn the 10 ms since the one before
@@ -292,7 +297,7 @@ def test_a_level_is_raised_once_demanded_for_the_confirmation_time():
 def test_a_higher_demand_counts_for_the_lower_levels_confirmation():
     """Caution demanded for 3 cycles, then Critical for 2: Caution (demanded for 0.05 s,
     part of it as Critical) is confirmed, Critical (0.02 s) is not."""
-    m = WarningStateMachine()
+    m = WarningStateMachine(RAW)
     states = run(m, [0.1] * 10 + [0.6] * 3 + [0.9] * 2 + [0.1] * 60)
     assert [s.level for s in states[10:15]] == [N] * 4 + [C]
     assert max(s.level for s in states) == C
@@ -301,16 +306,16 @@ def test_a_higher_demand_counts_for_the_lower_levels_confirmation():
 def test_a_flickering_demand_is_confirmed_once_it_holds_more_often_than_not():
     """Road ripple on a rising LTR: a demand every other cycle never earns credit; two
     cycles in three do, a cycle's worth every three cycles."""
-    m = WarningStateMachine()
+    m = WarningStateMachine(RAW)
     assert all(s.level == N for s in run(m, [0.1] * 10 + [0.95, 0.1] * 100))
-    m = WarningStateMachine()
+    m = WarningStateMachine(RAW)
     states = run(m, [0.1] * 10 + [0.95, 0.95, 0.1] * 10)
     first = next(k for k, s in enumerate(states) if s.level != N)
     assert states[first].level == X and 10 + 9 <= first <= 10 + 15
 
 
 def test_an_invalid_cycle_restarts_the_confirmation():
-    m = WarningStateMachine()
+    m = WarningStateMachine(RAW)
     valid = [True] * 13 + [False] + [True] * 20
     states = run(m, [0.95] * 34, valid=valid)
     levels = [s.level for s in states]
@@ -321,7 +326,7 @@ def test_an_invalid_cycle_restarts_the_confirmation():
 def test_a_gap_before_a_demand_is_no_credit():
     """Review: a Critical demand at 1.06 s after a cycle at 1.00 s was confirmed at once
     (the gap counted as credit); each cycle earns at most one sensor cycle."""
-    m = WarningStateMachine()
+    m = WarningStateMachine(RAW)
     m.update(1.00, [0.1, 0.1, 0.1], None, True)
     assert m.update(1.06, [0.1, 0.1, 0.95], None, True).level == N
     levels = [m.update(1.06 + 0.01 * k, [0.1, 0.1, 0.95], None, True).level for k in range(1, 6)]

@@ -66,17 +66,21 @@ def render(view: LiveView, bands: WarningConfig, header: str) -> Panel:
         warn.append("  (estimate not valid: warnings suppressed)", style="bold red")
     ltr_table = Table(show_header=True, box=None, pad_edge=False)
     ltr_table.add_column("LTR")
-    ltr_table.add_column("value", justify="right")
+    ltr_table.add_column("raw", justify="right")
+    ltr_table.add_column("band", justify="right")
     ltr_table.add_column(
-        f"|LTR| 0 … 1   bands {bands.caution_ltr:g} / {bands.warning_ltr:g} / "
+        f"|band LTR| 0 … 1   levels {bands.caution_ltr:g} / {bands.warning_ltr:g} / "
         f"{bands.critical_ltr:g}"
     )
     ltrs = result.estimate.ltr_axles if result is not None else [math.nan] * 3
-    for name, value in zip(AXLES, ltrs, strict=True):
-        ltr_table.add_row(name, figure(float(value), "+.3f"), ltr_bar(float(value), bands))
-    if result is not None:
+    band = result.warning.ltr_band if result is not None else (math.nan,) * 3
+    for name, value, decided in zip(AXLES, ltrs, band, strict=True):
+        ltr_table.add_row(
+            name, figure(float(value), "+.3f"), figure(decided, "+.3f"), ltr_bar(decided, bands)
+        )
+    if result is not None:  # the warning decides per axle group: no band for the vehicle
         v = result.estimate.ltr_vehicle
-        ltr_table.add_row("vehicle", figure(float(v), "+.3f"), ltr_bar(float(v), bands))
+        ltr_table.add_row("vehicle", figure(float(v), "+.3f"), "", "")
     loads = Table(show_header=True, box=None, pad_edge=False)
     for name in WHEELS:
         loads.add_column(name, justify="right")

@@ -2,12 +2,21 @@
 
 Inputs each cycle: the signed LTR of each axle group (steer, drive, trailer) [-],
 the time-to-rollover TTR [s] (None: none within the horizon) and the validity of
-the estimate. |LTR| is max_j |LTR_j| over the axle groups that carry load (an
-airborne group, NaN, is skipped); that group is the *critical axle*.
+the estimate.
+
+* The rollover band: the levels are decided on each group's LTR through the band
+  low-pass (:mod:`service.estimation.band`, ``band_hz`` 2 Hz; 0: on the raw LTR),
+  started at rest at the group's first LTR after a reset. |LTR| is max_j |LTR_j|
+  of the filtered groups; that group is the *critical axle*. A lift-off counts
+  only when it persists: a group whose raw |LTR| is 1 (a side unloaded) or that is
+  airborne (NaN in a valid estimate) for ``liftoff_cycles`` (2) cycles in a row has
+  |LTR| 1 whatever its filtered value; an airborne group is otherwise skipped. One
+  cycle of LTR 1 (a dropped frame and a short cycle after it drove an estimate to
+  a zero wheel load) raises nothing.
 
 Level L ∈ {Caution, Warning, Critical} has an LTR threshold λ_L and, for Warning
-and Critical, a TTR threshold τ_L (defaults: λ = 0.5 / 0.7 / 0.85,
-τ = – / 1.5 / 0.75 s).
+and Critical, a TTR threshold τ_L (defaults: λ = 0.5 / 0.65 / 0.80 on the band
+LTR, τ = – / 1.5 / 0.75 s).
 
 * Entry: L is *demanded* when |LTR| ≥ λ_L or TTR ≤ τ_L, and *confirmed* once it has
   earned ``confirm_s`` (0.05 s) of credit: the time it (or a higher level) was
@@ -57,6 +66,7 @@ from numba import njit
 
 from service.config import NONNEG, POSITIVE, Bounds, Rule, check_fields, table_to_dataclass
 from service.errors import ConfigError
+from service.estimation.band import BAND_CYCLE_S, BAND_HZ, BAND_ORDER, band_coefficients, band_step
 from service.vehicle.params import N_GROUPS, Vehicle
 
 AXLE_NONE = 3
@@ -99,6 +109,8 @@ _RULES: dict[str, Rule] = {
     "min_hold_s": NONNEG,
     "release_s": NONNEG,
     "confirm_s": NONNEG,
+    "band_hz": Bounds(0.0, 0.5 / BAND_CYCLE_S, hi_open=True),
+    "liftoff_cycles": POSITIVE,
 }
 """Rules of the ``[warning]`` numbers (:func:`service.vehicle.params.check_fields`); the
 order of the levels and the LTR hysteresis against the Caution level are checked
@@ -118,12 +130,15 @@ class WarningConfig:
     release_s: how long the current level must have been unsupported, without a
     break, before it steps down [s], ≥ 0 (0: at the first unsupported cycle);
     confirm_s: how long a level must have been demanded, without a break, before it
-    is raised [s], ≥ 0 (0: at the first demanding cycle).
+    is raised [s], ≥ 0 (0: at the first demanding cycle); band_hz: corner of the
+    rollover band's low-pass the levels are decided on [Hz], below the cycle's
+    Nyquist frequency (0: on the raw LTR); liftoff_cycles: cycles in a row a group's
+    lift-off must persist to count as |LTR| 1 [-], ≥ 1.
     """
 
     caution_ltr: float = 0.5
-    warning_ltr: float = 0.7
-    critical_ltr: float = 0.85
+    warning_ltr: float = 0.65
+    critical_ltr: float = 0.80
     warning_ttr_s: float = 1.5
     critical_ttr_s: float = 0.75
     ltr_hysteresis: float = 0.05
@@ -131,6 +146,8 @@ class WarningConfig:
     min_hold_s: float = 0.5
     release_s: float = 0.3
     confirm_s: float = 0.05
+    band_hz: float = BAND_HZ
+    liftoff_cycles: int = 2
 
     def __post_init__(self) -> None:
         check_fields(self, "warning.", _RULES)
@@ -266,7 +283,9 @@ class WarningState:
     or None; axle: critical axle group (0 steer, 1 drive, 2 trailer, 3 none);
     sensor_fault: the estimate was invalid, the warning is suppressed; changed:
     the level differs from the last one reported (the previous cycle's, or the level
-    before a reset).
+    before a reset); ltr_band: each axle group's LTR in the rollover band, what the
+    levels were decided on [-] (the raw LTR where the band is off; NaN under a sensor
+    fault).
     """
 
     t: float
@@ -278,6 +297,7 @@ class WarningState:
     axle: int
     sensor_fault: bool
     changed: bool
+    ltr_band: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 
     @property
     def event(self) -> WarningEvent | None:
@@ -287,22 +307,33 @@ class WarningState:
         return WarningEvent(self.t, self.level, self.ltr_critical, self.ttr, self.axle)
 
 
-WS_LEVEL, WS_T_ENTERED, WS_UNSUPPORTED, WS_FAULT = range(4)
-WS_CONFIRM = 4
+WS_LEVEL, WS_T_ENTERED, WS_UNSUPPORTED, WS_FAULT, WS_BAND_ON = range(5)
+WS_CONFIRM = 5
+WS_LIFT = WS_CONFIRM + N_LEVELS
+WS_HELD = WS_LIFT + N_GROUPS
+WS_BAND = WS_HELD + N_GROUPS
 """Fields of the state machine's state (N_WS,) float64: the level (0..3), when it was
 entered [s] (−inf: never), since when it has been unsupported [s] (inf: it is
-supported), the sensor-fault flag (1: the estimate was invalid), then the entry
-confirmation's N_LEVELS entries (:func:`confirmed_level`)."""
-N_WS = WS_CONFIRM + N_LEVELS
+supported), the sensor-fault flag (1: the estimate was invalid), whether the band
+filters have started (0: at rest, they start at the next LTR), then the entry
+confirmation's N_LEVELS entries (:func:`confirmed_level`), each group's cycles in a
+row lifted off (N_GROUPS), its last finite LTR (N_GROUPS), its band filter state (N_GROUPS ×
+BAND_ORDER)
+and its latest band LTR (N_GROUPS, at WS_BAND_LTR)."""
+WS_BAND_LTR = WS_BAND + N_GROUPS * BAND_ORDER
+N_WS = WS_BAND_LTR + N_GROUPS
 WC_LTR, WC_TTR = 0, N_LEVELS
-WC_LTR_HYST, WC_TTR_HYST, WC_MIN_HOLD, WC_RELEASE, WC_CONFIRM = range(
-    2 * N_LEVELS, 2 * N_LEVELS + 5
-)
+(
+    WC_LTR_HYST, WC_TTR_HYST, WC_MIN_HOLD, WC_RELEASE, WC_CONFIRM, WC_BAND_ON, WC_LIFTOFF,
+) = range(2 * N_LEVELS, 2 * N_LEVELS + 7)  # fmt: skip
+WC_BAND_B = 2 * N_LEVELS + 7
+WC_BAND_A = WC_BAND_B + BAND_ORDER + 1
+WC_BAND_ZI = WC_BAND_A + BAND_ORDER + 1
 """Fields of the packed thresholds (N_WC,) float64 (:func:`warning_settings`): the
 entry |LTR| and TTR thresholds of levels 0..3 (:meth:`WarningConfig.ltr_threshold`,
 :meth:`~WarningConfig.ttr_threshold`), then the hystereses, hold, release and
 confirmation times of :class:`WarningConfig`."""
-N_WC = WC_CONFIRM + 1
+N_WC = WC_BAND_ZI + BAND_ORDER
 
 
 def warning_settings(config: WarningConfig) -> np.ndarray:
@@ -316,6 +347,15 @@ def warning_settings(config: WarningConfig) -> np.ndarray:
     out[WC_MIN_HOLD] = config.min_hold_s
     out[WC_RELEASE] = config.release_s
     out[WC_CONFIRM] = config.confirm_s
+    out[WC_LIFTOFF] = config.liftoff_cycles
+    out[WC_BAND_ON] = 1.0 if config.band_hz > 0.0 else 0.0
+    if config.band_hz > 0.0:
+        b, a, zi = band_coefficients(config.band_hz)
+    else:  # unused: the raw LTR is decided on
+        b, a, zi = np.zeros(BAND_ORDER + 1), np.zeros(BAND_ORDER + 1), np.zeros(BAND_ORDER)
+    out[WC_BAND_B : WC_BAND_B + BAND_ORDER + 1] = b
+    out[WC_BAND_A : WC_BAND_A + BAND_ORDER + 1] = a
+    out[WC_BAND_ZI : WC_BAND_ZI + BAND_ORDER] = zi
     return out
 
 
@@ -326,7 +366,37 @@ def warning_reset(ws: np.ndarray) -> None:
     ws[WS_T_ENTERED] = -np.inf
     ws[WS_UNSUPPORTED] = np.inf
     ws[WS_FAULT] = 0.0
+    ws[WS_BAND_ON] = 0.0
+    ws[WS_LIFT : WS_LIFT + N_GROUPS] = 0.0
+    ws[WS_HELD : WS_HELD + N_GROUPS] = np.nan
+    ws[WS_BAND_LTR : WS_BAND_LTR + N_GROUPS] = np.nan
     reset_confirmation(ws[WS_CONFIRM : WS_CONFIRM + N_LEVELS])
+
+
+@njit(cache=True)
+def _band_ltr(ltr: np.ndarray, ws: np.ndarray, wc: np.ndarray) -> None:
+    """Each group's LTR through the band filter (the raw LTR where the band is off) into
+    ws[WS_BAND_LTR:], and its lift-off run into ws[WS_LIFT:]. A group with no finite LTR
+    (airborne) feeds its filter the last finite one (ws[WS_HELD:]), as a receiver holds a
+    value; the filters start at rest at the groups' first LTR after a reset (0 for a
+    group with none yet)."""
+    b = wc[WC_BAND_B : WC_BAND_B + BAND_ORDER + 1]
+    a = wc[WC_BAND_A : WC_BAND_A + BAND_ORDER + 1]
+    for j in range(N_GROUPS):
+        x = ltr[j]
+        finite = np.isfinite(x)
+        ws[WS_LIFT + j] = ws[WS_LIFT + j] + 1.0 if not finite or abs(x) >= 1.0 else 0.0
+        if wc[WC_BAND_ON] == 0.0:
+            ws[WS_BAND_LTR + j] = x
+            continue
+        if finite:
+            ws[WS_HELD + j] = x
+        held = ws[WS_HELD + j] if np.isfinite(ws[WS_HELD + j]) else 0.0
+        z = ws[WS_BAND + j * BAND_ORDER : WS_BAND + (j + 1) * BAND_ORDER]
+        if ws[WS_BAND_ON] == 0.0:
+            z[:] = wc[WC_BAND_ZI : WC_BAND_ZI + BAND_ORDER] * held
+        ws[WS_BAND_LTR + j] = band_step(held, z, b, a)
+    ws[WS_BAND_ON] = 1.0
 
 
 @njit(cache=True)
@@ -359,10 +429,16 @@ def warning_update(
         ws[WS_FAULT] = 1.0
         return AXLE_NONE
     ws[WS_FAULT] = 0.0
+    _band_ltr(ltr, ws, wc)
     axle = 0
     mag = -np.inf
-    for j in range(N_GROUPS):  # an airborne group (NaN) in a valid estimate: |LTR| 1
-        m = abs(ltr[j]) if np.isfinite(ltr[j]) else 1.0
+    for j in range(N_GROUPS):  # a lift-off (|LTR| 1, or airborne) that persists: |LTR| 1
+        if ws[WS_LIFT + j] >= wc[WC_LIFTOFF]:
+            m = 1.0
+        elif np.isfinite(ltr[j]):
+            m = abs(ws[WS_BAND_LTR + j])
+        else:
+            continue  # airborne for less than the persistence: skipped
         if m > mag:  # the first of equal maxima
             mag, axle = m, j
     tt = max(0.0, ttr) if math.isfinite(ttr) else np.inf
@@ -479,6 +555,11 @@ class WarningStateMachine:
             axle=axle,
             sensor_fault=self.sensor_fault,
             changed=level != prev,
+            ltr_band=(
+                (math.nan, math.nan, math.nan)
+                if self.sensor_fault
+                else tuple(float(x) for x in self.state[WS_BAND_LTR : WS_BAND_LTR + N_GROUPS])
+            ),
         )
         event = state.event
         if event is not None and self.on_event is not None:
