@@ -103,6 +103,26 @@ def steady_turn(
     return from_commands(_constant(t, speed_kmh), ay)
 
 
+def swept_turn(
+    duration_s: float,
+    speed_kmh: float,
+    ay_low_g: float,
+    ay_high_g: float,
+    *,
+    period_s: float = 100.0,
+    ramp_s: float = 3.0,
+    start_s: float = 2.0,
+) -> Manoeuvre:
+    """A long steady turn whose a_y sweeps slowly between ay_low_g and ay_high_g [g]:
+    eased in to ay_low_g over ramp_s, then ay_low + (ay_high - ay_low)·(1 - cos)/2 with
+    the given period (a curve tightening and opening; quasi-static, the roll mode is
+    1.7 Hz)."""
+    t = _grid(duration_s)
+    swing = 0.5 * (1.0 - np.cos(2 * math.pi * np.maximum(t - start_s - ramp_s, 0.0) / period_s))
+    ay = G * _smoothstep((t - start_s) / ramp_s) * (ay_low_g + (ay_high_g - ay_low_g) * swing)
+    return from_commands(_constant(t, speed_kmh), ay)
+
+
 def ramp_turn(
     duration_s: float, speed_kmh: float, rate_g_per_s: float, *, start_s: float = 2.0
 ) -> Manoeuvre:

@@ -121,6 +121,7 @@ class Scenario:
     build_fn: Callable[[int, float], tuple[mv.Manoeuvre, Road]]
     payload_kg: float = 0.0
     rolls_over: bool = False
+    family: str = ""
 
     def build(self, seed: int = 0, duration_s: float | None = None) -> ScenarioRun:
         """The scenario for this seed and duration (default: its own) [s]."""
@@ -177,6 +178,23 @@ def _flat_straight(seed: int, d: float) -> tuple[mv.Manoeuvre, Road]:
 
 STEER_TRACK_M = 2.05
 """Track over which the crossfall angle is laid [m] (the steer axle's)."""
+
+HARD_BUT_SAFE = "hard-but-safe"
+"""The family of long hard turns that stay clear of a lift-off (true band |LTR| below
+about 0.8): a warning there is a nuisance (issue 20)."""
+HARD_TURN_S = 300.0
+"""Length of the hard-but-safe turns [s]."""
+HARD_TURNS = (("B", 0.18, 0.22), ("C", 0.18, 0.20))
+"""(road class, a_y low, a_y high [g]) of each hard-but-safe turn at 70 km/h. Class C
+only to 0.20 g: at 0.21-0.22 g its filtered true |LTR| reaches 0.78-0.82 over five
+minutes (seeds 1-5), at 0.20 g 0.72-0.77; class B to 0.22 g stays at 0.63-0.66. On
+class C the raw true LTR touches 1 for a cycle on the worst bumps (a wheel unloaded,
+not a lift-off of the vehicle)."""
+
+
+def _swept(lo: float, hi: float) -> Callable[[float], mv.Manoeuvre]:
+    return lambda d: mv.swept_turn(d, 70.0, lo, hi)
+
 
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
@@ -266,6 +284,17 @@ SCENARIOS: dict[str, Scenario] = {
             20.0,
             _flat_straight,
             payload_kg=3000.0,
+        ),
+        *(
+            Scenario(
+                f"steady-turn-hard-{c.lower()}",
+                f"five minutes at 70 km/h in a turn sweeping {lo:.2f}-{hi:.2f} g (100 s "
+                f"period), class {c} road: hard but safe, must not warn",
+                HARD_TURN_S,
+                on_iso_road(c, _swept(lo, hi)),
+                family=HARD_BUT_SAFE,
+            )
+            for c, lo, hi in HARD_TURNS
         ),
     ]
 }

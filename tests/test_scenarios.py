@@ -5,8 +5,16 @@ import pytest
 
 from service.errors import ScenarioError
 from service.vehicle.model import ltr
+from sim.metrics import band_filter
 from sim.plant import Plant
-from sim.scenarios import MAX_DURATION_S, MIN_DURATION_S, SCENARIOS, get_scenario
+from sim.scenarios import (
+    HARD_BUT_SAFE,
+    HARD_TURN_S,
+    MAX_DURATION_S,
+    MIN_DURATION_S,
+    SCENARIOS,
+    get_scenario,
+)
 
 
 def simulate(vehicle, name, seed=0, duration=None):
@@ -22,8 +30,23 @@ def test_scenario_runs_and_rolls_over_only_when_it_should(vehicle, name):
     axles, _ = ltr(chunk.fn)
     if log.rolled_over:
         assert np.nanmax(np.abs(axles)) == 1.0
-    elif name != "pothole":
+    elif name != "pothole" and get_scenario(name).family != HARD_BUT_SAFE:
         assert np.nanmax(np.abs(axles)) < 0.9
+
+
+@pytest.mark.parametrize("name", [n for n, s in SCENARIOS.items() if s.family == HARD_BUT_SAFE])
+def test_hard_but_safe_turns_are_hard_and_safe(vehicle, name):
+    """Five minutes in a 0.18-0.22 g turn (class C: to 0.20 g): the filtered true |LTR|
+    gets past the 0.6 that a nuisance warning is judged against, stays below 0.8, and
+    the vehicle never rolls; the a_y stays in the stated range once eased in."""
+    for seed in (1, 2):
+        (chunk, log), run = simulate(vehicle, name, seed)
+        assert run.duration_s == HARD_TURN_S and not log.rolled_over
+        axles, _ = ltr(chunk.fn)
+        band = np.nanmax(np.abs(band_filter(axles)), axis=1)
+        assert 0.6 < band.max() < 0.8, (seed, band.max())
+        ay = run.manoeuvre.ay[run.manoeuvre.t > 10.0] / 9.81
+        assert ay.min() > 0.179 and ay.max() < 0.221
 
 
 def test_normal_mix_hour_stays_far_from_rollover(vehicle):
