@@ -33,12 +33,28 @@ Every scenario × every estimator, with sensor noise on, against the plant's tru
   ``fn_nrmse`` (:mod:`sim.floor`); ``floor_ratio``: ``fn_nrmse_max`` over
   ``fn_floor_max`` (None elsewhere).
 
-The robustness table reruns the SMO (and the other estimators) with its parameters
-off — sprung mass ±20 %, CoG height ±15 %, suspension stiffness and damping ±20 %
-(each alone, then both together) —
-while the plant keeps the true values. The level sensors' zero is the ride height
-of the parameter file's load, so a wrong mass shows up as a level offset, as it
-would on a vehicle.
+* ``invalid_fraction``: the share of cycles after ``after_s`` whose estimate is not
+  valid; ``last_invalid_s``: the time of the last invalid cycle from the run's start
+  (None: never; what an estimator needs to settle);
+* warnings judged as a user does, per level (``caution``, ``warning``, ``critical``):
+  ``level_lead_s`` (its first entry before the first |LTR_true| ≥ 0.99),
+  ``level_oracle_band_s`` (the band oracle's at the level's LTR threshold) and
+  ``lead_vs_band_oracle_s`` = the first minus the second (0 ideal, negative = later
+  than the oracle; None without a lift-off or an entry); ``nuisance_entries`` /
+  ``nuisance_per_h``: entries into Warning or above whose episode sees the filtered
+  true worst-group |LTR| stay below 0.6, per hour of the run; ``caution_nuisance_*``
+  the same for Caution or above against 0.4; ``time_in_level_s`` per level; ``hours``
+  (:func:`judge_warnings`).
+
+The robustness table has two kinds of row. Parameter mismatches
+(:data:`MISMATCHES`) rerun the estimators with their parameters off — sprung mass
+±20 %, CoG height ±15 %, suspension stiffness and damping ±20 % (each alone, then both
+together) — while the plant keeps the true values. Load cases (:data:`LOAD_CASES`)
+run the *plant* empty (15 t gross), half, full and 10 % over, each with the CoG height
+its load implies, and at full load with its CoG height ±15 %, while the estimators
+keep the vehicle file's full-load truck (:func:`load_case`). Either way the level
+sensors' zero is the ride height of the estimator's parameter file, so a wrong mass
+shows up as a level offset, as it would on a vehicle.
 """
 
 from __future__ import annotations
@@ -59,9 +75,19 @@ from service.estimation.warning import WarningConfig, WarningLevel
 from service.vehicle.model import ltr
 from service.vehicle.params import Vehicle, load_vehicle
 from sim.floor import FLOOR_SCENARIOS, floor_nrmse, floor_study, training_runs
-from sim.metrics import fn_nrmse_output, fn_rel_sigma, ltr_band, oracle_leads
-from sim.scenarios import SCENARIOS
-from sim.sensed import EstimationData, fn_nrmse, ltr_axle_rmse, ltr_rmse, simulate
+from sim.metrics import (
+    CAUTION_NUISANCE_LTR,
+    NUISANCE_LTR,
+    fn_nrmse_output,
+    fn_rel_sigma,
+    level_lead,
+    ltr_band,
+    nuisance_entries,
+    oracle_leads,
+    true_band_magnitude,
+)
+from sim.scenarios import PAYLOAD_SHARE, SCENARIOS
+from sim.sensed import CYCLE, EstimationData, fn_nrmse, ltr_axle_rmse, ltr_rmse, simulate
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +135,17 @@ class Score:
     floor_ratio: float | None = None
     lead_time_oracle_s: float | None = None
     lead_time_oracle_band_s: float | None = None
+    invalid_fraction: float = 0.0
+    last_invalid_s: float | None = None
+    level_lead_s: dict[str, float | None] = field(default_factory=dict)
+    level_oracle_band_s: dict[str, float | None] = field(default_factory=dict)
+    lead_vs_band_oracle_s: dict[str, float | None] = field(default_factory=dict)
+    nuisance_entries: int = 0
+    nuisance_per_h: float = 0.0
+    caution_nuisance_entries: int = 0
+    caution_nuisance_per_h: float = 0.0
+    time_in_level_s: dict[str, float] = field(default_factory=dict)
+    hours: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
@@ -124,6 +161,7 @@ class _Run:
     levels: np.ndarray
     t: np.ndarray
     cost_us: dict[str, float]
+    valid: np.ndarray
 
 
 def _run_chain(
@@ -143,6 +181,7 @@ def _run_chain(
     lv = np.empty(n)
     levels = np.empty(n, int)
     t = np.empty(n)
+    valid = np.empty(n, bool)
     for k, (m, dt) in enumerate(islice(data.steps(), n)):
         r = pipe.step(m, dt)
         fn[k] = r.estimate.fn
@@ -150,7 +189,71 @@ def _run_chain(
         lv[k] = r.estimate.ltr_vehicle
         levels[k] = int(r.warning.level)
         t[k] = m.t
-    return _Run(fn, la, lv, levels, t, pipe.cost_us())
+        valid[k] = r.estimate.valid
+    return _Run(fn, la, lv, levels, t, pipe.cost_us(), valid)
+
+
+LEVELS = {
+    "caution": WarningLevel.CAUTION,
+    "warning": WarningLevel.WARNING,
+    "critical": WarningLevel.CRITICAL,
+}
+"""The levels judged one by one (JSON keys of the per-level figures)."""
+
+
+def level_thresholds(vehicle: Vehicle) -> dict[str, float]:
+    """Each level's LTR entry threshold in the warning configuration of ``vehicle``:
+    what the band oracle of that level crosses."""
+    cfg = WarningConfig.from_vehicle(vehicle)
+    return {name: float(getattr(cfg, f"{name}_ltr")) for name in LEVELS}
+
+
+@dataclass(frozen=True)
+class Warnings:
+    """The warnings of one run judged as a user does (see :func:`judge_warnings`)."""
+
+    level_lead_s: dict[str, float | None]
+    level_oracle_band_s: dict[str, float | None]
+    lead_vs_band_oracle_s: dict[str, float | None]
+    nuisance_entries: int
+    nuisance_per_h: float
+    caution_nuisance_entries: int
+    caution_nuisance_per_h: float
+    time_in_level_s: dict[str, float]
+    hours: float
+
+
+def judge_warnings(
+    levels: np.ndarray, t: np.ndarray, data: EstimationData, thresholds: dict[str, float]
+) -> Warnings:
+    """Per level (Caution, Warning, Critical): its first entry's lead before the
+    lift-off, the band oracle's lead at the level's threshold and their difference
+    (:func:`sim.metrics.level_lead`: 0 ideal, negative later than the oracle); the
+    nuisance entries into Warning or above (episodes whose filtered true worst-group
+    |LTR| stays below :data:`sim.metrics.NUISANCE_LTR`, 0.6) and, counted apart, into
+    Caution or above (below :data:`sim.metrics.CAUTION_NUISANCE_LTR`, 0.4), each also
+    per hour of the run; the time at each level [s]. With every bar at or below its
+    level's threshold, the band oracle (:func:`sim.metrics.band_levels`) has none."""
+    lead, oracle, versus = {}, {}, {}
+    for name, level in LEVELS.items():
+        lead[name], oracle[name], versus[name] = level_lead(
+            levels, t, data, int(level), thresholds[name], LIFT_LTR
+        )
+    band = true_band_magnitude(data)
+    hours = len(levels) * CYCLE / 3600.0
+    nuisance = nuisance_entries(levels, band, int(WarningLevel.WARNING), NUISANCE_LTR)
+    caution = nuisance_entries(levels, band, int(WarningLevel.CAUTION), CAUTION_NUISANCE_LTR)
+    return Warnings(
+        lead,
+        oracle,
+        versus,
+        nuisance,
+        nuisance / hours if hours > 0 else 0.0,
+        caution,
+        caution / hours if hours > 0 else 0.0,
+        {name: float(np.count_nonzero(levels == int(lv)) * CYCLE) for name, lv in LEVELS.items()},
+        hours,
+    )
 
 
 def _convergence(right: np.ndarray, wrong: np.ndarray, t: np.ndarray, fc: np.ndarray) -> float:
@@ -190,6 +293,10 @@ def score(
         data, WarningConfig.from_vehicle(vehicle).warning_ltr, LIFT_LTR
     )
     entered = int(np.count_nonzero(warned[1:] & ~warned[:-1]) + int(warned[0]))
+    judged = judge_warnings(run.levels, run.t, data, level_thresholds(vehicle))
+    scored = run.t >= run.t[0] + AFTER_S if len(run.t) else run.valid
+    invalid = ~run.valid
+    last_invalid = np.nonzero(invalid)[0]
     false_run = max_true <= FALSE_ALARM_LTR
     conv = None
     if convergence:
@@ -226,6 +333,9 @@ def score(
         floor_ratio=None if floor is None else float(nrmse.max() / floor.max()),
         lead_time_oracle_s=oracle,
         lead_time_oracle_band_s=oracle_band,
+        invalid_fraction=float(invalid[scored].mean()) if scored.any() else 0.0,
+        last_invalid_s=float(run.t[last_invalid[-1]] - run.t[0]) if len(last_invalid) else None,
+        **dataclasses.asdict(judged),
     )
 
 
@@ -316,35 +426,124 @@ def mismatched(
     )
 
 
+EMPTY_GROSS_KG = 15_000.0
+"""Gross mass of the combination with the semitrailer empty [kg] (issue 20: about 15 t;
+a tractor of about 8 t and an empty box semitrailer of about 7 t)."""
+EMPTY_H_CG_M = 1.2
+"""Sprung CoG height of the empty combination [m]: the tractor's 1.175 m of MODEL.md §6's
+reference and an empty trailer's body at about deck height."""
+
+LOAD_CASES: dict[str, dict[str, float]] = {
+    "load empty": {"payload": 0.0},
+    "load half": {"payload": 0.5},
+    "load full": {"payload": 1.0},
+    "load +10%": {"gross": 1.1},
+    "full, h_cg +15%": {"payload": 1.0, "h_cg": 1.15},
+    "full, h_cg -15%": {"payload": 1.0, "h_cg": 0.85},
+}
+"""The load rows of the robustness table: the *plant* at another load (or CoG height),
+the estimator keeping the vehicle file's full-load truck (:func:`load_case`): payload as
+a fraction of the file's (its gross less :data:`EMPTY_GROSS_KG`), or gross as a
+multiple of the file's (+10 %: 44 t for the 40 t file), h_cg a scale on the plant's."""
+
+
+def load_case(
+    v: Vehicle, payload: float | None = None, gross: float | None = None, h_cg: float = 1.0
+) -> Vehicle:
+    """The full-load vehicle file ``v`` carrying another payload: the plant of a load row.
+
+    The file's payload is its gross mass less :data:`EMPTY_GROSS_KG` (25 t for the
+    40 t file); ``payload`` is a fraction of it, or ``gross`` sets the gross mass as a
+    multiple of the file's. A payload change goes onto the axle groups as
+    :data:`sim.scenarios.PAYLOAD_SHARE` splits it (steer 0, drive 0.25 via the
+    kingpin, trailer 0.75: the tractor's own load unchanged) and onto the sprung mass
+    only. CoG height: the payload's own CoG height is fixed, found from the file (its
+    Ms·h_cg less the empty body's at :data:`EMPTY_H_CG_M`: 2.64 m for the 40 t file),
+    and the combined h_cg is the mass-weighted mean of the empty body's and the
+    payload's, then scaled by ``h_cg`` (kept at least 0.1 m above the roll axis). Ix
+    scales with the sprung mass (the file's radius of gyration kept)."""
+    full = v.total_mass_kg - EMPTY_GROSS_KG
+    ms_empty = v.Ms - full
+    if full <= 0.0 or ms_empty <= 0.0:
+        raise ValueError(
+            f"vehicle {v.name!r}: gross {v.total_mass_kg:.0f} kg leaves no payload above "
+            f"the empty {EMPTY_GROSS_KG:.0f} kg"
+        )
+    if (payload is None) == (gross is None):
+        raise ValueError("give one of payload (fraction of the file's) or gross (scale)")
+    load = payload * full if payload is not None else gross * v.total_mass_kg - EMPTY_GROSS_KG
+    h_payload = (v.Ms * v.h_cg - ms_empty * EMPTY_H_CG_M) / full
+    axles = tuple(
+        dataclasses.replace(a, load_kg=a.load_kg + share * (load - full))
+        for a, share in zip(v.axles, PAYLOAD_SHARE, strict=True)
+    )
+    if any(a.sprung_kg <= 0.0 for a in axles):
+        raise ValueError(f"vehicle {v.name!r}: a payload of {load:.0f} kg empties an axle group")
+    ms = ms_empty + load
+    h = (ms_empty * EMPTY_H_CG_M + load * h_payload) / ms * h_cg
+    return dataclasses.replace(v, axles=axles, Ix=v.Ix * ms / v.Ms, h_cg=max(v.h_rc + 0.1, h))
+
+
+ROBUSTNESS_SCENARIOS = ("straight-iso-c", "lane-change", "double-lane-change", "ramp-turn")
+"""The scenarios of the mismatch table."""
+
+
 def robustness(
-    scenarios: Iterable[str] = ("straight-iso-c", "lane-change", "double-lane-change"),
+    scenarios: Iterable[str] = ROBUSTNESS_SCENARIOS,
     estimators: Iterable[str] = ("smo",),
     *,
     seed: int = 1,
     quick: bool = False,
     vehicle: Vehicle | None = None,
+    cases: Iterable[str] | None = None,
 ) -> list[dict[str, Any]]:
-    """The mismatch table: each case × scenario × estimator, plant at the true values
-    (``vehicle``, default the packaged one); per row the worst-wheel Fn NRMSE, the LTR
-    RMSE and the worst axle group's rollover-band error while |LTR| ≥ 0.5 (None where
-    the run never gets there)."""
-    true = vehicle or load_vehicle()
+    """The mismatch table: each case × scenario × estimator; ``vehicle`` (default the
+    packaged one) is the file. :data:`MISMATCHES` rows run the plant at the file's
+    values and give the estimator a copy with its parameters off
+    (:func:`mismatched`); :data:`LOAD_CASES` rows run the plant at another load
+    (:func:`load_case`) and give the estimator the file; either way the level
+    sensors' zero is the estimator's ride height. ``cases``: a subset of the case
+    names (default: all). Per row the worst-wheel Fn NRMSE (over the plant's static
+    loads), the LTR RMSE, the worst axle group's rollover-band error while |LTR| ≥ 0.5
+    (None where the run never gets there), the share of cycles with an invalid
+    estimate after the first second and the time of the last one, and the plant's
+    gross mass and CoG height."""
+    file = vehicle or load_vehicle()
+    known = {**{c: "estimator" for c in MISMATCHES}, **{c: "plant" for c in LOAD_CASES}}
+    chosen = list(known) if cases is None else list(cases)
+    for case in chosen:
+        if case not in known:
+            raise ValueError(f"unknown mismatch case {case!r} (known: {', '.join(known)})")
+    scenarios = tuple(scenarios)
+    estimators = tuple(estimators)
     rows = []
-    for case, scales in MISMATCHES.items():
-        wrong = mismatched(true, **scales)
+    for case in chosen:
+        if known[case] == "estimator":
+            plant, given = file, mismatched(file, **MISMATCHES[case])
+        else:
+            plant, given = load_case(file, **LOAD_CASES[case]), file
         for name in scenarios:
             duration = _duration(name, quick)
-            data = simulate(name, seed, duration, vehicle=true, estimator_vehicle=wrong)
+            log.info("eval: mismatch %s / %s", case, name)
+            data = simulate(name, seed, duration, vehicle=plant, estimator_vehicle=given)
             for est in estimators:
-                s = score(wrong, est, data, convergence=False)
+                s = score(given, est, data, convergence=False)
                 rows.append(
                     {
                         "case": case,
+                        "off": known[case],
                         "name": name,
                         "estimator": est,
+                        "plant_gross_kg": data.actual.total_mass_kg,
+                        "plant_h_cg_m": data.actual.h_cg,
                         "fn_nrmse_max": s.fn_nrmse_max,
                         "ltr_rmse": s.ltr_rmse,
                         "ltr_band_axle_rmse_high_max": _worst(s.ltr_band_axle_rmse_high),
+                        "invalid_fraction": s.invalid_fraction,
+                        "last_invalid_s": s.last_invalid_s,
+                        "max_abs_ltr_true": s.max_abs_ltr_true,
+                        "lead_vs_band_oracle_s": s.lead_vs_band_oracle_s,
+                        "nuisance_entries": s.nuisance_entries,
                     }
                 )
     return rows
@@ -353,7 +552,8 @@ def robustness(
 def summary(rows: list[Score]) -> dict[str, Any]:
     """Per estimator: worst NRMSE (at the sample instant, over σ, at output time),
     worst LTR RMSE (and in the rollover band: vehicle, axle group, axle group at
-    |LTR| ≥ 0.5), worst ratio to the floor, false alarms, median step cost."""
+    |LTR| ≥ 0.5), worst ratio to the floor, false alarms, median step cost, the worst
+    invalid share and the warnings (:func:`_warning_summary`)."""
     out: dict[str, Any] = {}
     for est in sorted({r.estimator for r in rows}):
         mine = [r for r in rows if r.estimator == est]
@@ -372,8 +572,32 @@ def summary(rows: list[Score]) -> dict[str, Any]:
             "false_alarms": sum(r.false_alarms for r in mine),
             "convergence_s_max": max(conv) if conv else None,
             "step_us_median": float(np.median([r.step_us for r in mine])),
+            "invalid_fraction_max": max(r.invalid_fraction for r in mine),
+            **_warning_summary(mine),
         }
     return out
+
+
+def _warning_summary(mine: list[Score]) -> dict[str, Any]:
+    """The warnings over a set of rows: nuisance entries pooled over their hours, the
+    earliest and latest lead against the band oracle per level (None where no row has
+    one), the time at each level."""
+    hours = sum(r.hours for r in mine)
+    nuisance = sum(r.nuisance_entries for r in mine)
+    caution = sum(r.caution_nuisance_entries for r in mine)
+    versus: dict[str, dict[str, float | None]] = {}
+    for name in LEVELS:
+        got = [x for r in mine if (x := r.lead_vs_band_oracle_s.get(name)) is not None]
+        versus[name] = {"min": min(got), "max": max(got)} if got else {"min": None, "max": None}
+    return {
+        "nuisance_entries": nuisance,
+        "nuisance_per_h": nuisance / hours if hours > 0 else 0.0,
+        "caution_nuisance_entries": caution,
+        "caution_nuisance_per_h": caution / hours if hours > 0 else 0.0,
+        "lead_vs_band_oracle_s": versus,
+        "time_in_level_s": {n: sum(r.time_in_level_s.get(n, 0.0) for r in mine) for n in LEVELS},
+        "hours": hours,
+    }
 
 
 def _worst(values: Iterable[float | None]) -> float | None:

@@ -17,7 +17,10 @@ truth (:class:`sim.sensed.EstimationData`), over the cycles after ``after_s``:
 * :func:`oracle_leads`: the lead time a perfect estimate would have under the same
   LTR threshold — the true LTR itself, and the true LTR in the rollover band — the
   yardstick for an estimator's ``lead_time_s`` (a noisier estimate crosses a slowly
-  rising threshold earlier than the truth does).
+  rising threshold earlier than the truth does);
+* warnings judged as a user does: :func:`level_lead` (a level's lead against the band
+  oracle's at its threshold), :func:`nuisance_entries` (warning episodes the truth gives
+  no cause for), :func:`band_levels` (the band oracle's own levels).
 
 Cycles where the truth has no value (a group airborne has no LTR; the output
 time past the run's end) are left out of the figure they would enter.
@@ -153,3 +156,82 @@ def oracle_leads(
         else:
             leads.append(float(t[lifted[0]] - t[crossed[0]]))
     return leads[0], leads[1]
+
+
+NUISANCE_LTR = 0.6
+"""A Warning (or Critical) episode during which the filtered true |LTR| stays below
+this is a nuisance [-] (issue 20: the hard-but-safe drives must not warn)."""
+CAUTION_NUISANCE_LTR = 0.4
+"""The same for a Caution (or higher) episode [-]: the Caution threshold (0.5) less the
+0.1 that :data:`NUISANCE_LTR` leaves below the Warning threshold (0.7). Not 0.6: a
+Caution while the truth is at 0.5-0.6 is what Caution means (judged against 0.6, the
+band oracle itself has 3 "nuisance" Cautions on the ramp turn, entering at 0.5 and
+leaving before 0.6)."""
+
+
+def true_band_magnitude(data: EstimationData) -> np.ndarray:
+    """The worst axle group's true |LTR| through :func:`band_filter`, per cycle (n,) [-]
+    (the series the band oracle reads)."""
+    true_axles, _ = ltr(data.truth.fn)
+    with np.errstate(invalid="ignore"):
+        return np.nanmax(np.abs(band_filter(true_axles)), axis=1)
+
+
+def band_levels(data: EstimationData, thresholds: list[float]) -> np.ndarray:
+    """The levels a perfect estimate in the rollover band would show: per cycle the
+    number of ``thresholds`` (increasing, one per level above None) that the filtered
+    true worst-group |LTR| has reached (n,) int; no hysteresis or hold, so each level's
+    first entry is the band oracle's crossing of its threshold."""
+    mag = true_band_magnitude(data)
+    return np.sum(mag[:, None] >= np.asarray(thresholds)[None, :], axis=1)
+
+
+def entries(levels: np.ndarray, at_least: int) -> np.ndarray:
+    """Indices of the cycles at which ``levels`` (n,) enters ``at_least`` or above from
+    below (the first cycle counts when it starts there)."""
+    on = np.asarray(levels) >= at_least
+    return np.nonzero(on & ~np.concatenate([[False], on[:-1]]))[0]
+
+
+def nuisance_entries(
+    levels: np.ndarray, true_band: np.ndarray, at_least: int, below: float = NUISANCE_LTR
+) -> int:
+    """Entries into ``at_least`` or above whose episode (from the entry to the first
+    cycle back below it, or the run's end) sees the filtered true worst-group |LTR|
+    (``true_band`` (n,)) stay below ``below``: a warning a driver finds no cause for.
+    An episode whose truth is undefined throughout (every group airborne) is not one."""
+    on = np.asarray(levels) >= at_least
+    count = 0
+    for k in entries(levels, at_least):
+        off = np.nonzero(~on[k:])[0]
+        end = k + int(off[0]) if len(off) else len(on)
+        seen = true_band[k:end]
+        seen = seen[np.isfinite(seen)]
+        if len(seen) and float(seen.max()) < below:
+            count += 1
+    return count
+
+
+def level_lead(
+    levels: np.ndarray,
+    t: np.ndarray,
+    data: EstimationData,
+    level: int,
+    threshold: float,
+    lift_ltr: float,
+) -> tuple[float | None, float | None, float | None]:
+    """(lead, band oracle's lead, lead − oracle's) [s] of ``level``: the lead is the time
+    from the first cycle at ``level`` or above (``levels`` (n,) at times ``t``) to the
+    first true |LTR| ≥ ``lift_ltr``; the oracle's is :func:`oracle_leads`'s band variant
+    at ``threshold``, the level's LTR threshold. The difference is 0 for an estimate
+    that decides exactly as the filtered truth, negative when later than it. None
+    where the run has no lift-off, or the level or the oracle is never reached."""
+    _, oracle = oracle_leads(data, threshold, lift_ltr)
+    true_axles, _ = ltr(data.truth.fn)
+    with np.errstate(invalid="ignore"):
+        lifted = np.nonzero(np.nanmax(np.abs(true_axles), axis=1) >= lift_ltr)[0]
+    reached = np.nonzero(np.asarray(levels) >= level)[0]
+    if not len(lifted) or not len(reached):
+        return None, oracle, None
+    lead = float(data.truth.t[lifted[0]] - t[reached[0]])
+    return lead, oracle, None if oracle is None else lead - oracle

@@ -11,8 +11,27 @@ import pytest
 from service.chain.pipeline import RolloverPipeline
 from service.estimation.estimator import ESTIMATORS, make_estimator
 from service.estimation.warning import WarningLevel
-from sim.evaluation import AFTER_S, _convergence, mismatched, robustness, score
-from sim.sensed import run_estimator, simulate
+from sim.evaluation import (
+    AFTER_S,
+    EMPTY_GROSS_KG,
+    EMPTY_H_CG_M,
+    LEVELS,
+    LOAD_CASES,
+    MISMATCHES,
+    ROBUSTNESS_SCENARIOS,
+    _convergence,
+    _run_chain,
+    judge_warnings,
+    level_thresholds,
+    load_case,
+    mismatched,
+    robustness,
+    score,
+    summary,
+)
+from sim.metrics import band_levels, entries, nuisance_entries, true_band_magnitude
+from sim.scenarios import PAYLOAD_SHARE
+from sim.sensed import CYCLE, run_estimator, simulate
 
 
 @pytest.fixture(scope="module")
@@ -178,11 +197,13 @@ def test_eval_runs_the_vehicle_file_it_is_given(tmp_path):
     model, _ = worst("--no-robustness")
     noise_aware, robust = worst("--vehicle", str(aware))
     assert noise_aware < 0.7 * model, (noise_aware, model)
-    assert len(robust) == 30 and all("ltr_band_axle_rmse_high_max" in r for r in robust)
+    cases = len(MISMATCHES) + len(LOAD_CASES)
+    assert len(robust) == cases * len(ROBUSTNESS_SCENARIOS)
+    assert all("ltr_band_axle_rmse_high_max" in r and "invalid_fraction" in r for r in robust)
     assert any(r["ltr_band_axle_rmse_high_max"] is not None for r in robust)
     # the mismatch table's true vehicle is the file's too: its rows are not the default's
-    default = robustness(scenarios=("lane-change",), quick=True)
-    aware_rows = [r for r in robust if r["name"] == "lane-change"]
+    default = robustness(scenarios=("lane-change",), quick=True, cases=MISMATCHES)
+    aware_rows = [r for r in robust if r["name"] == "lane-change" and r["case"] in MISMATCHES]
     assert [r["case"] for r in aware_rows] == [r["case"] for r in default]
     better = [
         a["fn_nrmse_max"] < d["fn_nrmse_max"] for a, d in zip(aware_rows, default, strict=True)
@@ -249,3 +270,154 @@ def test_the_oracle_lead_is_a_perfect_estimate_under_the_same_threshold(vehicle,
     assert oracle_leads(simulate("lane-change", seed=1, duration_s=5.0), 0.7, 0.99) == (None, None)
     row = score(vehicle, "naive", j_turn, convergence=False)
     assert (row.lead_time_oracle_s, row.lead_time_oracle_band_s) == (raw, band)
+
+
+def test_load_cases_are_the_stated_plants(vehicle):
+    """The load rows' plants: empty at EMPTY_GROSS_KG with about a third of the file's
+    sprung mass, full = the file, +10 % = 1.1 x its gross; the payload split as
+    PAYLOAD_SHARE says (steer unchanged); the CoG height the mass-weighted mean of the
+    empty body's and a payload whose own CoG height is the same in every case."""
+    plants = {case: load_case(vehicle, **kw) for case, kw in LOAD_CASES.items()}
+    empty, full = plants["load empty"], plants["load full"]
+    assert empty.total_mass_kg == pytest.approx(EMPTY_GROSS_KG)
+    assert 0.25 < empty.Ms / vehicle.Ms < 0.4
+    assert empty.h_cg == pytest.approx(EMPTY_H_CG_M)
+    assert (full.axles, full.h_cg, full.Ix) == (vehicle.axles, vehicle.h_cg, vehicle.Ix)
+    assert plants["load +10%"].total_mass_kg == pytest.approx(1.1 * vehicle.total_mass_kg)
+    ms_empty = empty.Ms
+    own = set()
+    for case in ("load half", "load full", "load +10%"):
+        p = plants[case]
+        payload = p.total_mass_kg - EMPTY_GROSS_KG
+        assert p.Ms == pytest.approx(ms_empty + payload)
+        own.add(round((p.Ms * p.h_cg - ms_empty * EMPTY_H_CG_M) / payload, 9))
+        for a, a0, share in zip(p.axles, vehicle.axles, PAYLOAD_SHARE, strict=True):
+            gone = vehicle.total_mass_kg - p.total_mass_kg
+            assert a.load_kg == pytest.approx(a0.load_kg - share * gone)
+            assert a.mu_kg == a0.mu_kg and a.ks == a0.ks
+        assert p.Ix / p.Ms == pytest.approx(vehicle.Ix / vehicle.Ms)
+    assert len(own) == 1 and EMPTY_H_CG_M < own.pop() < 4.0
+    assert plants["load half"].h_cg < full.h_cg < plants["load +10%"].h_cg
+    assert plants["full, h_cg +15%"].h_cg == pytest.approx(1.15 * vehicle.h_cg)
+    assert plants["full, h_cg -15%"].h_cg == pytest.approx(0.85 * vehicle.h_cg)
+    assert plants["full, h_cg +15%"].Ms == vehicle.Ms
+    with pytest.raises(ValueError, match="one of payload"):
+        load_case(vehicle)
+
+
+def test_a_load_row_runs_the_plant_loaded_and_the_sensors_zeroed_on_the_file(vehicle):
+    """A load row: the plant carries the case's load (its static wheel loads sum to the
+    gross weight), the estimator the file, the level sensors read from the file's ride
+    height (the empty trailer group stands higher by its lost load over its springs)."""
+    plant = load_case(vehicle, **LOAD_CASES["load empty"])
+    data = simulate("crossfall", seed=1, duration_s=3.0, vehicle=plant, estimator_vehicle=vehicle)
+    assert data.actual.total_mass_kg == pytest.approx(EMPTY_GROSS_KG)
+    assert data.fc.sum() == pytest.approx(EMPTY_GROSS_KG * vehicle.g, rel=1e-9)
+    level = np.nanmean([m.q[:6] for m in data.measurements[150:]], axis=0)
+    for j, (a, a0) in enumerate(zip(plant.axles, vehicle.axles, strict=True)):
+        rise = (a0.sprung_kg - a.sprung_kg) * vehicle.g / (2 * a0.ks)
+        np.testing.assert_allclose(level[2 * j : 2 * j + 2], rise, atol=2e-3)
+    assert level[4] > 0.1  # the trailer group: 18.75 t off 0.75 MN/m springs per side
+    row = robustness(("j-turn",), ("naive",), quick=True, cases=["load empty"])
+    assert len(row) == 1 and row[0]["plant_gross_kg"] == pytest.approx(EMPTY_GROSS_KG)
+    assert 0.0 <= row[0]["invalid_fraction"] <= 1.0
+
+
+def test_nuisance_entries_on_a_known_level_sequence():
+    """Entries into Warning (2) or above, each judged over its whole episode: the
+    first two episodes see the truth stay below 0.6 (nuisances), the third reaches 0.6
+    while it lasts (a warning with cause, though it began below), a step from Warning
+    to Critical is not a new entry; Caution (1) or above counted with the same rule."""
+    levels = np.array([0, 2, 2, 0, 1, 3, 3, 1, 0, 2, 2, 2, 0, 1, 0])
+    truth = np.array([0, 5, 5, 5, 5, 5, 5, 5, 0, 5, 6, 5, 0, 5, 0]) / 10.0
+    assert entries(levels, 2).tolist() == [1, 5, 9]
+    assert entries(levels, 1).tolist() == [1, 4, 9, 13]
+    assert nuisance_entries(levels, truth, 2) == 2
+    assert nuisance_entries(levels, truth, 1) == 3  # [1, 4..7, 13]; 9..11 reaches 0.6
+    assert nuisance_entries(levels, truth, 3) == 1
+    assert nuisance_entries(np.full(5, 2), np.full(5, np.nan), 2) == 0
+    assert nuisance_entries(np.array([2, 2, 0]), np.zeros(3), 2) == 1  # starts warned
+
+
+def test_the_band_oracle_judged_as_an_estimate_has_zero_lead_against_itself(vehicle):
+    """Levels that follow the filtered truth exactly (the band oracle) have
+    lead_vs_band_oracle_s 0 at every level the ramp turn reaches, no nuisance, and
+    shifted 0.2 s later, -0.2 s; the per-hour figures are the counts over the run's
+    hours."""
+    data = simulate("ramp-turn", seed=1)
+    thresholds = level_thresholds(vehicle)
+    oracle = band_levels(data, [thresholds[n] for n in LEVELS])
+    t = data.truth.t
+    judged = judge_warnings(oracle, t, data, thresholds)
+    assert judged.lead_vs_band_oracle_s == {n: 0.0 for n in LEVELS}
+    assert all(judged.level_lead_s[n] == judged.level_oracle_band_s[n] for n in LEVELS)
+    assert judged.level_lead_s["caution"] > judged.level_lead_s["critical"] > 0
+    assert judged.nuisance_entries == judged.caution_nuisance_entries == 0
+    late = np.concatenate([np.zeros(20, int), oracle[:-20]])
+    versus = judge_warnings(late, t, data, thresholds).lead_vs_band_oracle_s
+    for n in LEVELS:
+        assert versus[n] == pytest.approx(-20 * CYCLE, abs=1e-9)
+    assert judged.hours == pytest.approx(len(t) * CYCLE / 3600)
+    spent = judged.time_in_level_s
+    assert sum(spent.values()) == pytest.approx(np.count_nonzero(oracle) * CYCLE)
+    band = true_band_magnitude(data)
+    assert spent["critical"] == pytest.approx(
+        np.count_nonzero(band >= thresholds["critical"]) * CYCLE
+    )
+
+
+def test_score_rows_and_summary_carry_the_warnings_and_the_invalid_share(vehicle, j_turn):
+    """eval's rows: per level the lead, the oracle's and their difference (consistent
+    with each other), nuisance per hour, time in level, the invalid share after the
+    first second; the summary pools the nuisances over the hours and spans the leads."""
+
+    class FailsOnce:
+        name = "fails-once"
+
+        def __init__(self):
+            self.inner = RolloverPipeline(vehicle, "naive").estimator
+            self.calls = 0
+
+        def reset(self, x0=None):
+            self.inner.reset(x0)
+
+        def step(self, m, dt):
+            self.calls += 1
+            if self.calls == 201:
+                from service.errors import EstimationError
+
+                raise EstimationError("non-finite state")
+            return self.inner.step(m, dt)
+
+    s = score(vehicle, FailsOnce(), j_turn, convergence=False)
+    run = _run_chain(vehicle, FailsOnce(), j_turn)
+    after = run.t >= run.t[0] + AFTER_S
+    bad = ~run.valid[after]
+    assert 1 <= bad.sum() < 20 and not run.valid[200]  # the failed cycle, then the restart
+    assert s.invalid_fraction == pytest.approx(bad.mean())
+    assert 2.0 <= s.last_invalid_s < 2.2
+    row = score(vehicle, "naive", j_turn, convergence=False)
+    assert row.invalid_fraction == 0.0
+    assert set(row.lead_vs_band_oracle_s) == set(LEVELS) == set(row.time_in_level_s)
+    for n in LEVELS:
+        lead, oracle, versus = (
+            row.level_lead_s[n],
+            row.level_oracle_band_s[n],
+            row.lead_vs_band_oracle_s[n],
+        )
+        assert versus is None or versus == pytest.approx(lead - oracle)
+    assert row.level_lead_s["warning"] == pytest.approx(row.lead_time_s)
+    assert row.nuisance_per_h == pytest.approx(row.nuisance_entries / row.hours)
+    out = row.to_json()
+    for key in (
+        "lead_vs_band_oracle_s",
+        "nuisance_per_h",
+        "caution_nuisance_per_h",
+        "time_in_level_s",
+        "invalid_fraction",
+    ):
+        assert key in out
+    pooled = summary([row])["naive"]
+    assert pooled["nuisance_per_h"] == pytest.approx(row.nuisance_per_h)
+    span = pooled["lead_vs_band_oracle_s"]["warning"]
+    assert span["min"] == span["max"] == row.lead_vs_band_oracle_s["warning"]

@@ -97,17 +97,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if not args.json:
         _print_rows(rows)
         _print_read_against_floor(rows)
+        _print_warnings(rows)
         if robust:
             print(
-                f"\n{'mismatch':12s} {'scenario':20s} {'est':6s} {'Fn NRMSE max':>12s} "
-                f"{'LTR RMSE':>9s} {'band |LTR|>=.5':>14s}"
+                f"\n{'mismatch':16s} {'scenario':20s} {'est':6s} {'Fn NRMSE max':>12s} "
+                f"{'LTR RMSE':>9s} {'band |LTR|>=.5':>14s} {'invalid':>8s}"
             )
             for r in robust:
                 high = r["ltr_band_axle_rmse_high_max"]
                 print(
-                    f"{r['case']:12s} {r['name']:20s} {r['estimator']:6s} "
+                    f"{r['case']:16s} {r['name']:20s} {r['estimator']:6s} "
                     f"{100 * r['fn_nrmse_max']:11.2f}% {r['ltr_rmse']:9.4f} "
-                    f"{'-' if high is None else f'{high:.4f}':>14s}"
+                    f"{'-' if high is None else f'{high:.4f}':>14s} "
+                    f"{100 * r['invalid_fraction']:7.2f}%"
                 )
         if floors:
             print(f"\n{'floor study':20s} {'taps':>4s} {'regressors':26s} {'Fn NRMSE max':>12s}")
@@ -145,6 +147,26 @@ def _print_rows(rows: list[Any]) -> None:
             f"{r.ltr_rmse:9.4f} {conv:>7s} {lead:>7s} {oracle:>13s} {r.false_alarms:5d} "
             f"{r.max_abs_ltr_true:8.3f} {r.step_us:8.1f}"
         )
+
+
+def _print_warnings(rows: list[Any]) -> None:
+    """The warnings as a user judges them: per level the lead against the band oracle
+    (0 ideal, negative later), the nuisance entries per hour (Warning or above;
+    Caution or above apart) and the time at each level."""
+    print(
+        f"\n{'scenario':20s} {'est':6s} {'vs oracle C/W/Cr s':>20s} {'nuis/h':>7s} "
+        f"{'caut/h':>7s} {'time C/W/Cr s':>20s}"
+    )
+    for r in rows:
+        versus = "/".join(_ratio(r.lead_vs_band_oracle_s.get(n), 2) for n in _LEVELS)
+        time_in = "/".join(f"{r.time_in_level_s.get(n, 0.0):.1f}" for n in _LEVELS)
+        print(
+            f"{r.name:20s} {r.estimator:6s} {versus:>20s} {r.nuisance_per_h:7.1f} "
+            f"{r.caution_nuisance_per_h:7.1f} {time_in:>20s}"
+        )
+
+
+_LEVELS = ("caution", "warning", "critical")
 
 
 def _percent(x: float | None) -> str:
