@@ -307,7 +307,10 @@ def eval_section(env: Envelope) -> list[str]:
     lines += _floor_table(names, ests, cell)
     lines += _summary_table(out["summary"])
     lines += _cost_table(names, ests, cell, label)
-    lines += _robustness_table(out.get("robustness") or [])
+    lines += _warnings_table(names, ests, cell)
+    robust = out.get("robustness") or []
+    lines += _robustness_table([r for r in robust if r.get("off", "estimator") == "estimator"])
+    lines += _load_table([r for r in robust if r.get("off") == "plant"])
     lines += _rates_table(out.get("sensor_rates") or [])
     lines += _floor_study_table(out.get("floor_study") or [])
     return lines
@@ -385,7 +388,12 @@ def _summary_table(summary: dict[str, dict[str, Any]]) -> list[str]:
         ("false alarms", "false_alarms", lambda x: str(x)),
         ("slowest convergence [s]", "convergence_s_max", lambda x: num(x, 2)),
         ("median step [µs]", "step_us_median", lambda x: num(x, 1)),
+        ("worst invalid share", "invalid_fraction_max", pct),
+        ("nuisance Warning+ entries per hour", "nuisance_per_h", lambda x: num(x, 1)),
+        ("nuisance Caution+ entries per hour", "caution_nuisance_per_h", lambda x: num(x, 1)),
     ]
+    # figures an older output does not have are left out, not shown empty
+    figures = [f for f in figures if any(f[1] in summary[e] for e in ests)]
     return [
         "### Summary per estimator (over every scenario above)",
         "",
@@ -421,6 +429,107 @@ def _cost_table(
     ]
 
 
+LEVELS = ("caution", "warning", "critical")
+
+
+def _warnings_table(
+    names: list[str], ests: list[str], cell: dict[tuple[str, str], Row]
+) -> list[str]:
+    """The warnings as a user judges them (outputs that have the figures)."""
+    if not any("lead_vs_band_oracle_s" in r for r in cell.values()):
+        return []
+
+    def levels(r: Row, key: str, places: int) -> str:
+        got = r.get(key) or {}
+        return " / ".join(num(got.get(n), places) for n in LEVELS)
+
+    rows = [
+        [
+            n,
+            ESTIMATOR_NAMES.get(e, e),
+            levels(r, "lead_vs_band_oracle_s", 2),
+            f"{num(r.get('nuisance_per_h'), 1)} ({r.get('nuisance_entries', '–')})",
+            f"{num(r.get('caution_nuisance_per_h'), 1)} ({r.get('caution_nuisance_entries', '–')})",
+            levels(r, "time_in_level_s", 1),
+        ]
+        for n in names
+        for e in ests
+        if (r := cell.get((n, e))) is not None
+    ]
+    return [
+        "### Warnings as a user judges them",
+        "",
+        "**vs band oracle**: each level's first entry before the lift-off less the band",
+        "oracle's (the filtered true LTR crossing the level's threshold): 0 ideal,",
+        "negative = later. **nuisance**: entries into Warning or above while the filtered",
+        "true |LTR| stays below 0.6 through the episode, per hour (count); **Caution**:",
+        "the same into Caution or above, below 0.4. **time**: seconds at each level.",
+        "",
+        *table(
+            [
+                "scenario",
+                "estimator",
+                "vs band oracle C / W / Cr [s]",
+                "nuisance /h",
+                "Caution nuisance /h",
+                "time C / W / Cr [s]",
+            ],
+            rows,
+        ),
+        "",
+    ]
+
+
+def _load_table(rows: list[Row]) -> list[str]:
+    """The load rows of the mismatch table: the plant loaded otherwise."""
+    if not rows:
+        return []
+    names: list[str] = list(dict.fromkeys(r["name"] for r in rows))
+    keys: list[tuple[str, str]] = list(dict.fromkeys((r["case"], r["estimator"]) for r in rows))
+    cell = {(r["case"], r["estimator"], r["name"]): r for r in rows}
+
+    def line(case: str, est: str) -> list[str]:
+        mine = [cell[case, est, n] for n in names if (case, est, n) in cell]
+        first = mine[0]
+        return [
+            case,
+            f"{first['plant_gross_kg'] / 1000:.1f} t, {first['plant_h_cg_m']:.2f} m",
+            ESTIMATOR_NAMES.get(est, est),
+            " / ".join(
+                pct(_finite(cell[case, est, n]["fn_nrmse_max"]), 1)
+                if (case, est, n) in cell
+                else "–"
+                for n in names
+            ),
+            num(worst(_finite(r["ltr_rmse"]) for r in mine)),
+            num(worst(r.get("ltr_band_axle_rmse_high_max") for r in mine)),
+            " / ".join(pct(r.get("invalid_fraction"), 1) for r in mine),
+        ]
+
+    return [
+        "### Load cases (the plant loaded otherwise, the estimator the file's full-load truck)",
+        "",
+        *table(
+            [
+                "plant",
+                "gross, h_cg",
+                "estimator",
+                "Fn NRMSE: " + " / ".join(names),
+                "worst LTR RMSE",
+                "worst axle band while |LTR| ≥ 0.5",
+                "invalid share: " + " / ".join(names),
+            ],
+            (line(c, e) for c, e in keys),
+        ),
+        "",
+    ]
+
+
+def _finite(x: float | None) -> float | None:
+    """A figure, None when NaN (a run whose estimate went invalid has no NRMSE)."""
+    return None if x is None or x != x else x
+
+
 def _robustness_table(rows: list[Row]) -> list[str]:
     if not rows:
         return []
@@ -439,8 +548,9 @@ def _robustness_table(rows: list[Row]) -> list[str]:
             ),
             num(worst(r["ltr_rmse"] for r in mine)),
             num(worst(r.get("ltr_band_axle_rmse_high_max") for r in mine)),
-        ]
+        ] + ([pct(worst(r.get("invalid_fraction") for r in mine), 1)] if invalid else [])
 
+    invalid = any("invalid_fraction" in r for r in rows)
     return [
         "### Parameter mismatch (the estimator's parameters off, the plant true)",
         "",
@@ -451,6 +561,7 @@ def _robustness_table(rows: list[Row]) -> list[str]:
                 "Fn NRMSE: " + " / ".join(names),
                 "worst LTR RMSE",
                 "worst axle band while |LTR| ≥ 0.5",
+                *(["worst invalid share"] if invalid else []),
             ],
             (line(c, e) for c, e in keys),
         ),
