@@ -136,25 +136,47 @@ def ltr_band(est: LoadSeries, data: EstimationData, after_s: float = 1.0) -> Ltr
     )
 
 
+def lift_off(data: EstimationData, lift_ltr: float, hold: int = 1) -> int | None:
+    """The first cycle from which the true max |LTR| of the axle groups stays at or above
+    ``lift_ltr`` for ``hold`` cycles in a row (None: never)."""
+    true_axles, _ = ltr(data.truth.fn)
+    with np.errstate(invalid="ignore"):
+        up = np.nanmax(np.abs(true_axles), axis=1) >= lift_ltr
+    if hold > 1 and len(up) >= hold:
+        run = np.lib.stride_tricks.sliding_window_view(up, hold).all(axis=1)
+        up = np.concatenate([run, np.zeros(hold - 1, bool)])
+    elif hold > 1:
+        up = np.zeros(len(up), bool)
+    hits = np.nonzero(up)[0]
+    return int(hits[0]) if len(hits) else None
+
+
+LIFT_HOLD_CYCLES = 2
+"""The per-level leads count a lift-off only when the true |LTR| stays at 1 for this
+many cycles (issue 20's rule for the warning: a one-cycle unload of a wheel on a bump
+of a class C road is not the lift-off a lead is measured to)."""
+
+
 def oracle_leads(
-    data: EstimationData, threshold: float, lift_ltr: float
+    data: EstimationData, threshold: float, lift_ltr: float, hold: int = 1
 ) -> tuple[float | None, float | None]:
     """The time [s] from the first cycle at which the true max |LTR| of the axle groups
     reaches ``threshold`` (the Warning level's LTR threshold) to the first at which it
     reaches ``lift_ltr`` (the lift-off), for the true LTR and for the true LTR through
     :func:`band_filter` (negative when the filtered truth gets there only after the
     lift-off, as on a j-turn's fast rise); None where the run has no lift-off or the
-    series never crosses."""
+    series never crosses. ``hold``: the lift-off must last this many cycles
+    (:func:`lift_off`)."""
     true_axles, _ = ltr(data.truth.fn)
     t = data.truth.t
-    lifted = np.nonzero(np.nanmax(np.abs(true_axles), axis=1) >= lift_ltr)[0]
+    lifted = lift_off(data, lift_ltr, hold)
     leads: list[float | None] = []
     for series in (true_axles, band_filter(true_axles)):
         crossed = np.nonzero(np.nanmax(np.abs(series), axis=1) >= threshold)[0]
-        if not len(lifted) or not len(crossed):
+        if lifted is None or not len(crossed):
             leads.append(None)
         else:
-            leads.append(float(t[lifted[0]] - t[crossed[0]]))
+            leads.append(float(t[lifted] - t[crossed[0]]))
     return leads[0], leads[1]
 
 
@@ -222,16 +244,15 @@ def level_lead(
 ) -> tuple[float | None, float | None, float | None]:
     """(lead, band oracle's lead, lead − oracle's) [s] of ``level``: the lead is the time
     from the first cycle at ``level`` or above (``levels`` (n,) at times ``t``) to the
-    first true |LTR| ≥ ``lift_ltr``; the oracle's is :func:`oracle_leads`'s band variant
-    at ``threshold``, the level's LTR threshold. The difference is 0 for an estimate
-    that decides exactly as the filtered truth, negative when later than it. None
-    where the run has no lift-off, or the level or the oracle is never reached."""
-    _, oracle = oracle_leads(data, threshold, lift_ltr)
-    true_axles, _ = ltr(data.truth.fn)
-    with np.errstate(invalid="ignore"):
-        lifted = np.nonzero(np.nanmax(np.abs(true_axles), axis=1) >= lift_ltr)[0]
+    lift-off, the first true |LTR| ≥ ``lift_ltr`` held :data:`LIFT_HOLD_CYCLES`; the
+    oracle's is :func:`oracle_leads`'s band variant at ``threshold``, the level's LTR
+    threshold, to the same lift-off. The difference is 0 for an estimate that decides
+    exactly as the filtered truth, negative when later than it. None where the run has
+    no lift-off, or the level or the oracle is never reached."""
+    _, oracle = oracle_leads(data, threshold, lift_ltr, LIFT_HOLD_CYCLES)
+    lifted = lift_off(data, lift_ltr, LIFT_HOLD_CYCLES)
     reached = np.nonzero(np.asarray(levels) >= level)[0]
-    if not len(lifted) or not len(reached):
+    if lifted is None or not len(reached):
         return None, oracle, None
-    lead = float(data.truth.t[lifted[0]] - t[reached[0]])
+    lead = float(data.truth.t[lifted] - t[reached[0]])
     return lead, oracle, None if oracle is None else lead - oracle

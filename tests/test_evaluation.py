@@ -421,3 +421,22 @@ def test_score_rows_and_summary_carry_the_warnings_and_the_invalid_share(vehicle
     assert pooled["nuisance_per_h"] == pytest.approx(row.nuisance_per_h)
     span = pooled["lead_vs_band_oracle_s"]["warning"]
     assert span["min"] == span["max"] == row.lead_vs_band_oracle_s["warning"]
+
+
+def test_a_one_cycle_unload_is_no_lift_off_for_the_level_leads(j_turn):
+    """The per-level leads count a lift-off held two cycles: a wheel unloaded for one
+    cycle on a bump (true |LTR| 1 once) moves the raw first-crossing but not it."""
+    import dataclasses
+
+    from sim.metrics import LIFT_HOLD_CYCLES, lift_off
+
+    real = lift_off(j_turn, 0.99)
+    assert real is not None and lift_off(j_turn, 0.99, LIFT_HOLD_CYCLES) == real
+    fn = j_turn.truth.fn.copy()
+    fn[50, 0] = 0.0  # the steer axle's left wheel off the ground for one cycle
+    bumped = dataclasses.replace(j_turn, truth=dataclasses.replace(j_turn.truth, fn=fn))
+    assert lift_off(bumped, 0.99) == 50
+    assert lift_off(bumped, 0.99, LIFT_HOLD_CYCLES) == real
+    fn[51, 0] = 0.0
+    assert lift_off(bumped, 0.99, LIFT_HOLD_CYCLES) == 50
+    assert lift_off(bumped, 0.99, len(fn) + 1) is None
