@@ -195,3 +195,55 @@ def test_links_of_the_readme_and_docs_resolve() -> None:
 
 def test_readme_is_short() -> None:
     assert len((TOP / "README.md").read_text(encoding="utf-8").splitlines()) <= 250
+
+
+def test_load_rows_and_warnings_get_their_own_tables() -> None:
+    """An output with the load rows (off = plant) and the per-level warning figures:
+    the load rows leave the mismatch table for their own, with the plant's gross mass,
+    CoG height and invalid share; the warnings table shows each level's lead against
+    the band oracle and the nuisances; an invalid run's NaN NRMSE shows as –."""
+    base = {"fn_nrmse_max": 0.05, "ltr_rmse": 0.02, "ltr_band_axle_rmse_high_max": None}
+    robust = [
+        {
+            **base,
+            "case": "Ms +20%",
+            "off": "estimator",
+            "name": "lane-change",
+            "estimator": "smo",
+            "invalid_fraction": 0.0,
+        },
+        {
+            **base,
+            "case": "load empty",
+            "off": "plant",
+            "name": "lane-change",
+            "estimator": "smo",
+            "plant_gross_kg": 15000.0,
+            "plant_h_cg_m": 1.2,
+            "invalid_fraction": 0.771,
+            "fn_nrmse_max": float("nan"),
+        },
+    ]
+    row = {
+        "name": "ramp-turn",
+        "estimator": "smo",
+        "lead_vs_band_oracle_s": {"caution": 0.07, "warning": -0.36, "critical": None},
+        "nuisance_per_h": 0.0,
+        "nuisance_entries": 0,
+        "caution_nuisance_per_h": 80.0,
+        "caution_nuisance_entries": 1,
+        "time_in_level_s": {"caution": 5.3, "warning": 4.4, "critical": 6.4},
+    }
+    names, ests, cell = gen._by_scenario([row])
+    page = "\n".join(
+        gen._warnings_table(names, ests, cell)
+        + gen._robustness_table([r for r in robust if r["off"] == "estimator"])
+        + gen._load_table([r for r in robust if r["off"] == "plant"])
+    )
+    warn = _table(page, "### Warnings as a user judges them")
+    assert warn[1][2] == "0.07 / -0.36 / –" and warn[1][4] == "80.0 (1)"
+    mismatch = _table(page, "### Parameter mismatch")
+    assert [r[0] for r in mismatch[1:]] == ["Ms +20%"] and mismatch[0][-1] == "worst invalid share"
+    load = _table(page, "### Load cases")
+    assert load[1][:4] == ["load empty", "15.0 t, 1.20 m", "SMO", "–"]
+    assert load[1][-1] == "77.1 %"
