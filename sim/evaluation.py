@@ -40,7 +40,8 @@ Every scenario × every estimator, with sensor noise on, against the plant's tru
   ``level_lead_s`` (its first entry before the first |LTR_true| ≥ 0.99),
   ``level_oracle_band_s`` (the band oracle's at the level's LTR threshold) and
   ``lead_vs_band_oracle_s`` = the first minus the second (0 ideal, negative = later
-  than the oracle; None without a lift-off or an entry); ``nuisance_entries`` /
+  than the oracle; None without a lift-off held two cycles or an entry);
+  ``warning_entries``: every entry into Warning or above; ``nuisance_entries`` /
   ``nuisance_per_h``: entries into Warning or above whose episode sees the filtered
   true worst-group |LTR| stay below 0.6, per hour of the run; ``caution_nuisance_*``
   the same for Caution or above against 0.4; ``time_in_level_s`` per level; ``hours``
@@ -78,6 +79,7 @@ from sim.floor import FLOOR_SCENARIOS, floor_nrmse, floor_study, training_runs
 from sim.metrics import (
     CAUTION_NUISANCE_LTR,
     NUISANCE_LTR,
+    entries,
     fn_nrmse_output,
     fn_rel_sigma,
     level_lead,
@@ -140,6 +142,7 @@ class Score:
     level_lead_s: dict[str, float | None] = field(default_factory=dict)
     level_oracle_band_s: dict[str, float | None] = field(default_factory=dict)
     lead_vs_band_oracle_s: dict[str, float | None] = field(default_factory=dict)
+    warning_entries: int = 0
     nuisance_entries: int = 0
     nuisance_per_h: float = 0.0
     caution_nuisance_entries: int = 0
@@ -215,6 +218,7 @@ class Warnings:
     level_lead_s: dict[str, float | None]
     level_oracle_band_s: dict[str, float | None]
     lead_vs_band_oracle_s: dict[str, float | None]
+    warning_entries: int
     nuisance_entries: int
     nuisance_per_h: float
     caution_nuisance_entries: int
@@ -228,12 +232,13 @@ def judge_warnings(
 ) -> Warnings:
     """Per level (Caution, Warning, Critical): its first entry's lead before the
     lift-off, the band oracle's lead at the level's threshold and their difference
-    (:func:`sim.metrics.level_lead`: 0 ideal, negative later than the oracle); the
-    nuisance entries into Warning or above (episodes whose filtered true worst-group
-    |LTR| stays below :data:`sim.metrics.NUISANCE_LTR`, 0.6) and, counted apart, into
-    Caution or above (below :data:`sim.metrics.CAUTION_NUISANCE_LTR`, 0.4), each also
-    per hour of the run; the time at each level [s]. With every bar at or below its
-    level's threshold, the band oracle (:func:`sim.metrics.band_levels`) has none."""
+    (:func:`sim.metrics.level_lead`: 0 ideal, negative later than the oracle); every
+    entry into Warning or above; the nuisance entries into Warning or above (episodes
+    whose filtered true worst-group |LTR| stays below :data:`sim.metrics.NUISANCE_LTR`,
+    0.6) and, counted apart, into Caution or above (below
+    :data:`sim.metrics.CAUTION_NUISANCE_LTR`, 0.4), each also per hour of the run;
+    the time at each level [s]. With every bar at or below its level's threshold,
+    the band oracle (:func:`sim.metrics.band_levels`) has none."""
     lead, oracle, versus = {}, {}, {}
     for name, level in LEVELS.items():
         lead[name], oracle[name], versus[name] = level_lead(
@@ -247,6 +252,7 @@ def judge_warnings(
         lead,
         oracle,
         versus,
+        len(entries(levels, int(WarningLevel.WARNING))),
         nuisance,
         nuisance / hours if hours > 0 else 0.0,
         caution,
@@ -543,6 +549,7 @@ def robustness(
                         "last_invalid_s": s.last_invalid_s,
                         "max_abs_ltr_true": s.max_abs_ltr_true,
                         "lead_vs_band_oracle_s": s.lead_vs_band_oracle_s,
+                        "warning_entries": s.warning_entries,
                         "nuisance_entries": s.nuisance_entries,
                     }
                 )

@@ -408,6 +408,7 @@ def test_score_rows_and_summary_carry_the_warnings_and_the_invalid_share(vehicle
         assert versus is None or versus == pytest.approx(lead - oracle)
     assert row.level_lead_s["warning"] == pytest.approx(row.lead_time_s)
     assert row.nuisance_per_h == pytest.approx(row.nuisance_entries / row.hours)
+    assert row.warning_entries >= 1 and row.nuisance_entries <= row.warning_entries
     out = row.to_json()
     for key in (
         "lead_vs_band_oracle_s",

@@ -151,17 +151,18 @@ def _print_rows(rows: list[Any]) -> None:
 
 def _print_warnings(rows: list[Any]) -> None:
     """The warnings as a user judges them: per level the lead against the band oracle
-    (0 ideal, negative later), the nuisance entries per hour (Warning or above;
-    Caution or above apart) and the time at each level."""
+    (0 ideal, negative later), the entries into Warning or above (W+), the nuisance
+    ones per hour (Warning or above; Caution or above apart), the time at each level."""
     print(
-        f"\n{'scenario':20s} {'est':6s} {'vs oracle C/W/Cr s':>20s} {'nuis/h':>7s} "
+        f"\n{'scenario':20s} {'est':6s} {'vs oracle C/W/Cr s':>20s} {'W+':>4s} {'nuis/h':>7s} "
         f"{'caut/h':>7s} {'time C/W/Cr s':>20s}"
     )
     for r in rows:
         versus = "/".join(_ratio(r.lead_vs_band_oracle_s.get(n), 2) for n in _LEVELS)
         time_in = "/".join(f"{r.time_in_level_s.get(n, 0.0):.1f}" for n in _LEVELS)
         print(
-            f"{r.name:20s} {r.estimator:6s} {versus:>20s} {r.nuisance_per_h:7.1f} "
+            f"{r.name:20s} {r.estimator:6s} {versus:>20s} {r.warning_entries:4d} "
+            f"{r.nuisance_per_h:7.1f} "
             f"{r.caution_nuisance_per_h:7.1f} {time_in:>20s}"
         )
 
