@@ -185,7 +185,9 @@ NUISANCE_LTR = 0.6
 this is a nuisance [-] (issue 20: the hard-but-safe drives must not warn)."""
 CAUTION_NUISANCE_LTR = 0.4
 """The same for a Caution (or higher) episode [-]: the Caution threshold (0.5) less the
-0.1 that :data:`NUISANCE_LTR` leaves below the Warning threshold (0.7). Not 0.6: a
+0.1 that :data:`NUISANCE_LTR` leaves below the raw rule's Warning threshold (0.7; the
+band rule's 0.65 leaves 0.05). Each bar at or below its level's threshold, the band
+oracle never has a nuisance. Not 0.6: a
 Caution while the truth is at 0.5-0.6 is what Caution means (judged against 0.6, the
 band oracle itself has 3 "nuisance" Cautions on the ramp turn, entering at 0.5 and
 leaving before 0.6)."""
