@@ -35,13 +35,10 @@ import numpy as np
 from scipy import signal
 
 from service.errors import SimulationError
+from service.estimation.band import band_coefficients
 from service.vehicle.model import ltr
 from sim.sensed import CYCLE, EstimationData, LoadSeries
 
-BAND_HZ = 2.0
-"""Corner frequency of the rollover-band low-pass [Hz] (the roll mode is 1.7 Hz)."""
-BAND_ORDER = 2
-"""Order of the rollover-band Butterworth low-pass [-]."""
 BAND_HIGH_LTR = 0.5
 """|LTR| of the filtered truth from which ``ltr_band_axle_rmse_high`` counts [-]
 (the Caution threshold)."""
@@ -82,7 +79,8 @@ def fn_nrmse_output(est: LoadSeries, data: EstimationData, after_s: float = 1.0)
 
 def band_filter(x: np.ndarray, fs: float = 1.0 / CYCLE) -> np.ndarray:
     """``x`` (n, ...) sampled at ``fs`` [Hz] through the causal rollover-band
-    low-pass (Butterworth, :data:`BAND_HZ`, :data:`BAND_ORDER`; bilinear, corner
+    low-pass (Butterworth, :data:`~service.estimation.band.BAND_HZ`,
+    :data:`~service.estimation.band.BAND_ORDER`; bilinear, corner
     pre-warped) along axis 0, started at rest at its first finite value; a NaN
     sample is replaced by the last finite one before it (the filter holds, as a
     receiver holds the last value)."""
@@ -93,8 +91,8 @@ def band_filter(x: np.ndarray, fs: float = 1.0 / CYCLE) -> np.ndarray:
     held = np.take_along_axis(x, last, axis=0)
     first = _first_finite(x)
     held = np.where(np.isfinite(held), held, first)
-    b, a = signal.butter(BAND_ORDER, BAND_HZ, fs=fs)
-    zi = signal.lfilter_zi(b, a).reshape((-1,) + (1,) * (held.ndim - 1))
+    b, a, zi = band_coefficients(cycle_s=1.0 / fs)  # the band the warnings decide in
+    zi = zi.reshape((-1,) + (1,) * (held.ndim - 1))
     y, _ = signal.lfilter(b, a, held, axis=0, zi=zi * first)
     return y
 

@@ -81,3 +81,16 @@ def test_a_slow_rise_is_raised_within_the_band_filters_delay():
     for level in (WarningLevel.CAUTION, WarningLevel.WARNING, WarningLevel.CRITICAL):
         delay = (band.index(level) - raw.index(level)) * DT
         assert 0.0 <= delay <= 0.13, (level, delay)
+
+
+def test_the_warnings_band_is_the_one_eval_scores_in():
+    """The machine's per-cycle band LTR equals ``sim.metrics.band_filter`` (eval's band,
+    the band oracle's) over the same series, airborne cycles held alike."""
+    from sim.metrics import band_filter
+
+    rng = np.random.default_rng(11)
+    ltr = np.clip(0.3 + np.cumsum(rng.normal(0.0, 0.01, (600, 3)), axis=0), -0.99, 0.99)
+    ltr[200:203, 2] = np.nan  # the trailer airborne for three cycles
+    m = WarningStateMachine(BAND)
+    got = np.array([m.update(k * DT, ltr[k], None, True).ltr_band for k in range(len(ltr))])
+    np.testing.assert_allclose(got, band_filter(ltr), rtol=0, atol=1e-12)

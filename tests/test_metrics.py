@@ -7,10 +7,9 @@ import numpy as np
 import pytest
 
 from service.errors import SimulationError
+from service.estimation.band import BAND_HZ, BAND_ORDER
 from service.vehicle.model import ltr
 from sim.metrics import (
-    BAND_HZ,
-    BAND_ORDER,
     band_filter,
     fn_nrmse_output,
     fn_rel_sigma,

@@ -1,7 +1,7 @@
 """The rollover band: the causal low-pass through which warnings see the LTR.
 
-A heavy vehicle rolls over on its body's roll mode (about 0.5–1 Hz for a laden
-tractor-semitrailer); the wheel-hop and road ripple above it (10–15 Hz) move the raw
+A heavy vehicle rolls over on its body's roll mode (about 1.7 Hz for the default truck)
+and a driver's steering; the wheel hop above it (9–10 Hz, ``rollover params``) moves the raw
 LTR by ±0.1 on a rough road without bringing the vehicle any closer to rolling. The
 warning therefore decides on the LTR through a Butterworth low-pass of order
 :data:`BAND_ORDER` at :data:`BAND_HZ` (the band ``eval`` scores the estimators in),
