@@ -66,6 +66,7 @@ from service.drivelog.topics import estimate_message, frame_to_record
 from service.errors import ConfigError
 from service.estimation.inputs import INPUT_MESSAGES
 from service.onboard.busio import BusLink, bus_factory
+from service.onboard.clock import ServiceClock
 from service.onboard.outputs import OutputScheduler
 from service.onboard.recorder import Recorder, log_time_ns
 from service.onboard.status import ServiceState, ServiceStatus
@@ -181,11 +182,9 @@ class RolloverService:
         x = self.config.speedup
         if not (math.isfinite(x) and x > 0):
             raise ConfigError(f"speedup must be finite and > 0, got {x!r}")
-        self._offset = (time.time() - time.monotonic()) * x
-        """Frame timebase minus the (scaled) monotonic clock [s]: from the wall clock at
-        start, then from every frame received (see :meth:`_now`)."""
-        self._own_clock = clock is None
-        self.clock: Callable[[], float] = clock if clock is not None else self._now
+        self.clocks = ServiceClock.started(x, clock)
+        """The frames' timebase and the schedules' clock (:mod:`service.onboard.clock`)."""
+        self.clock: Callable[[], float] = clock if clock is not None else self.clocks.now
         """Now on the frames' timebase [s] (a replay or a test passes its own)."""
         self.link = link
         self.vehicle = vehicle
@@ -278,20 +277,6 @@ class RolloverService:
         self._claim_retry_mono = 0.0
         self._rebuilds_seen = 0
 
-    def _now(self) -> float:
-        """The frames' timebase now [s]: the monotonic clock carried on from the latest
-        accepted frame's timestamp. Deadlines follow the frames, not the wall clock, so
-        a wall clock step (the kernel stamps SocketCAN frames with it) neither fires
-        every deadline at once nor stops them; a far stamp moves nothing (the parser's
-        time gate), a step the gate confirms restarts the schedules."""
-        return time.monotonic() * self.config.speedup + self._offset
-
-    def _schedule_now(self) -> float:
-        """The output and DM1 schedules' clock [s]: on the service's own clock the
-        monotonic clock (sensor seconds), which no stamp moves, so that stamps jittered
-        back do not pull the schedules back; a replay's or a test's clock otherwise."""
-        return time.monotonic() * self.config.speedup if self._own_clock else self.clock()
-
     # --------------------------------------------------------------- sending
 
     def _send(self, frames: list[tuple[int, bytes]], t_frame: float) -> None:
@@ -327,7 +312,7 @@ class RolloverService:
             # stamped ahead moves nothing), as the replay's do (a clock kept ahead of
             # the stamps made every cycle "silent" after a step back of less than the
             # gate: no warning at all); the output schedules do not
-            self._offset = now - time.monotonic() * self.config.speedup
+            self.clocks.follow(now)
         data = bytes(msg.data)
         if self.recorder is not None and math.isfinite(t) and not msg.is_remote_frame:
             self.recorder.put_frame(
@@ -371,7 +356,7 @@ class RolloverService:
         self._implausible_t = min(self._implausible_t, t)
 
     def _on_management(self, can_id: int, data: bytes) -> None:
-        now = self._schedule_now()  # the claim's timers: no frame stamp moves them
+        now = self.clocks.schedule_now()  # the claim's timers: no frame stamp moves them
         frames, dm1_requested = self.claimer.on_frame(now, can_id, data)
         self._send(frames, now)
         self._sync_address()
@@ -413,7 +398,7 @@ class RolloverService:
         sensor cycle, or stamps jittered back): the outputs keep their schedule, with
         the last cycle's result (no new warning event, nothing recorded)."""
         last = self._last_result
-        now = self._schedule_now()
+        now = self.clocks.schedule_now()
         if last is None or not (self._claim_ok and self.claimer.ready(now)):
             return
         result = replace(last, warning=replace(last.warning, changed=False))
@@ -489,7 +474,7 @@ class RolloverService:
         frames: list[tuple[int, bytes]] = []
         # the output schedules run on a clock of their own, not on the frames' stamps:
         # jittered stamps move the cycles' times back and forth, never this clock
-        now = self._schedule_now()
+        now = self.clocks.schedule_now()
         claimed = self._claim_ok and self.claimer.ready(now)
         self._warning_sent = None
         if claimed:
@@ -581,7 +566,7 @@ class RolloverService:
         if self.notifier is None:
             return
         if not self._ready_sent:
-            if not (self.link.up and self.claimer.settled(self._schedule_now())):
+            if not (self.link.up and self.claimer.settled(self.clocks.schedule_now())):
                 return
             self.notifier.ready(self._status_line(status))
             self._ready_sent = True
@@ -656,7 +641,7 @@ class RolloverService:
     def _claim(self) -> None:
         """Send the address claim; the 250 ms wait counts only from a claim that went out
         (retried every second until one does, and again after each bus rebuild)."""
-        now = self._schedule_now()
+        now = self.clocks.schedule_now()
         frames = self.claimer.start(now)
         before = self.frames_tx
         self._send(frames, now)
@@ -692,7 +677,7 @@ class RolloverService:
         rebuilt = self.link.rebuilds != self._rebuilds_seen
         if rebuilt or (not self._claim_ok and time.monotonic() >= self._claim_retry_mono):
             self._claim()  # a claim that never went out, or a new bus: claim (again)
-        retry = self.claimer.poll(self._schedule_now())  # after "cannot claim", its backoff
+        retry = self.claimer.poll(self.clocks.schedule_now())  # after "cannot claim", its backoff
         if retry:
             self._send(retry, self.clock())
             self._sync_address()
