@@ -80,7 +80,7 @@ def run_load(slots: list[list[tuple[int, bytes]]], total_fps: float, record: Pat
     if recorder is not None:
         recorder.close()
     s = service.summary()
-    cycles = service.closed_by
+    cycles = service.stats.closed_by
     return {
         "fps": total_fps,
         "backlog": backlog,

@@ -288,7 +288,7 @@ h = Harness()
 h.play(frames)
 h.advance(frames[-1][0] + 0.2)
 h.close()
-assert h.service.max_abs_ltr > 0.9, h.service.max_abs_ltr
+assert h.service.stats.max_abs_ltr > 0.9, h.service.stats.max_abs_ltr
 # the rare cycles the loop can reach: silent, reset, diverged, of no length
 import numpy as np
 from service.estimation.estimator import Measurement

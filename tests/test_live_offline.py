@@ -69,7 +69,7 @@ def troubled(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 def test_the_drive_has_its_troubles(troubled: dict) -> None:
     svc = troubled["h"].service
-    assert svc.clock_steps == 1
+    assert svc.stats.clock_steps == 1
     # the step back restarted the estimation, at its first cycle only: invalid for the
     # observer's convergence time (0.5 s: 50 cycles) after it, valid before it
     t = [m["t"] for m in troubled["live"]]

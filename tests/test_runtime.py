@@ -81,7 +81,7 @@ def ramp_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 
 def test_ramp_turn_warns_caution_warning_critical_before_liftoff(ramp_run: dict) -> None:
-    warnings = ramp_run["h"].service.warnings
+    warnings = ramp_run["h"].service.stats.warnings
     first = {lv: next(w["t"] for w in warnings if w["level"] == lv) for lv in (1, 2, 3)}
     assert first[1] < first[2] < first[3] < ramp_run["t_liftoff"]
     assert max(w["level"] for w in warnings if w["t"] < first[2]) == 1
@@ -411,7 +411,7 @@ def test_a_drive_replayed_at_half_speed_gives_the_same_estimates() -> None:
 
         h.service.pipeline.step = record  # type: ignore[method-assign]
         h.play([(t / x, i, d) for t, i, d in frames])
-        runs[x] = (got, list(h.service.warnings))
+        runs[x] = (got, list(h.service.stats.warnings))
         h.close()
     (a, wa), (b, wb) = runs[1.0], runs[0.5]
     assert len(a) == len(b) > 300
@@ -442,9 +442,9 @@ def test_frames_that_waited_in_the_socket_still_close_their_own_cycles() -> None
     h.close()
     replay = Replay(load_vehicle(), deadline_s=ServiceConfig().deadline_s)
     offline = list(replay.cycles([(t, i, d, True) for t, i, d in frames]))
-    assert h.service.cycles == len(offline)
-    assert dict(h.service.closed_by) == dict(Counter(c.closed_by for c, _ in offline))
-    assert [w["level"] for w in h.service.warnings] == [
+    assert h.service.stats.cycles == len(offline)
+    assert dict(h.service.stats.closed_by) == dict(Counter(c.closed_by for c, _ in offline))
+    assert [w["level"] for w in h.service.stats.warnings] == [
         r.warning.level for _, r in offline if r.warning.changed
     ]
 
@@ -460,7 +460,7 @@ def test_outputs_carry_on_after_the_wall_clock_is_set_back() -> None:
     h.play(later)
     sent = _decoded(h.received(), "RolloverWarning")
     h.close()
-    assert h.service.clock_steps == 1
+    assert h.service.stats.clock_steps == 1
     assert len(sent) >= 90  # 2 s at 20 ms: the schedule restarted, not an hour away
     assert sent[-1]["EstimateValid"] == 1
 
@@ -531,7 +531,7 @@ def test_frames_stamped_far_off_cost_nothing_and_every_output_keeps_its_schedule
             period = float(np.median(gaps))
             assert gaps.max() <= period + 0.05, f"PGN {pgn:#x}: a gap of {gaps.max():.3f} s"
     assert h.service.parser.stats.bad_timestamp == 2
-    assert h.service.clock_steps == 0 and h.service.pipeline.errors == 0
+    assert h.service.stats.clock_steps == 0 and h.service.pipeline.errors == 0
     assert all(m["EstimateValid"] == 1 for m in sent[-50:])
 
 
@@ -660,9 +660,9 @@ def test_a_flood_of_valid_vdc2_frames_keeps_the_estimators_time() -> None:
     traffic = sorted(frames + copies, key=lambda f: f[0])
     h = Harness()
     h.play(f for f in traffic if f[0] < flood_s[0])
-    before = h.service.cycles
+    before = h.service.stats.cycles
     h.play(f for f in traffic if flood_s[0] <= f[0] < flood_s[1])
-    during = h.service.cycles - before
+    during = h.service.stats.cycles - before
     flooded = h.service.faults.active_faults
     h.play(f for f in traffic if f[0] >= flood_s[1])
     summary = h.service.summary()

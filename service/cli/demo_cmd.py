@@ -208,7 +208,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "latency_ms_p50": svc_result["latency_ms_p50"],
         "latency_ms_p99": svc_result["latency_ms_p99"],
         "max_abs_ltr": svc_result["max_abs_ltr"],
-        "warnings": _sim_times(svc_result["warnings"], service.first_frame_t),
+        "warnings": _sim_times(svc_result["warnings"], service.stats.first_frame_t),
         "e2e_errors": svc_result["e2e_errors"],
         "lead_time_s": sim_summary.get("lead_time_s"),
         "lead_time_by_level": sim_summary.get("lead_time_by_level"),

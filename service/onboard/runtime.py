@@ -38,13 +38,12 @@ import logging
 import math
 import threading
 import time
-from collections import Counter, deque
-from collections.abc import Callable, Iterable, Mapping
+from collections import deque
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import can
-import numpy as np
 
 from service.can import CanDatabase, load_database
 from service.can.address_claim import (
@@ -58,7 +57,7 @@ from service.can.dm1 import Dm1Transmitter
 from service.can.e2e import E2EState
 from service.can.faults import Fault, FaultMonitor
 from service.can.j1939 import pgn_of
-from service.can.parser import TIME_FAR, TIME_GATE_S, MessageHealth
+from service.can.parser import TIME_FAR, MessageHealth
 from service.chain.cycle import Cycle, CycleAssembler
 from service.chain.pipeline import MISSING_CYCLES, CycleResult, RolloverPipeline
 from service.chain.replay import is_management, service_parser
@@ -67,6 +66,7 @@ from service.errors import ConfigError
 from service.estimation.inputs import INPUT_MESSAGES
 from service.onboard.busio import BusLink, bus_factory
 from service.onboard.clock import ServiceClock
+from service.onboard.loopstats import LatencyProbe, LoopStats
 from service.onboard.outputs import OutputScheduler
 from service.onboard.recorder import Recorder, log_time_ns
 from service.onboard.status import ServiceState, ServiceStatus
@@ -212,32 +212,10 @@ class RolloverService:
         self.roadstats = RoadStats()
         self.state = ServiceState.INIT
         self.view = LiveView()
-        self.frames_rx = 0
-        self.frames_tx = 0
-        self.first_frame_t: float | None = None
-        """Timestamp of the first frame received [s] (frame timebase)."""
-        self.cycles = 0
-        self.closed_by: Counter[str] = Counter()
-        """Cycles by what closed them: complete, next (a frame missing), deadline."""
-        self.overruns = 0
-        self.latencies_ms: deque[float] = deque(maxlen=100_000)
-        """Trigger frame received (its bus timestamp) → RolloverWarning sent, per
-        complete cycle [ms]: the frame's age when taken from the bus (wall clock minus
-        its stamp) plus the service's share (monotonic). A sample whose age is not
-        within [0, TIME_GATE_S] is skipped (``latency_skipped``): its stamp is not on
-        the wall clock (the clock that stamps the frames stepped, or the stamps come
-        from another clock), so the difference says nothing about latency."""
-        self.latency_skipped = 0
-        """Latency samples skipped for a stamp off the wall clock [-]."""
-        self.processing_ms: deque[float] = deque(maxlen=100_000)
-        """Trigger frame taken from the bus → RolloverWarning sent: the service's own
-        share of the latency [ms]."""
-        self._rx_perf = time.perf_counter()
-        self._rx_wall = time.time() * self.config.speedup
-        """Wall clock (× speedup) when the latest frame was taken from the bus [s]."""
-        self.warnings: deque[dict[str, Any]] = deque(maxlen=10_000)
-        """Level changes: {"t", "level", "name"} (the demo's JSON; the last 10 000)."""
-        self.max_abs_ltr = 0.0
+        self.stats = LoopStats()
+        """The loop's counters (:mod:`service.onboard.loopstats`)."""
+        self.latency = LatencyProbe()
+        """Trigger frame → RolloverWarning latency samples (:mod:`service.onboard.loopstats`)."""
         self._last_result: CycleResult | None = None
         self._last_cycle_t = self.clock()
         self._started_t = self._last_cycle_t
@@ -265,14 +243,6 @@ class RolloverService:
         self._warning_pgn = self.db.message("RolloverWarning").pgn
         self._road = (math.nan, math.nan)
         self._road_next_t = -math.inf
-        self._warning_sent: float | None = None
-        """perf_counter [s] when this cycle's RolloverWarning went out."""
-        self.clock_steps = 0
-        """Times the frames' timebase stepped back (a step the parser's time gate
-        confirmed, :func:`~service.can.parser.time_gate`)."""
-        self.loop_errors = 0
-        """Unexpected exceptions caught in the loop (logged, the loop carries on)."""
-        self._loop_error_logged = -math.inf
         self._claim_ok = False
         self._claim_retry_mono = 0.0
         self._rebuilds_seen = 0
@@ -281,12 +251,13 @@ class RolloverService:
 
     def _send(self, frames: list[tuple[int, bytes]], t_frame: float) -> None:
         """Send (can_id, data) frames and record them on /can/tx."""
+        stats, latency = self.stats, self.latency
         for can_id, data in frames:
             msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=True)
             if self.link.send(msg):
-                self.frames_tx += 1
-                if self._warning_sent is None and pgn_of(can_id) == self._warning_pgn:
-                    self._warning_sent = time.perf_counter()
+                stats.frames_tx += 1
+                if latency.warning_sent is None and pgn_of(can_id) == self._warning_pgn:
+                    latency.warning_sent = time.perf_counter()
                 if self.recorder is not None:
                     ts = self.clock()
                     self.recorder.put(
@@ -296,18 +267,19 @@ class RolloverService:
     # ------------------------------------------------------------- receiving
 
     def _on_frame(self, msg: can.Message) -> None:
-        self._rx_perf = time.perf_counter()
+        latency, stats = self.latency, self.stats
+        latency.rx_perf = time.perf_counter()
         # wall clock: the frames' stamps are wall-clock receive times
-        self._rx_wall = time.time() * self.config.speedup
-        self.frames_rx += 1
+        latency.rx_wall = time.time() * self.config.speedup
+        stats.frames_rx += 1
         t = msg.timestamp * self.config.speedup
         # a frame stamped far from the frame time (one glitched stamp) moves no clock or
         # deadline: the parser rejects it; a step its gate confirms is the clock's
         verdict = self.parser.time_verdict(t) if math.isfinite(t) else TIME_FAR
         now = self.parser.frame_time(t) if verdict != TIME_FAR else math.nan
         if verdict != TIME_FAR:
-            if self.first_frame_t is None:
-                self.first_frame_t = t
+            if stats.first_frame_t is None:
+                stats.first_frame_t = t
             # deadlines and silence follow the latest stamp (as corroborated: one frame
             # stamped ahead moves nothing), as the replay's do (a clock kept ahead of
             # the stamps made every cycle "silent" after a step back of less than the
@@ -341,7 +313,7 @@ class RolloverService:
         """The frames' timebase stepped back (the wall clock was set back; the parser
         rebases its own times when it takes the frame): restart every schedule at ``t``
         [s] instead of waiting for the old due times to come round again."""
-        self.clock_steps += 1
+        self.stats.clock_steps += 1
         log.warning("frame clock stepped back to %.3f s; schedules and the estimator restarted", t)
         self.outputs.restart_schedules()
         self.dm1.restart_schedule()
@@ -374,24 +346,18 @@ class RolloverService:
 
     def _run_cycle(self, cycle: Cycle) -> None:
         m = cycle.measurement
-        self.closed_by[cycle.closed_by] += 1
+        self.stats.closed_by[cycle.closed_by] += 1
         t0 = time.perf_counter()
         result = self.pipeline.step(m, cycle.dt, restart=cycle.restart)
         if result.diverged:
             self._diverged_t = m.t
         self._after_cycle(m.t, result, m.inputs_fresh, fresh=m.fresh, needed_missing=cycle)
-        if cycle.closed_by == "complete" and self._warning_sent is not None:
+        if cycle.closed_by == "complete":
             # the cycle's last input frame (its bus stamp; taken from the bus) -> warning sent
-            own_ms = (self._warning_sent - self._rx_perf) * 1e3
-            age_s = (self._rx_wall - m.t) / self.config.speedup
-            if 0.0 <= age_s <= TIME_GATE_S:
-                self.latencies_ms.append(age_s * 1e3 + own_ms)
-            else:
-                self.latency_skipped += 1
-            self.processing_ms.append(own_ms)
+            self.latency.sample(m.t, self.config.speedup)
         self.roadstats.update(result.estimate, m.speed, cycle.dt)  # after the frames went out
         if time.perf_counter() - t0 > self.assembler.cycle_s / self.config.speedup:
-            self.overruns += 1  # longer than a sensor cycle of wall time
+            self.stats.overruns += 1  # longer than a sensor cycle of wall time
 
     def _merged_cycle(self) -> None:
         """A cycle merged into the next (no estimator step: frames faster than the
@@ -430,16 +396,13 @@ class RolloverService:
         silent: bool = False,
     ) -> None:
         if not silent:
-            self.cycles += 1
+            self.stats.cycles += 1
         self._last_result = result
         self._last_cycle_t = t
         est = result.estimate
         if est.valid:
             self._ran_valid = True
-            lmax = (
-                float(np.nanmax(np.abs(est.ltr_axles))) if np.isfinite(est.ltr_axles).any() else 0.0
-            )
-            self.max_abs_ltr = max(self.max_abs_ltr, lmax)
+            self.stats.note_estimate(est)
         health = self.parser.health
         if needed_missing is not None:  # a stepped cycle: the pipeline counts missing signals
             self._implausible_run = self.pipeline.missing_run if fresh else 0
@@ -476,7 +439,7 @@ class RolloverService:
         # jittered stamps move the cycles' times back and forth, never this clock
         now = self.clocks.schedule_now()
         claimed = self._claim_ok and self.claimer.ready(now)
-        self._warning_sent = None
+        self.latency.warning_sent = None
         if claimed:
             if t >= self._road_next_t:  # the window figures change slowly: 10 Hz is plenty
                 self._road = (self.roadstats.iri_m_per_km, self.roadstats.dlc)
@@ -518,17 +481,17 @@ class RolloverService:
         return ServiceState.DEGRADED if self._ran_valid else ServiceState.CONVERGING
 
     def _status(self, inputs_fresh: tuple[bool, ...]) -> ServiceStatus:
-        stats = self.parser.stats
+        stats, loop = self.parser.stats, self.stats
         return ServiceStatus(
             state=self.state,
             observer_converged=bool(self._last_result and self._last_result.estimate.valid),
             inputs_fresh=tuple(bool(x) for x in inputs_fresh),
             e2e_errors=stats.crc_errors + stats.counter_errors,
             frames_dropped=stats.dropped + (self.recorder.dropped if self.recorder else 0),
-            cycle_overruns=self.overruns,
+            cycle_overruns=loop.overruns,
             source_address=self.claimer.address,
-            frames_rx=self.frames_rx,
-            frames_tx=self.frames_tx,
+            frames_rx=loop.frames_rx,
+            frames_tx=loop.frames_tx,
             active_dtcs=tuple(f"{d.spn}/{d.fmi}" for d in self.faults.active_dtcs),
             recording=(
                 "off" if self.recorder is None else "failed" if self.recorder.failed else "on"
@@ -594,13 +557,14 @@ class RolloverService:
     def _update_view(
         self, t: float, result: CycleResult, status: ServiceStatus, frames: list[tuple[int, bytes]]
     ) -> None:
+        stats = self.stats
         event = result.warning.event
         if event is not None:
-            self.warnings.append({"t": t, "level": int(event.level), "name": event.name})
+            stats.note_warning(t, event)
         if self.on_cycle is None:
             return
         now = time.monotonic()
-        self._rate_window.append((now, self.frames_rx, self.frames_tx))
+        self._rate_window.append((now, stats.frames_rx, stats.frames_tx))
         t0, rx0, tx0 = self._rate_window[0]
         span = now - t0
         latest = dict(self.view.latest_tx)
@@ -608,17 +572,17 @@ class RolloverService:
             layout = self.db.match(can_id)
             if layout is not None:
                 latest[layout.name] = data.hex(" ")
-        t_first = self.first_frame_t if self.first_frame_t is not None else t
+        t_first = stats.first_frame_t if stats.first_frame_t is not None else t
         self.view = LiveView(
             t=t,
             drive_s=t - t_first,
             state=self.state,
             result=result,
             status=status,
-            frames_rx=self.frames_rx,
-            frames_tx=self.frames_tx,
-            rx_rate=(self.frames_rx - rx0) / span if span > 0 else 0.0,
-            tx_rate=(self.frames_tx - tx0) / span if span > 0 else 0.0,
+            frames_rx=stats.frames_rx,
+            frames_tx=stats.frames_tx,
+            rx_rate=(stats.frames_rx - rx0) / span if span > 0 else 0.0,
+            tx_rate=(stats.frames_tx - tx0) / span if span > 0 else 0.0,
             latest_tx=latest,
         )
         self.on_cycle(self.view)
@@ -643,9 +607,9 @@ class RolloverService:
         (retried every second until one does, and again after each bus rebuild)."""
         now = self.clocks.schedule_now()
         frames = self.claimer.start(now)
-        before = self.frames_tx
+        before = self.stats.frames_tx
         self._send(frames, now)
-        self._claim_ok = self.frames_tx > before
+        self._claim_ok = self.stats.frames_tx > before
         self._claim_retry_mono = time.monotonic() + CLAIM_RETRY_S
         self._rebuilds_seen = self.link.rebuilds
 
@@ -664,14 +628,15 @@ class RolloverService:
         open cycle's, or the silence limit) and run what is due. Deadlines and silence
         are judged only when the receive queue is empty, so frames that waited in the
         socket during a stall still close their own cycles. An unexpected exception is
-        logged (rate-limited), counted in ``loop_errors`` and survived."""
+        logged (rate-limited), counted in ``stats.loop_errors`` and survived."""
         try:
             self._poll(max_wait_s)
         except Exception:  # the loop must never stop warning silently
-            self.loop_errors += 1
-            if time.monotonic() >= self._loop_error_logged + ERROR_LOG_EVERY_S:
-                self._loop_error_logged = time.monotonic()
-                log.exception("service loop: unexpected error (%d so far)", self.loop_errors)
+            stats = self.stats
+            stats.loop_errors += 1
+            if time.monotonic() >= stats.loop_error_logged_mono + ERROR_LOG_EVERY_S:
+                stats.loop_error_logged_mono = time.monotonic()
+                log.exception("service loop: unexpected error (%d so far)", stats.loop_errors)
 
     def _poll(self, max_wait_s: float) -> None:
         rebuilt = self.link.rebuilds != self._rebuilds_seen
@@ -708,40 +673,29 @@ class RolloverService:
     def summary(self) -> dict[str, Any]:
         """Counters and latency figures so far (the demo's and run's summary); the
         latency percentiles [ms] are None before the first cycle with a latency."""
-        stats = self.parser.stats
+        stats, loop = self.parser.stats, self.stats
         return {
-            "cycles": self.cycles,
-            "frames_rx": self.frames_rx,
-            "frames_tx": self.frames_tx,
+            "cycles": loop.cycles,
+            "frames_rx": loop.frames_rx,
+            "frames_tx": loop.frames_tx,
             "dropped": stats.dropped + (self.recorder.dropped if self.recorder else 0),
             "e2e_errors": stats.crc_errors + stats.counter_errors,
             "unknown_frames": stats.unknown_id,
-            "cycle_overruns": self.overruns,
+            "cycle_overruns": loop.overruns,
             "estimator_resets": self.pipeline.errors,
             "bus_rebuilds": self.link.rebuilds,
-            "closed_by": dict(self.closed_by),
+            "closed_by": dict(loop.closed_by),
             "cycles_merged": self.assembler.merged,
-            "loop_errors": self.loop_errors,
-            "clock_steps": self.clock_steps,
-            "latency_ms_p50": _percentile(self.latencies_ms, 50),
-            "latency_ms_p99": _percentile(self.latencies_ms, 99),
-            "latency_skipped": self.latency_skipped,
-            "processing_ms_p50": _percentile(self.processing_ms, 50),
-            "processing_ms_p99": _percentile(self.processing_ms, 99),
-            "max_abs_ltr": self.max_abs_ltr,
-            "warnings": list(self.warnings),
+            "loop_errors": loop.loop_errors,
+            "clock_steps": loop.clock_steps,
+            **self.latency.summary(),
+            "max_abs_ltr": loop.max_abs_ltr,
+            "warnings": list(loop.warnings),
             "source_address": self.claimer.address,
             "state": self.state.name,
             "claim": self.claimer.state.value,
             "claim_retries": self.claimer.retries,
         }
-
-
-def _percentile(values: Iterable[float], q: float) -> float | None:
-    """The ``q`` th percentile of the finite ``values`` (same unit), None when there is none."""
-    finite = np.fromiter(values, float)
-    finite = finite[np.isfinite(finite)]
-    return float(np.percentile(finite, q)) if finite.size else None
 
 
 def _failing(health: MessageHealth) -> bool:
