@@ -59,11 +59,12 @@ from service.can.faults import Fault, FaultMonitor
 from service.can.j1939 import pgn_of
 from service.can.parser import TIME_FAR, MessageHealth
 from service.chain.cycle import Cycle, CycleAssembler
-from service.chain.pipeline import MISSING_CYCLES, CycleResult, RolloverPipeline
+from service.chain.pipeline import CycleResult, RolloverPipeline
 from service.chain.replay import is_management, service_parser
 from service.drivelog.topics import estimate_message, frame_to_record
 from service.errors import ConfigError
 from service.estimation.inputs import INPUT_MESSAGES
+from service.onboard.anomalies import DEGRADED_HOLD_S, Anomalies
 from service.onboard.busio import BusLink, bus_factory
 from service.onboard.clock import ServiceClock
 from service.onboard.loopstats import LatencyProbe, LoopStats
@@ -83,8 +84,6 @@ J1939_MANAGEMENT_FILTERS = (
 
 E2E_INPUTS = ("SuspensionLevelTractor", "SuspensionLevelTrailer", "BodyMotion")
 """The E2E-protected inputs (CAN.md): their persistent failure is the E2E DTC."""
-DEGRADED_HOLD_S = 1.0
-"""An observer divergence keeps the service Degraded (and its DTC active) this long [s]."""
 CLAIM_RETRY_S = 1.0
 """How often an address claim that could not be sent is tried again [s]."""
 ERROR_LOG_EVERY_S = 10.0
@@ -216,23 +215,13 @@ class RolloverService:
         """The loop's counters (:mod:`service.onboard.loopstats`)."""
         self.latency = LatencyProbe()
         """Trigger frame → RolloverWarning latency samples (:mod:`service.onboard.loopstats`)."""
+        self.anomalies = Anomalies()
+        """The evidence behind the held faults (:mod:`service.onboard.anomalies`)."""
         self._last_result: CycleResult | None = None
         self._last_cycle_t = self.clock()
         self._started_t = self._last_cycle_t
         """When the service started [s] (frame timebase): never-received inputs count
         from here (:meth:`_stale`)."""
-        self._ran_valid = False
-        self._diverged_t = -math.inf
-        self._implausible_run = 0
-        self._implausible = 0
-        """Implausible input frames counted so far [-]."""
-        self._implausible_t = -math.inf
-        """Frame time of the cycle that saw the latest implausible frame [s]."""
-        self._merged = 0
-        """Cycles the assembler had merged at the latest stepped cycle [-]."""
-        self._flood_run = 0
-        """Stepped cycles in a row each after merged ones (an input faster than its
-        period: a babbling sender, a flood) [-]."""
         self._next_status_t = -math.inf
         self._next_watchdog = 0.0
         self._ready_sent = False
@@ -324,8 +313,7 @@ class RolloverService:
         self._last_cycle_t = t
         self._started_t = min(self._started_t, t)
         # the faults held for a second after their last sign: from the new time on
-        self._diverged_t = min(self._diverged_t, t)
-        self._implausible_t = min(self._implausible_t, t)
+        self.anomalies.clock_stepped_back(t)
 
     def _on_management(self, can_id: int, data: bytes) -> None:
         now = self.clocks.schedule_now()  # the claim's timers: no frame stamp moves them
@@ -350,7 +338,7 @@ class RolloverService:
         t0 = time.perf_counter()
         result = self.pipeline.step(m, cycle.dt, restart=cycle.restart)
         if result.diverged:
-            self._diverged_t = m.t
+            self.anomalies.diverged_t = m.t
         self._after_cycle(m.t, result, m.inputs_fresh, fresh=m.fresh, needed_missing=cycle)
         if cycle.closed_by == "complete":
             # the cycle's last input frame (its bus stamp; taken from the bus) -> warning sent
@@ -399,19 +387,15 @@ class RolloverService:
             self.stats.cycles += 1
         self._last_result = result
         self._last_cycle_t = t
+        anomalies = self.anomalies
         est = result.estimate
         if est.valid:
-            self._ran_valid = True
+            anomalies.ran_valid = True
             self.stats.note_estimate(est)
         health = self.parser.health
         if needed_missing is not None:  # a stepped cycle: the pipeline counts missing signals
-            self._implausible_run = self.pipeline.missing_run if fresh else 0
-            merged = self.assembler.merged
-            self._flood_run = self._flood_run + 1 if merged != self._merged else 0
-            self._merged = merged
-        implausible = sum(h.implausible for h in health.values())
-        if implausible != self._implausible:
-            self._implausible, self._implausible_t = implausible, t
+            anomalies.stepped(self.pipeline.missing_run if fresh else 0, self.assembler.merged)
+        anomalies.count_implausible(t, sum(h.implausible for h in health.values()))
         stale = self._stale
         active = {
             Fault.LEVEL_SENSOR_TIMEOUT: stale("SuspensionLevelTractor", t)
@@ -422,10 +406,8 @@ class RolloverService:
             # their own DTC, FMI 9 (no usable frames at the expected rate)
             Fault.VDC2_TIMEOUT: stale("VDC2", t) or _failing(health["VDC2"]),
             Fault.SPEED_TIMEOUT: stale("CCVS1", t) or _failing(health["CCVS1"]),
-            Fault.OBSERVER_DIVERGENCE: t - self._diverged_t < DEGRADED_HOLD_S,
-            Fault.IMPLAUSIBLE_INPUT: self._implausible_run >= MISSING_CYCLES
-            or self._flood_run >= MISSING_CYCLES
-            or t - self._implausible_t < DEGRADED_HOLD_S,
+            Fault.OBSERVER_DIVERGENCE: anomalies.diverged_within_hold(t),
+            Fault.IMPLAUSIBLE_INPUT: anomalies.implausible_input(t),
             Fault.RECORDING_FAILURE: self.recorder is not None and self.recorder.failed,
             Fault.TWO_SENDERS: any(t - h.other_sender_s < DEGRADED_HOLD_S for h in health.values()),
         }
@@ -478,7 +460,7 @@ class RolloverService:
             return ServiceState.DEGRADED
         if result.estimate.valid:
             return ServiceState.RUNNING
-        return ServiceState.DEGRADED if self._ran_valid else ServiceState.CONVERGING
+        return ServiceState.DEGRADED if self.anomalies.ran_valid else ServiceState.CONVERGING
 
     def _status(self, inputs_fresh: tuple[bool, ...]) -> ServiceStatus:
         stats, loop = self.parser.stats, self.stats
