@@ -38,7 +38,6 @@ import logging
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
@@ -67,6 +66,7 @@ from service.estimation.inputs import INPUT_MESSAGES
 from service.onboard.anomalies import DEGRADED_HOLD_S, Anomalies
 from service.onboard.busio import BusLink, bus_factory
 from service.onboard.clock import ServiceClock
+from service.onboard.housekeeping import Housekeeping
 from service.onboard.loopstats import LatencyProbe, LoopStats
 from service.onboard.outputs import OutputScheduler
 from service.onboard.recorder import Recorder, log_time_ns
@@ -88,9 +88,6 @@ CLAIM_RETRY_S = 1.0
 """How often an address claim that could not be sent is tried again [s]."""
 ERROR_LOG_EVERY_S = 10.0
 """Rate limit of the loop's unexpected-error log [s]."""
-ROAD_STATS_PERIOD_S = 0.1
-"""How often the road roughness and DLC sent on the bus are re-read [s] (a read walks
-the windows; they are window figures over 100 m and 10 s, slow to change)."""
 
 
 class Publisher(Protocol):
@@ -217,21 +214,15 @@ class RolloverService:
         """Trigger frame → RolloverWarning latency samples (:mod:`service.onboard.loopstats`)."""
         self.anomalies = Anomalies()
         """The evidence behind the held faults (:mod:`service.onboard.anomalies`)."""
+        self.housekeeping = Housekeeping(self.config.status_period_s)
+        """/status, systemd, road figures, a pending DM1 (:mod:`service.onboard.housekeeping`)."""
         self._last_result: CycleResult | None = None
         self._last_cycle_t = self.clock()
         self._started_t = self._last_cycle_t
         """When the service started [s] (frame timebase): never-received inputs count
         from here (:meth:`_stale`)."""
-        self._next_status_t = -math.inf
-        self._next_watchdog = 0.0
-        self._ready_sent = False
-        self._status_sent = ""
-        self._dm1_changed = False
-        self._rate_window: deque[tuple[float, int, int]] = deque(maxlen=128)
         self._claim_ready_logged = False
         self._warning_pgn = self.db.message("RolloverWarning").pgn
-        self._road = (math.nan, math.nan)
-        self._road_next_t = -math.inf
         self._claim_ok = False
         self._claim_retry_mono = 0.0
         self._rebuilds_seen = 0
@@ -309,7 +300,7 @@ class RolloverService:
         # the estimators' timers count on frame time too: the next cycle restarts them
         # (Cycle.restart, as offline; the estimate is invalid for the observer's
         # convergence time)
-        self._next_status_t = self._road_next_t = -math.inf
+        self.housekeeping.restart()
         self._last_cycle_t = t
         self._started_t = min(self._started_t, t)
         # the faults held for a second after their last sign: from the new time on
@@ -357,7 +348,7 @@ class RolloverService:
             return
         result = replace(last, warning=replace(last.warning, changed=False))
         fresh = tuple(self.parser.health[n].valid for n in INPUT_MESSAGES)
-        frames = self.outputs.cycle(now, result, self._status(fresh), *self._road)
+        frames = self.outputs.cycle(now, result, self._status(fresh), *self.housekeeping.road)
         self._send(frames, self.clock())
 
     def _silent_cycle(self, t: float) -> None:
@@ -422,16 +413,15 @@ class RolloverService:
         now = self.clocks.schedule_now()
         claimed = self._claim_ok and self.claimer.ready(now)
         self.latency.warning_sent = None
+        housekeeping = self.housekeeping
         if claimed:
-            if t >= self._road_next_t:  # the window figures change slowly: 10 Hz is plenty
-                self._road = (self.roadstats.iri_m_per_km, self.roadstats.dlc)
-                self._road_next_t = t + ROAD_STATS_PERIOD_S
-            frames = self.outputs.cycle(now, result, status, *self._road)
+            road = housekeeping.road_figures(t, self.roadstats)
+            frames = self.outputs.cycle(now, result, status, *road)
             self._send(frames, t)
-        self._dm1_changed |= changed  # remembered until there is an address to send from
+        housekeeping.dm1_pending |= changed  # remembered until there is an address to send from
         if claimed:
-            self._send_dm1(now, changed=self._dm1_changed)
-            self._dm1_changed = False
+            self._send_dm1(now, changed=housekeeping.dm1_pending)
+            housekeeping.dm1_pending = False
         self._record(t, result, status, silent=silent)
         self._notify(status)
         self._update_view(t, result, status, frames)
@@ -493,8 +483,7 @@ class RolloverService:
         event = result.warning.event
         if event is not None:
             messages.append(("/warning", event.to_message()))
-        if t >= self._next_status_t:
-            self._next_status_t = max(self._next_status_t + self.config.status_period_s, t)
+        if self.housekeeping.status_due(t):
             messages.append(("/status", status.to_message(t)))
         for sink in sinks:
             put = sink.put if isinstance(sink, Recorder) else sink.publish
@@ -510,23 +499,22 @@ class RolloverService:
         it stops when the loop stalls."""
         if self.notifier is None:
             return
-        if not self._ready_sent:
+        hk = self.housekeeping
+        if not hk.ready_sent:
             if not (self.link.up and self.claimer.settled(self.clocks.schedule_now())):
                 return
-            self.notifier.ready(self._status_line(status))
-            self._ready_sent = True
-            self._status_sent = self._status_line(status)
+            line = self._status_line(status)
+            self.notifier.ready(line)
+            hk.ready_sent = True
+            hk.status_sent = line
         else:
             line = self._status_line(status)
-            if line != self._status_sent:
+            if line != hk.status_sent:
                 self.notifier.status(line)
-                self._status_sent = line
+                hk.status_sent = line
         wd = self.config.watchdog_s
-        if wd is not None:
-            now = time.monotonic()
-            if now >= self._next_watchdog:
-                self.notifier.watchdog()
-                self._next_watchdog = now + wd
+        if wd is not None and hk.watchdog_due(time.monotonic(), wd):
+            self.notifier.watchdog()
 
     @staticmethod
     def _status_line(status: ServiceStatus) -> str:
@@ -545,10 +533,9 @@ class RolloverService:
             stats.note_warning(t, event)
         if self.on_cycle is None:
             return
-        now = time.monotonic()
-        self._rate_window.append((now, stats.frames_rx, stats.frames_tx))
-        t0, rx0, tx0 = self._rate_window[0]
-        span = now - t0
+        rx_rate, tx_rate = self.housekeeping.rates(
+            time.monotonic(), stats.frames_rx, stats.frames_tx
+        )
         latest = dict(self.view.latest_tx)
         for can_id, data in frames:
             layout = self.db.match(can_id)
@@ -563,8 +550,8 @@ class RolloverService:
             status=status,
             frames_rx=stats.frames_rx,
             frames_tx=stats.frames_tx,
-            rx_rate=(stats.frames_rx - rx0) / span if span > 0 else 0.0,
-            tx_rate=(stats.frames_tx - tx0) / span if span > 0 else 0.0,
+            rx_rate=rx_rate,
+            tx_rate=tx_rate,
             latest_tx=latest,
         )
         self.on_cycle(self.view)
