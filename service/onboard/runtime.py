@@ -65,6 +65,7 @@ from service.errors import ConfigError
 from service.estimation.inputs import INPUT_MESSAGES
 from service.onboard.anomalies import DEGRADED_HOLD_S, Anomalies
 from service.onboard.busio import BusLink, bus_factory
+from service.onboard.claim_retry import ClaimRetry
 from service.onboard.clock import ServiceClock
 from service.onboard.housekeeping import Housekeeping
 from service.onboard.loopstats import LatencyProbe, LoopStats
@@ -84,8 +85,6 @@ J1939_MANAGEMENT_FILTERS = (
 
 E2E_INPUTS = ("SuspensionLevelTractor", "SuspensionLevelTrailer", "BodyMotion")
 """The E2E-protected inputs (CAN.md): their persistent failure is the E2E DTC."""
-CLAIM_RETRY_S = 1.0
-"""How often an address claim that could not be sent is tried again [s]."""
 ERROR_LOG_EVERY_S = 10.0
 """Rate limit of the loop's unexpected-error log [s]."""
 
@@ -202,6 +201,8 @@ class RolloverService:
             ),
             sa,
         )
+        self.claim = ClaimRetry()
+        """When to send the address claim again (:mod:`service.onboard.claim_retry`)."""
         self.outputs = OutputScheduler(self.db, sa)
         self.dm1 = Dm1Transmitter(sa)
         self.faults = FaultMonitor()
@@ -218,14 +219,11 @@ class RolloverService:
         """/status, systemd, road figures, a pending DM1 (:mod:`service.onboard.housekeeping`)."""
         self._last_result: CycleResult | None = None
         self._last_cycle_t = self.clock()
+        """Frame time of the latest cycle, stepped or silent [s]."""
         self._started_t = self._last_cycle_t
         """When the service started [s] (frame timebase): never-received inputs count
         from here (:meth:`_stale`)."""
-        self._claim_ready_logged = False
         self._warning_pgn = self.db.message("RolloverWarning").pgn
-        self._claim_ok = False
-        self._claim_retry_mono = 0.0
-        self._rebuilds_seen = 0
 
     # --------------------------------------------------------------- sending
 
@@ -344,7 +342,7 @@ class RolloverService:
         the last cycle's result (no new warning event, nothing recorded)."""
         last = self._last_result
         now = self.clocks.schedule_now()
-        if last is None or not (self._claim_ok and self.claimer.ready(now)):
+        if last is None or not (self.claim.sent and self.claimer.ready(now)):
             return
         result = replace(last, warning=replace(last.warning, changed=False))
         fresh = tuple(self.parser.health[n].valid for n in INPUT_MESSAGES)
@@ -411,7 +409,7 @@ class RolloverService:
         # the output schedules run on a clock of their own, not on the frames' stamps:
         # jittered stamps move the cycles' times back and forth, never this clock
         now = self.clocks.schedule_now()
-        claimed = self._claim_ok and self.claimer.ready(now)
+        claimed = self.claim.sent and self.claimer.ready(now)
         self.latency.warning_sent = None
         housekeeping = self.housekeeping
         if claimed:
@@ -578,9 +576,7 @@ class RolloverService:
         frames = self.claimer.start(now)
         before = self.stats.frames_tx
         self._send(frames, now)
-        self._claim_ok = self.stats.frames_tx > before
-        self._claim_retry_mono = time.monotonic() + CLAIM_RETRY_S
-        self._rebuilds_seen = self.link.rebuilds
+        self.claim.tried(self.stats.frames_tx > before, self.link.rebuilds)
 
     def run(self, stop: threading.Event, *, until_mono: float = math.inf) -> dict[str, Any]:
         """The loop, until ``stop`` is set (or ``until_mono``, a monotonic time [s]);
@@ -608,8 +604,7 @@ class RolloverService:
                 log.exception("service loop: unexpected error (%d so far)", stats.loop_errors)
 
     def _poll(self, max_wait_s: float) -> None:
-        rebuilt = self.link.rebuilds != self._rebuilds_seen
-        if rebuilt or (not self._claim_ok and time.monotonic() >= self._claim_retry_mono):
+        if self.claim.due(self.link.rebuilds):
             self._claim()  # a claim that never went out, or a new bus: claim (again)
         retry = self.claimer.poll(self.clocks.schedule_now())  # after "cannot claim", its backoff
         if retry:
@@ -635,8 +630,8 @@ class RolloverService:
                 self._merged_cycle()
         if now - self._last_cycle_t > self.config.silence_s:
             self._silent_cycle(now)
-        if not self._claim_ready_logged and self.claimer.state is ClaimState.CLAIMED:
-            self._claim_ready_logged = True
+        if not self.claim.ready_logged and self.claimer.state is ClaimState.CLAIMED:
+            self.claim.ready_logged = True
             log.info("J1939 address %#04x claimed", self.claimer.address)
 
     def summary(self) -> dict[str, Any]:
