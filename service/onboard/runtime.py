@@ -219,7 +219,9 @@ class RolloverService:
         """/status, systemd, road figures, a pending DM1 (:mod:`service.onboard.housekeeping`)."""
         self._last_result: CycleResult | None = None
         self._last_cycle_t = self.clock()
-        """Frame time of the latest cycle, stepped or silent [s]."""
+        """Frame time the silence limit counts from [s]: the latest cycle's (after a silent
+        cycle, one sensor cycle less than the limit before it; after a clock step, the
+        step's)."""
         self._started_t = self._last_cycle_t
         """When the service started [s] (frame timebase): never-received inputs count
         from here (:meth:`_stale`)."""
