@@ -38,13 +38,11 @@ import logging
 import math
 import threading
 import time
-from collections import Counter, deque
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import can
-import numpy as np
 
 from service.can import CanDatabase, load_database
 from service.can.address_claim import (
@@ -58,14 +56,19 @@ from service.can.dm1 import Dm1Transmitter
 from service.can.e2e import E2EState
 from service.can.faults import Fault, FaultMonitor
 from service.can.j1939 import pgn_of
-from service.can.parser import TIME_FAR, TIME_GATE_S, MessageHealth
+from service.can.parser import TIME_FAR, MessageHealth
 from service.chain.cycle import Cycle, CycleAssembler
-from service.chain.pipeline import MISSING_CYCLES, CycleResult, RolloverPipeline
+from service.chain.pipeline import CycleResult, RolloverPipeline
 from service.chain.replay import is_management, service_parser
 from service.drivelog.topics import estimate_message, frame_to_record
 from service.errors import ConfigError
 from service.estimation.inputs import INPUT_MESSAGES
+from service.onboard.anomalies import DEGRADED_HOLD_S, Anomalies
 from service.onboard.busio import BusLink, bus_factory
+from service.onboard.claim_retry import ClaimRetry
+from service.onboard.clock import ServiceClock
+from service.onboard.housekeeping import Housekeeping
+from service.onboard.loopstats import LatencyProbe, LoopStats
 from service.onboard.outputs import OutputScheduler
 from service.onboard.recorder import Recorder, log_time_ns
 from service.onboard.status import ServiceState, ServiceStatus
@@ -82,15 +85,8 @@ J1939_MANAGEMENT_FILTERS = (
 
 E2E_INPUTS = ("SuspensionLevelTractor", "SuspensionLevelTrailer", "BodyMotion")
 """The E2E-protected inputs (CAN.md): their persistent failure is the E2E DTC."""
-DEGRADED_HOLD_S = 1.0
-"""An observer divergence keeps the service Degraded (and its DTC active) this long [s]."""
-CLAIM_RETRY_S = 1.0
-"""How often an address claim that could not be sent is tried again [s]."""
 ERROR_LOG_EVERY_S = 10.0
 """Rate limit of the loop's unexpected-error log [s]."""
-ROAD_STATS_PERIOD_S = 0.1
-"""How often the road roughness and DLC sent on the bus are re-read [s] (a read walks
-the windows; they are window figures over 100 m and 10 s, slow to change)."""
 
 
 class Publisher(Protocol):
@@ -181,11 +177,9 @@ class RolloverService:
         x = self.config.speedup
         if not (math.isfinite(x) and x > 0):
             raise ConfigError(f"speedup must be finite and > 0, got {x!r}")
-        self._offset = (time.time() - time.monotonic()) * x
-        """Frame timebase minus the (scaled) monotonic clock [s]: from the wall clock at
-        start, then from every frame received (see :meth:`_now`)."""
-        self._own_clock = clock is None
-        self.clock: Callable[[], float] = clock if clock is not None else self._now
+        self.clocks = ServiceClock.started(x, clock)
+        """The frames' timebase and the schedules' clock (:mod:`service.onboard.clock`)."""
+        self.clock: Callable[[], float] = clock if clock is not None else self.clocks.now
         """Now on the frames' timebase [s] (a replay or a test passes its own)."""
         self.link = link
         self.vehicle = vehicle
@@ -207,101 +201,43 @@ class RolloverService:
             ),
             sa,
         )
+        self.claim = ClaimRetry()
+        """When to send the address claim again (:mod:`service.onboard.claim_retry`)."""
         self.outputs = OutputScheduler(self.db, sa)
         self.dm1 = Dm1Transmitter(sa)
         self.faults = FaultMonitor()
         self.roadstats = RoadStats()
         self.state = ServiceState.INIT
         self.view = LiveView()
-        self.frames_rx = 0
-        self.frames_tx = 0
-        self.first_frame_t: float | None = None
-        """Timestamp of the first frame received [s] (frame timebase)."""
-        self.cycles = 0
-        self.closed_by: Counter[str] = Counter()
-        """Cycles by what closed them: complete, next (a frame missing), deadline."""
-        self.overruns = 0
-        self.latencies_ms: deque[float] = deque(maxlen=100_000)
-        """Trigger frame received (its bus timestamp) → RolloverWarning sent, per
-        complete cycle [ms]: the frame's age when taken from the bus (wall clock minus
-        its stamp) plus the service's share (monotonic). A sample whose age is not
-        within [0, TIME_GATE_S] is skipped (``latency_skipped``): its stamp is not on
-        the wall clock (the clock that stamps the frames stepped, or the stamps come
-        from another clock), so the difference says nothing about latency."""
-        self.latency_skipped = 0
-        """Latency samples skipped for a stamp off the wall clock [-]."""
-        self.processing_ms: deque[float] = deque(maxlen=100_000)
-        """Trigger frame taken from the bus → RolloverWarning sent: the service's own
-        share of the latency [ms]."""
-        self._rx_perf = time.perf_counter()
-        self._rx_wall = time.time() * self.config.speedup
-        """Wall clock (× speedup) when the latest frame was taken from the bus [s]."""
-        self.warnings: deque[dict[str, Any]] = deque(maxlen=10_000)
-        """Level changes: {"t", "level", "name"} (the demo's JSON; the last 10 000)."""
-        self.max_abs_ltr = 0.0
+        self.stats = LoopStats()
+        """The loop's counters (:mod:`service.onboard.loopstats`)."""
+        self.latency = LatencyProbe()
+        """Trigger frame → RolloverWarning latency samples (:mod:`service.onboard.loopstats`)."""
+        self.anomalies = Anomalies()
+        """The evidence behind the held faults (:mod:`service.onboard.anomalies`)."""
+        self.housekeeping = Housekeeping(self.config.status_period_s)
+        """/status, systemd, road figures, a pending DM1 (:mod:`service.onboard.housekeeping`)."""
         self._last_result: CycleResult | None = None
         self._last_cycle_t = self.clock()
+        """Frame time the silence limit counts from [s]: the latest cycle's (after a silent
+        cycle, one sensor cycle less than the limit before it; after a clock step, the
+        step's)."""
         self._started_t = self._last_cycle_t
         """When the service started [s] (frame timebase): never-received inputs count
         from here (:meth:`_stale`)."""
-        self._ran_valid = False
-        self._diverged_t = -math.inf
-        self._implausible_run = 0
-        self._implausible = 0
-        """Implausible input frames counted so far [-]."""
-        self._implausible_t = -math.inf
-        """Frame time of the cycle that saw the latest implausible frame [s]."""
-        self._merged = 0
-        """Cycles the assembler had merged at the latest stepped cycle [-]."""
-        self._flood_run = 0
-        """Stepped cycles in a row each after merged ones (an input faster than its
-        period: a babbling sender, a flood) [-]."""
-        self._next_status_t = -math.inf
-        self._next_watchdog = 0.0
-        self._ready_sent = False
-        self._status_sent = ""
-        self._dm1_changed = False
-        self._rate_window: deque[tuple[float, int, int]] = deque(maxlen=128)
-        self._claim_ready_logged = False
         self._warning_pgn = self.db.message("RolloverWarning").pgn
-        self._road = (math.nan, math.nan)
-        self._road_next_t = -math.inf
-        self._warning_sent: float | None = None
-        """perf_counter [s] when this cycle's RolloverWarning went out."""
-        self.clock_steps = 0
-        """Times the frames' timebase stepped back (a step the parser's time gate
-        confirmed, :func:`~service.can.parser.time_gate`)."""
-        self.loop_errors = 0
-        """Unexpected exceptions caught in the loop (logged, the loop carries on)."""
-        self._loop_error_logged = -math.inf
-        self._claim_ok = False
-        self._claim_retry_mono = 0.0
-        self._rebuilds_seen = 0
-
-    def _now(self) -> float:
-        """The frames' timebase now [s]: the monotonic clock carried on from the latest
-        accepted frame's timestamp. Deadlines follow the frames, not the wall clock, so
-        a wall clock step (the kernel stamps SocketCAN frames with it) neither fires
-        every deadline at once nor stops them; a far stamp moves nothing (the parser's
-        time gate), a step the gate confirms restarts the schedules."""
-        return time.monotonic() * self.config.speedup + self._offset
-
-    def _schedule_now(self) -> float:
-        """The output and DM1 schedules' clock [s]: on the service's own clock the
-        monotonic clock (sensor seconds), which no stamp moves, so that stamps jittered
-        back do not pull the schedules back; a replay's or a test's clock otherwise."""
-        return time.monotonic() * self.config.speedup if self._own_clock else self.clock()
 
     # --------------------------------------------------------------- sending
 
     def _send(self, frames: list[tuple[int, bytes]], t_frame: float) -> None:
         """Send (can_id, data) frames and record them on /can/tx."""
+        stats, latency = self.stats, self.latency
         for can_id, data in frames:
             msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=True)
             if self.link.send(msg):
-                self.frames_tx += 1
-                if self._warning_sent is None and pgn_of(can_id) == self._warning_pgn:
-                    self._warning_sent = time.perf_counter()
+                stats.frames_tx += 1
+                if latency.warning_sent is None and pgn_of(can_id) == self._warning_pgn:
+                    latency.warning_sent = time.perf_counter()
                 if self.recorder is not None:
                     ts = self.clock()
                     self.recorder.put(
@@ -311,23 +247,24 @@ class RolloverService:
     # ------------------------------------------------------------- receiving
 
     def _on_frame(self, msg: can.Message) -> None:
-        self._rx_perf = time.perf_counter()
+        latency, stats = self.latency, self.stats
+        latency.rx_perf = time.perf_counter()
         # wall clock: the frames' stamps are wall-clock receive times
-        self._rx_wall = time.time() * self.config.speedup
-        self.frames_rx += 1
+        latency.rx_wall = time.time() * self.config.speedup
+        stats.frames_rx += 1
         t = msg.timestamp * self.config.speedup
         # a frame stamped far from the frame time (one glitched stamp) moves no clock or
         # deadline: the parser rejects it; a step its gate confirms is the clock's
         verdict = self.parser.time_verdict(t) if math.isfinite(t) else TIME_FAR
         now = self.parser.frame_time(t) if verdict != TIME_FAR else math.nan
         if verdict != TIME_FAR:
-            if self.first_frame_t is None:
-                self.first_frame_t = t
+            if stats.first_frame_t is None:
+                stats.first_frame_t = t
             # deadlines and silence follow the latest stamp (as corroborated: one frame
             # stamped ahead moves nothing), as the replay's do (a clock kept ahead of
             # the stamps made every cycle "silent" after a step back of less than the
             # gate: no warning at all); the output schedules do not
-            self._offset = now - time.monotonic() * self.config.speedup
+            self.clocks.follow(now)
         data = bytes(msg.data)
         if self.recorder is not None and math.isfinite(t) and not msg.is_remote_frame:
             self.recorder.put_frame(
@@ -356,22 +293,21 @@ class RolloverService:
         """The frames' timebase stepped back (the wall clock was set back; the parser
         rebases its own times when it takes the frame): restart every schedule at ``t``
         [s] instead of waiting for the old due times to come round again."""
-        self.clock_steps += 1
+        self.stats.clock_steps += 1
         log.warning("frame clock stepped back to %.3f s; schedules and the estimator restarted", t)
         self.outputs.restart_schedules()
         self.dm1.restart_schedule()
         # the estimators' timers count on frame time too: the next cycle restarts them
         # (Cycle.restart, as offline; the estimate is invalid for the observer's
         # convergence time)
-        self._next_status_t = self._road_next_t = -math.inf
+        self.housekeeping.restart()
         self._last_cycle_t = t
         self._started_t = min(self._started_t, t)
         # the faults held for a second after their last sign: from the new time on
-        self._diverged_t = min(self._diverged_t, t)
-        self._implausible_t = min(self._implausible_t, t)
+        self.anomalies.clock_stepped_back(t)
 
     def _on_management(self, can_id: int, data: bytes) -> None:
-        now = self._schedule_now()  # the claim's timers: no frame stamp moves them
+        now = self.clocks.schedule_now()  # the claim's timers: no frame stamp moves them
         frames, dm1_requested = self.claimer.on_frame(now, can_id, data)
         self._send(frames, now)
         self._sync_address()
@@ -389,36 +325,30 @@ class RolloverService:
 
     def _run_cycle(self, cycle: Cycle) -> None:
         m = cycle.measurement
-        self.closed_by[cycle.closed_by] += 1
+        self.stats.closed_by[cycle.closed_by] += 1
         t0 = time.perf_counter()
         result = self.pipeline.step(m, cycle.dt, restart=cycle.restart)
         if result.diverged:
-            self._diverged_t = m.t
+            self.anomalies.diverged_t = m.t
         self._after_cycle(m.t, result, m.inputs_fresh, fresh=m.fresh, needed_missing=cycle)
-        if cycle.closed_by == "complete" and self._warning_sent is not None:
+        if cycle.closed_by == "complete":
             # the cycle's last input frame (its bus stamp; taken from the bus) -> warning sent
-            own_ms = (self._warning_sent - self._rx_perf) * 1e3
-            age_s = (self._rx_wall - m.t) / self.config.speedup
-            if 0.0 <= age_s <= TIME_GATE_S:
-                self.latencies_ms.append(age_s * 1e3 + own_ms)
-            else:
-                self.latency_skipped += 1
-            self.processing_ms.append(own_ms)
+            self.latency.sample(m.t, self.config.speedup)
         self.roadstats.update(result.estimate, m.speed, cycle.dt)  # after the frames went out
         if time.perf_counter() - t0 > self.assembler.cycle_s / self.config.speedup:
-            self.overruns += 1  # longer than a sensor cycle of wall time
+            self.stats.overruns += 1  # longer than a sensor cycle of wall time
 
     def _merged_cycle(self) -> None:
         """A cycle merged into the next (no estimator step: frames faster than the
         sensor cycle, or stamps jittered back): the outputs keep their schedule, with
         the last cycle's result (no new warning event, nothing recorded)."""
         last = self._last_result
-        now = self._schedule_now()
-        if last is None or not (self._claim_ok and self.claimer.ready(now)):
+        now = self.clocks.schedule_now()
+        if last is None or not (self.claim.sent and self.claimer.ready(now)):
             return
         result = replace(last, warning=replace(last.warning, changed=False))
         fresh = tuple(self.parser.health[n].valid for n in INPUT_MESSAGES)
-        frames = self.outputs.cycle(now, result, self._status(fresh), *self._road)
+        frames = self.outputs.cycle(now, result, self._status(fresh), *self.housekeeping.road)
         self._send(frames, self.clock())
 
     def _silent_cycle(self, t: float) -> None:
@@ -445,25 +375,18 @@ class RolloverService:
         silent: bool = False,
     ) -> None:
         if not silent:
-            self.cycles += 1
+            self.stats.cycles += 1
         self._last_result = result
         self._last_cycle_t = t
+        anomalies = self.anomalies
         est = result.estimate
         if est.valid:
-            self._ran_valid = True
-            lmax = (
-                float(np.nanmax(np.abs(est.ltr_axles))) if np.isfinite(est.ltr_axles).any() else 0.0
-            )
-            self.max_abs_ltr = max(self.max_abs_ltr, lmax)
+            anomalies.ran_valid = True
+            self.stats.note_estimate(est)
         health = self.parser.health
         if needed_missing is not None:  # a stepped cycle: the pipeline counts missing signals
-            self._implausible_run = self.pipeline.missing_run if fresh else 0
-            merged = self.assembler.merged
-            self._flood_run = self._flood_run + 1 if merged != self._merged else 0
-            self._merged = merged
-        implausible = sum(h.implausible for h in health.values())
-        if implausible != self._implausible:
-            self._implausible, self._implausible_t = implausible, t
+            anomalies.stepped(self.pipeline.missing_run if fresh else 0, self.assembler.merged)
+        anomalies.count_implausible(t, sum(h.implausible for h in health.values()))
         stale = self._stale
         active = {
             Fault.LEVEL_SENSOR_TIMEOUT: stale("SuspensionLevelTractor", t)
@@ -474,10 +397,8 @@ class RolloverService:
             # their own DTC, FMI 9 (no usable frames at the expected rate)
             Fault.VDC2_TIMEOUT: stale("VDC2", t) or _failing(health["VDC2"]),
             Fault.SPEED_TIMEOUT: stale("CCVS1", t) or _failing(health["CCVS1"]),
-            Fault.OBSERVER_DIVERGENCE: t - self._diverged_t < DEGRADED_HOLD_S,
-            Fault.IMPLAUSIBLE_INPUT: self._implausible_run >= MISSING_CYCLES
-            or self._flood_run >= MISSING_CYCLES
-            or t - self._implausible_t < DEGRADED_HOLD_S,
+            Fault.OBSERVER_DIVERGENCE: anomalies.diverged_within_hold(t),
+            Fault.IMPLAUSIBLE_INPUT: anomalies.implausible_input(t),
             Fault.RECORDING_FAILURE: self.recorder is not None and self.recorder.failed,
             Fault.TWO_SENDERS: any(t - h.other_sender_s < DEGRADED_HOLD_S for h in health.values()),
         }
@@ -489,19 +410,18 @@ class RolloverService:
         frames: list[tuple[int, bytes]] = []
         # the output schedules run on a clock of their own, not on the frames' stamps:
         # jittered stamps move the cycles' times back and forth, never this clock
-        now = self._schedule_now()
-        claimed = self._claim_ok and self.claimer.ready(now)
-        self._warning_sent = None
+        now = self.clocks.schedule_now()
+        claimed = self.claim.sent and self.claimer.ready(now)
+        self.latency.warning_sent = None
+        housekeeping = self.housekeeping
         if claimed:
-            if t >= self._road_next_t:  # the window figures change slowly: 10 Hz is plenty
-                self._road = (self.roadstats.iri_m_per_km, self.roadstats.dlc)
-                self._road_next_t = t + ROAD_STATS_PERIOD_S
-            frames = self.outputs.cycle(now, result, status, *self._road)
+            road = housekeeping.road_figures(t, self.roadstats)
+            frames = self.outputs.cycle(now, result, status, *road)
             self._send(frames, t)
-        self._dm1_changed |= changed  # remembered until there is an address to send from
+        housekeeping.dm1_pending |= changed  # remembered until there is an address to send from
         if claimed:
-            self._send_dm1(now, changed=self._dm1_changed)
-            self._dm1_changed = False
+            self._send_dm1(now, changed=housekeeping.dm1_pending)
+            housekeeping.dm1_pending = False
         self._record(t, result, status, silent=silent)
         self._notify(status)
         self._update_view(t, result, status, frames)
@@ -530,20 +450,20 @@ class RolloverService:
             return ServiceState.DEGRADED
         if result.estimate.valid:
             return ServiceState.RUNNING
-        return ServiceState.DEGRADED if self._ran_valid else ServiceState.CONVERGING
+        return ServiceState.DEGRADED if self.anomalies.ran_valid else ServiceState.CONVERGING
 
     def _status(self, inputs_fresh: tuple[bool, ...]) -> ServiceStatus:
-        stats = self.parser.stats
+        stats, loop = self.parser.stats, self.stats
         return ServiceStatus(
             state=self.state,
             observer_converged=bool(self._last_result and self._last_result.estimate.valid),
             inputs_fresh=tuple(bool(x) for x in inputs_fresh),
             e2e_errors=stats.crc_errors + stats.counter_errors,
             frames_dropped=stats.dropped + (self.recorder.dropped if self.recorder else 0),
-            cycle_overruns=self.overruns,
+            cycle_overruns=loop.overruns,
             source_address=self.claimer.address,
-            frames_rx=self.frames_rx,
-            frames_tx=self.frames_tx,
+            frames_rx=loop.frames_rx,
+            frames_tx=loop.frames_tx,
             active_dtcs=tuple(f"{d.spn}/{d.fmi}" for d in self.faults.active_dtcs),
             recording=(
                 "off" if self.recorder is None else "failed" if self.recorder.failed else "on"
@@ -563,8 +483,7 @@ class RolloverService:
         event = result.warning.event
         if event is not None:
             messages.append(("/warning", event.to_message()))
-        if t >= self._next_status_t:
-            self._next_status_t = max(self._next_status_t + self.config.status_period_s, t)
+        if self.housekeeping.status_due(t):
             messages.append(("/status", status.to_message(t)))
         for sink in sinks:
             put = sink.put if isinstance(sink, Recorder) else sink.publish
@@ -580,23 +499,22 @@ class RolloverService:
         it stops when the loop stalls."""
         if self.notifier is None:
             return
-        if not self._ready_sent:
-            if not (self.link.up and self.claimer.settled(self._schedule_now())):
+        hk = self.housekeeping
+        if not hk.ready_sent:
+            if not (self.link.up and self.claimer.settled(self.clocks.schedule_now())):
                 return
-            self.notifier.ready(self._status_line(status))
-            self._ready_sent = True
-            self._status_sent = self._status_line(status)
+            line = self._status_line(status)
+            self.notifier.ready(line)
+            hk.ready_sent = True
+            hk.status_sent = line
         else:
             line = self._status_line(status)
-            if line != self._status_sent:
+            if line != hk.status_sent:
                 self.notifier.status(line)
-                self._status_sent = line
+                hk.status_sent = line
         wd = self.config.watchdog_s
-        if wd is not None:
-            now = time.monotonic()
-            if now >= self._next_watchdog:
-                self.notifier.watchdog()
-                self._next_watchdog = now + wd
+        if wd is not None and hk.watchdog_due(time.monotonic(), wd):
+            self.notifier.watchdog()
 
     @staticmethod
     def _status_line(status: ServiceStatus) -> str:
@@ -609,31 +527,31 @@ class RolloverService:
     def _update_view(
         self, t: float, result: CycleResult, status: ServiceStatus, frames: list[tuple[int, bytes]]
     ) -> None:
+        stats = self.stats
         event = result.warning.event
         if event is not None:
-            self.warnings.append({"t": t, "level": int(event.level), "name": event.name})
+            stats.note_warning(t, event)
         if self.on_cycle is None:
             return
-        now = time.monotonic()
-        self._rate_window.append((now, self.frames_rx, self.frames_tx))
-        t0, rx0, tx0 = self._rate_window[0]
-        span = now - t0
+        rx_rate, tx_rate = self.housekeeping.rates(
+            time.monotonic(), stats.frames_rx, stats.frames_tx
+        )
         latest = dict(self.view.latest_tx)
         for can_id, data in frames:
             layout = self.db.match(can_id)
             if layout is not None:
                 latest[layout.name] = data.hex(" ")
-        t_first = self.first_frame_t if self.first_frame_t is not None else t
+        t_first = stats.first_frame_t if stats.first_frame_t is not None else t
         self.view = LiveView(
             t=t,
             drive_s=t - t_first,
             state=self.state,
             result=result,
             status=status,
-            frames_rx=self.frames_rx,
-            frames_tx=self.frames_tx,
-            rx_rate=(self.frames_rx - rx0) / span if span > 0 else 0.0,
-            tx_rate=(self.frames_tx - tx0) / span if span > 0 else 0.0,
+            frames_rx=stats.frames_rx,
+            frames_tx=stats.frames_tx,
+            rx_rate=rx_rate,
+            tx_rate=tx_rate,
             latest_tx=latest,
         )
         self.on_cycle(self.view)
@@ -656,13 +574,11 @@ class RolloverService:
     def _claim(self) -> None:
         """Send the address claim; the 250 ms wait counts only from a claim that went out
         (retried every second until one does, and again after each bus rebuild)."""
-        now = self._schedule_now()
+        now = self.clocks.schedule_now()
         frames = self.claimer.start(now)
-        before = self.frames_tx
+        before = self.stats.frames_tx
         self._send(frames, now)
-        self._claim_ok = self.frames_tx > before
-        self._claim_retry_mono = time.monotonic() + CLAIM_RETRY_S
-        self._rebuilds_seen = self.link.rebuilds
+        self.claim.tried(self.stats.frames_tx > before, self.link.rebuilds)
 
     def run(self, stop: threading.Event, *, until_mono: float = math.inf) -> dict[str, Any]:
         """The loop, until ``stop`` is set (or ``until_mono``, a monotonic time [s]);
@@ -679,20 +595,20 @@ class RolloverService:
         open cycle's, or the silence limit) and run what is due. Deadlines and silence
         are judged only when the receive queue is empty, so frames that waited in the
         socket during a stall still close their own cycles. An unexpected exception is
-        logged (rate-limited), counted in ``loop_errors`` and survived."""
+        logged (rate-limited), counted in ``stats.loop_errors`` and survived."""
         try:
             self._poll(max_wait_s)
         except Exception:  # the loop must never stop warning silently
-            self.loop_errors += 1
-            if time.monotonic() >= self._loop_error_logged + ERROR_LOG_EVERY_S:
-                self._loop_error_logged = time.monotonic()
-                log.exception("service loop: unexpected error (%d so far)", self.loop_errors)
+            stats = self.stats
+            stats.loop_errors += 1
+            if time.monotonic() >= stats.loop_error_logged_mono + ERROR_LOG_EVERY_S:
+                stats.loop_error_logged_mono = time.monotonic()
+                log.exception("service loop: unexpected error (%d so far)", stats.loop_errors)
 
     def _poll(self, max_wait_s: float) -> None:
-        rebuilt = self.link.rebuilds != self._rebuilds_seen
-        if rebuilt or (not self._claim_ok and time.monotonic() >= self._claim_retry_mono):
+        if self.claim.due(self.link.rebuilds):
             self._claim()  # a claim that never went out, or a new bus: claim (again)
-        retry = self.claimer.poll(self._schedule_now())  # after "cannot claim", its backoff
+        retry = self.claimer.poll(self.clocks.schedule_now())  # after "cannot claim", its backoff
         if retry:
             self._send(retry, self.clock())
             self._sync_address()
@@ -716,47 +632,36 @@ class RolloverService:
                 self._merged_cycle()
         if now - self._last_cycle_t > self.config.silence_s:
             self._silent_cycle(now)
-        if not self._claim_ready_logged and self.claimer.state is ClaimState.CLAIMED:
-            self._claim_ready_logged = True
+        if not self.claim.ready_logged and self.claimer.state is ClaimState.CLAIMED:
+            self.claim.ready_logged = True
             log.info("J1939 address %#04x claimed", self.claimer.address)
 
     def summary(self) -> dict[str, Any]:
         """Counters and latency figures so far (the demo's and run's summary); the
         latency percentiles [ms] are None before the first cycle with a latency."""
-        stats = self.parser.stats
+        stats, loop = self.parser.stats, self.stats
         return {
-            "cycles": self.cycles,
-            "frames_rx": self.frames_rx,
-            "frames_tx": self.frames_tx,
+            "cycles": loop.cycles,
+            "frames_rx": loop.frames_rx,
+            "frames_tx": loop.frames_tx,
             "dropped": stats.dropped + (self.recorder.dropped if self.recorder else 0),
             "e2e_errors": stats.crc_errors + stats.counter_errors,
             "unknown_frames": stats.unknown_id,
-            "cycle_overruns": self.overruns,
+            "cycle_overruns": loop.overruns,
             "estimator_resets": self.pipeline.errors,
             "bus_rebuilds": self.link.rebuilds,
-            "closed_by": dict(self.closed_by),
+            "closed_by": dict(loop.closed_by),
             "cycles_merged": self.assembler.merged,
-            "loop_errors": self.loop_errors,
-            "clock_steps": self.clock_steps,
-            "latency_ms_p50": _percentile(self.latencies_ms, 50),
-            "latency_ms_p99": _percentile(self.latencies_ms, 99),
-            "latency_skipped": self.latency_skipped,
-            "processing_ms_p50": _percentile(self.processing_ms, 50),
-            "processing_ms_p99": _percentile(self.processing_ms, 99),
-            "max_abs_ltr": self.max_abs_ltr,
-            "warnings": list(self.warnings),
+            "loop_errors": loop.loop_errors,
+            "clock_steps": loop.clock_steps,
+            **self.latency.summary(),
+            "max_abs_ltr": loop.max_abs_ltr,
+            "warnings": list(loop.warnings),
             "source_address": self.claimer.address,
             "state": self.state.name,
             "claim": self.claimer.state.value,
             "claim_retries": self.claimer.retries,
         }
-
-
-def _percentile(values: Iterable[float], q: float) -> float | None:
-    """The ``q`` th percentile of the finite ``values`` (same unit), None when there is none."""
-    finite = np.fromiter(values, float)
-    finite = finite[np.isfinite(finite)]
-    return float(np.percentile(finite, q)) if finite.size else None
 
 
 def _failing(health: MessageHealth) -> bool:
