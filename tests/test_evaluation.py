@@ -10,7 +10,7 @@ import pytest
 
 from service.chain.pipeline import RolloverPipeline
 from service.estimation.estimator import ESTIMATORS, make_estimator
-from service.estimation.warning import WarningLevel
+from service.estimation.warning import WarningConfig, WarningLevel
 from sim.evaluation import (
     AFTER_S,
     EMPTY_GROSS_KG,
@@ -268,8 +268,10 @@ def test_the_oracle_lead_is_a_perfect_estimate_under_the_same_threshold(vehicle,
     assert raw is not None and band is not None and band < 0 < raw < 1.0
     assert oracle_leads(j_turn, 0.99, 0.99)[0] == 0.0
     assert oracle_leads(simulate("lane-change", seed=1, duration_s=5.0), 0.7, 0.99) == (None, None)
-    row = score(vehicle, "naive", j_turn, convergence=False)
-    assert (row.lead_time_oracle_s, row.lead_time_oracle_band_s) == (raw, band)
+    row = score(vehicle, "naive", j_turn, convergence=False)  # at the file's threshold
+    warning_ltr = WarningConfig.from_vehicle(vehicle).warning_ltr
+    expected = oracle_leads(j_turn, warning_ltr, 0.99)
+    assert (row.lead_time_oracle_s, row.lead_time_oracle_band_s) == expected
 
 
 def test_load_cases_are_the_stated_plants(vehicle):

@@ -232,12 +232,13 @@ def test_no_single_frame_edit_raises_a_level(frames, vehicle, edit):
 
 
 def test_without_the_confirmation_one_frame_raises_a_level(frames, vehicle):
-    """The tests above can fail: with ``[warning] confirm_s = 0`` a level frame +15 mm
-    (within the plausibility limit) raises a level again."""
+    """The tests above can fail: with neither of the warning's defences (``[warning]
+    confirm_s = 0``, and the raw LTR decided on: ``band_hz = 0``, a lift-off counted at
+    once) a level frame +15 mm (within the plausibility limit) raises a level again."""
+    raw = {"confirm_s": 0.0, "band_hz": 0.0, "liftoff_cycles": 1}
     immediate = replace(
-        vehicle, sections={**vehicle.sections, "warning": {**vehicle.sections["warning"],
-                                                           "confirm_s": 0.0}}
-    )  # fmt: skip
+        vehicle, sections={**vehicle.sections, "warning": {**vehicle.sections["warning"], **raw}}
+    )
     bad = edited(frames, "SuspensionLevelTractor", "LevelFrontLeft", 3.0, lambda v: v + 15.0)
     assert service_levels(bad, immediate)[0] > 0
     assert compiled_levels(bad, immediate)[0] > 0
