@@ -7,7 +7,6 @@ hold on a noisy machine.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import math
@@ -35,8 +34,6 @@ from service.estimation.estimator import (
     Measurement,
     make_estimator,
 )
-from service.estimation.observer.cycle import SlidingModeObserver
-from service.estimation.observer.gains import ObserverGains
 from service.onboard.runtime import ServiceConfig
 from service.vehicle.params import load_vehicle
 from sim.can_bench import bench_decode
@@ -153,19 +150,16 @@ def _pass_us(estimator: Estimator, data: list[Measurement]) -> float:
 
 
 def bench_estimators(quick: bool = False) -> dict[str, float]:
-    """observer_step_us, ukf_step_us, naive_step_us: one 10 ms cycle each on the same
+    """observer_step_us, kf_step_us, ukf_step_us, naive_step_us: one 10 ms cycle each on the same
     sensed lane change, same run: the median of interleaved passes (after a warm-up
-    pass that compiles), so that a busy spell hits every estimator alike, and
-    observer_noise_aware_step_us, the observer's other form (wheelbase preview
-    included: the speeds are the drive's); decision_us and pipeline_us: the TTR and warning stage
+    pass that compiles), so that a busy spell hits every estimator alike (kf_step_us,
+    the road-state Kalman filter, with its wheelbase preview: the speeds are the
+    drive's); decision_us and pipeline_us: the TTR and warning stage
     and the whole chain behind the SMO (also after a warm-up pass)."""
     vehicle = load_vehicle()
     data = simulate("lane-change", 1, 10.0 if quick else 20.0, vehicle=vehicle).measurements
     repeat = 3 if quick else 5
     estimators = {name: make_estimator(name, vehicle) for name in ESTIMATORS}
-    configured = ObserverGains.from_table(vehicle.sections.get("observer", {}), vehicle.source)
-    noise_aware = dataclasses.replace(configured, form="noise-aware")
-    estimators["observer_noise_aware"] = SlidingModeObserver(vehicle, noise_aware)
     for est in estimators.values():
         _pass_us(est, data[:50])  # warm-up: compiles
     passes: dict[str, list[float]] = {name: [] for name in estimators}

@@ -27,7 +27,7 @@ import numpy as np
 
 from service.errors import ConfigError, SimulationError
 from service.estimation.estimator import Measurement
-from service.estimation.observer.cycle import SlidingModeObserver
+from service.estimation.observer.cycle import RoadStateKalmanFilter, SlidingModeObserver
 from service.estimation.observer.gains import ObserverGains
 from service.vehicle.model import ITH, specific_force
 from service.vehicle.params import Vehicle, load_vehicle
@@ -52,14 +52,17 @@ cap: an hour at 2 kHz would not fit in memory as measurements)."""
 
 
 IDEAL_NOISE = 1e-6
-"""The noise-aware design's σ of ideal measurements [m, rad]."""
+"""The road-state Kalman filter's design σ of ideal measurements [m, rad]."""
 NOMINAL_ACCEL_SHARE = 0.1
-"""The noise-aware design's unmodelled accelerations on the nominal plant, as a share
+"""The road-state Kalman filter's design unmodelled accelerations on the nominal plant, as a share
 of the file's (a regularisation: nothing is unmodelled there)."""
 
 
-def gains_for_rate(gains: ObserverGains, rate_hz: float, refined: bool = True) -> ObserverGains:
-    """The observer gains for ideal measurements every ``1/rate_hz`` s.
+def gains_for_rate(
+    gains: ObserverGains, rate_hz: float, refined: bool = True, kalman: bool = False
+) -> ObserverGains:
+    """The observer gains for ideal measurements every ``1/rate_hz`` s (of the sliding mode
+    observer, or of the road-state Kalman filter: ``kalman``).
 
     The wheel rows' linear observer inside the boundary layer has natural frequency
     ω = √(H1·H2/(ε1·ε2)) and damping ½·√(H1·ε2/(H2·ε1)); scaling H1 and H2 by
@@ -71,7 +74,7 @@ def gains_for_rate(gains: ObserverGains, rate_hz: float, refined: bool = True) -
     The road model's bandwidth stays the file's. A sweep of k = 1, 2, 4, 8 at 100,
     250, 500 and 1 000 Hz on straight-iso-c and pothole had its minimum there.
 
-    The noise-aware form instead designs its gains for the sample period 1/rate_hz
+    The road-state Kalman filter instead designs its gains for the sample period 1/rate_hz
     and the ideal sensors (:data:`IDEAL_NOISE`: a micrometre, a microradian, no
     quantisation, standing for the exact y = q its Riccati design cannot take) and,
     on the nominal plant (not ``refined``: the observer's model is the plant's, so
@@ -79,7 +82,7 @@ def gains_for_rate(gains: ObserverGains, rate_hz: float, refined: bool = True) -
     (:data:`NOMINAL_ACCEL_SHARE`; with the file's, 3.6 % on straight-iso-c at 1 kHz,
     with a tenth 1.2 %).
     """
-    if gains.noise_aware:
+    if kalman:
         share = 1.0 if refined else NOMINAL_ACCEL_SHARE
         return dataclasses.replace(
             gains,
@@ -137,14 +140,16 @@ def ideally_sensed(
 
 
 def smo_fn_nrmse(
-    nominal: Vehicle, name: str, rate_hz: float, *, refined: bool, seed: int
+    nominal: Vehicle, name: str, rate_hz: float, *, refined: bool, seed: int, kalman: bool = False
 ) -> np.ndarray:
     """One cell of the study: the SMO's Fn NRMSE per wheel (6,) [-] on scenario
     ``name`` measured ideally at ``rate_hz`` [Hz], on the refined or the nominal
-    plant; scored as ``eval`` scores (:func:`sim.sensed.fn_nrmse`)."""
+    plant (``kalman``: the road-state Kalman filter's instead); scored as ``eval``
+    scores (:func:`sim.sensed.fn_nrmse`)."""
     data = ideally_sensed(nominal, name, rate_hz, refined=refined, seed=seed)
     gains = ObserverGains.from_table(nominal.sections.get("observer", {}), nominal.source)
-    smo = SlidingModeObserver(nominal, gains_for_rate(gains, rate_hz, refined))
+    cls = RoadStateKalmanFilter if kalman else SlidingModeObserver
+    smo = cls(nominal, gains_for_rate(gains, rate_hz, refined, kalman))
     return fn_nrmse(run_estimator(smo, data, 1.0 / rate_hz), data, AFTER_S)
 
 

@@ -10,15 +10,15 @@ import numpy as np
 
 from service.estimation.observer.design import _STEER
 from service.estimation.observer.layout import (
-    _NA_D,
-    _NA_S,
-    _NA_U,
-    N_NA,
-    N_NA_PV,
-    NA_EPS,
-    NA_KNP,
-    NA_RHO,
-    NA_WC,
+    _KF_D,
+    _KF_S,
+    _KF_U,
+    KF_EPS,
+    KF_KNP,
+    KF_RHO,
+    KF_WC,
+    N_KF,
+    N_KF_PV,
 )
 from service.vehicle.model import (
     GEO,
@@ -95,7 +95,7 @@ def smo_cycle_reference(
     return f
 
 
-def na_cycle_reference(
+def kf_cycle_reference(
     x: np.ndarray,
     y: np.ndarray,
     yp: np.ndarray,
@@ -107,7 +107,7 @@ def na_cycle_reference(
     g: np.ndarray,
     m: ModelArrays,
 ) -> tuple[np.ndarray, np.ndarray, float]:
-    """:func:`service.estimation.observer.noise_aware.na_cycle` with numpy vectors, on the stacked
+    """:func:`service.estimation.observer.kalman.kf_cycle` with numpy vectors, on the stacked
     state
     x = [q̂, q̂̇, û_r, u̇_r, d_z, d_θ, b] (34,), the preview yp (4,) and whether it
     starts, which it returns updated with the wheel loads F̂n (6,) [N] and the mean
@@ -115,9 +115,9 @@ def na_cycle_reference(
     :func:`service.vehicle.model.accelerations_reference` (the M(θ) solve) plus
     M(θ)-consistent body accelerations, RK4 written out."""
     ts = dt / n_sub
-    wc = g[NA_WC, 0]
-    q, qd = x[:N_DOF], x[N_DOF:_NA_U]
-    u, s, d, b = x[_NA_U:_NA_S], x[_NA_S:_NA_D], x[_NA_D:N_NA], x[N_NA:]
+    wc = g[KF_WC, 0]
+    q, qd = x[:N_DOF], x[N_DOF:_KF_U]
+    u, s, d, b = x[_KF_U:_KF_S], x[_KF_S:_KF_D], x[_KF_D:N_KF], x[N_KF:]
     g_acc, y_i = m.scalar[G], m.wheel[:, Y]
 
     def acc(qq: np.ndarray, vv: np.ndarray, r: tuple[np.ndarray, np.ndarray, float]) -> np.ndarray:
@@ -143,17 +143,17 @@ def na_cycle_reference(
         u, s = r[2][0], r[2][1]
     xs = np.concatenate([q, qd, u, s, d, b])
     e = y - q
-    eps, rho = g[NA_EPS, :N_DOF], g[NA_RHO, :N_DOF]
+    eps, rho = g[KF_EPS, :N_DOF], g[KF_RHO, :N_DOF]
     phi = np.where(np.abs(e) <= eps, e, e + rho * np.sign(e))
     phi = np.where(np.isfinite(y), phi, 0.0)
     if np.isfinite(yp).all():
         if start:
-            xs[N_NA:] = u[2:] - yp
-        xs = xs + g[:N_NA_PV] @ np.r_[phi, yp - (u[2:] - xs[N_NA:])]
+            xs[N_KF:] = u[2:] - yp
+        xs = xs + g[:N_KF_PV] @ np.r_[phi, yp - (u[2:] - xs[N_KF:])]
     else:
-        xs[:N_NA] += g[NA_KNP : NA_KNP + N_NA, :N_DOF] @ phi
+        xs[:N_KF] += g[KF_KNP : KF_KNP + N_KF, :N_DOF] @ phi
     inside = np.isfinite(y[_STEER]) & (np.abs(e[_STEER]) <= eps[_STEER])
     ms = float(np.mean(e[_STEER][inside] ** 2)) if inside.any() else math.nan
-    q, u = xs[:N_DOF], xs[_NA_U:_NA_S]
+    q, u = xs[:N_DOF], xs[_KF_U:_KF_S]
     ay = centripetal_ay(am1, q[ITH], g_acc)
-    return xs, accelerations_reference(q, xs[N_DOF:_NA_U], u, xs[_NA_S:_NA_D], ay, m)[1], ms
+    return xs, accelerations_reference(q, xs[N_DOF:_KF_U], u, xs[_KF_S:_KF_D], ay, m)[1], ms

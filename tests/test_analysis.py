@@ -19,7 +19,6 @@ import can
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from vehicles import noise_aware
 
 from service.analysis.drive import analyze_drive
 from service.analysis.readers import FrameSource, find_logs, read_candump
@@ -408,16 +407,14 @@ def _without_ccvs1(src: Path, dst: Path, after_s: float, for_s: float) -> None:
     dst.write_text("\n".join(out) + "\n")
 
 
-@pytest.mark.parametrize(
-    "name", [".mcap", "damaged", "j-turn", "damaged, noise-aware", "no CCVS1, noise-aware"]
-)
+@pytest.mark.parametrize("name", [".mcap", "damaged", "j-turn", "damaged, kf", "no CCVS1, kf"])
 def test_the_compiled_chain_gives_what_the_service_objects_give(
     name: str, drive: dict, vehicle: Vehicle, tmp_path: Path
 ) -> None:
     """analyze's compiled chain against the live service's Python objects: every summary
     figure and every per-cycle column the same, on a clean drive, on one with bus
-    trouble, through a lift-off with every warning level, and with the noise-aware
-    observer (its wheelbase preview reads the speed, none while CCVS1 is stale)."""
+    trouble, through a lift-off with every warning level, and with the road-state Kalman
+    filter (its wheelbase preview reads the speed, none while CCVS1 is stale)."""
     if name.startswith("damaged"):
         path = tmp_path / "damaged.log"
         _damaged_candump(drive[".log"], path)
@@ -429,10 +426,9 @@ def test_the_compiled_chain_gives_what_the_service_objects_give(
         write_drive(get_scenario("j-turn").build(2, 8.0), vehicle, path)
     else:
         path = drive[name]
-    if name.endswith("noise-aware"):
-        vehicle = noise_aware(vehicle)
-    fast = analyze_drive(path, vehicle=vehicle)
-    slow = analyze_drive(path, vehicle=vehicle, compiled=False)
+    estimator = "kf" if name.endswith("kf") else "smo"
+    fast = analyze_drive(path, vehicle=vehicle, estimator=estimator)
+    slow = analyze_drive(path, vehicle=vehicle, estimator=estimator, compiled=False)
     assert set(fast.summary["chain_us_per_cycle"]) == {"parse", "pipeline"}
     assert set(slow.summary["chain_us_per_cycle"]) == {"estimator", "decision"}
     _same(fast.summary, slow.summary, name)

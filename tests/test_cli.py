@@ -39,7 +39,7 @@ def test_bench_json_reports_the_figures_with_their_baselines():
     out = json.loads(rollover("bench", "--quick", "--json").stdout)
     keys = (
         "observer_step_us",
-        "observer_noise_aware_step_us",
+        "kf_step_us",
         "ukf_step_us",
         "naive_step_us",
         "decision_us",

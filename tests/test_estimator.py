@@ -69,14 +69,15 @@ def test_registry_builds_each_estimator_with_the_protocol(vehicle, kind):
 
 
 def test_unknown_estimator_names_the_known_ones(vehicle):
-    with pytest.raises(ConfigError, match=r"unknown estimator 'kalman' \(known: smo, ukf, naive\)"):
+    known = r"unknown estimator 'kalman' \(known: smo, kf, ukf, naive\)"
+    with pytest.raises(ConfigError, match=known):
         make_estimator("kalman", vehicle)
 
 
 @pytest.mark.parametrize(
     ("kind", "keys"),
-    [("smo", {}), ("smo", {"form": "noise-aware"}), ("ukf", {}), ("naive", {})],
-    ids=["smo", "smo-noise-aware", "ukf", "naive"],
+    [("smo", {}), ("kf", {}), ("ukf", {}), ("naive", {})],
+    ids=["smo", "kf", "ukf", "naive"],
 )
 def test_a_gap_costs_a_restart_never_an_integration(vehicle, kind, keys):
     """Issue 18 item 4: a cycle longer than ``[observer] max_gap_s`` restarts every

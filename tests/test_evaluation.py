@@ -11,7 +11,7 @@ import pytest
 from service.chain.pipeline import RolloverPipeline
 from service.estimation.estimator import ESTIMATORS, make_estimator
 from service.estimation.warning import WarningLevel
-from sim.evaluation import AFTER_S, _convergence, mismatched, robustness, score
+from sim.evaluation import AFTER_S, MISMATCHES, _convergence, mismatched, robustness, score
 from sim.sensed import run_estimator, simulate
 
 
@@ -155,39 +155,46 @@ def test_eval_cli_json_contract():
 
 @pytest.mark.slow
 def test_eval_runs_the_vehicle_file_it_is_given(tmp_path):
-    """``--vehicle``: the parameter file in force, its observer form included (the
-    noise-aware form on crossfall: 2.2 % against the model form's 3.8 %), for the
-    suite and for the mismatch table, whose rows carry the rollover-band figure."""
+    """``--vehicle``: the parameter file in force (the road-state Kalman filter without
+    its wheelbase preview on straight-iso-c: 9.3 % against 7.7 % with it), for the suite
+    and for the mismatch table, whose rows carry the rollover-band figure; a file that
+    still has the former ``[observer] form`` key exits 2 naming it and ``kf``."""
     text = (Path(__file__).parents[1] / "service" / "vehicle.toml").read_text()
-    assert 'form = "model"' in text
-    aware = tmp_path / "aware.toml"
-    aware.write_text(text.replace('form = "model"', 'form = "noise-aware"'))
+    assert "\npreview = true\n" in text
+    plain = tmp_path / "no-preview.toml"
+    plain.write_text(text.replace("\npreview = true\n", "\npreview = false\n"))
 
-    def worst(*extra: str) -> tuple[float, list]:
-        args = ["eval", "--scenarios", "crossfall", "--estimators", "smo", "--quick", "--json"]
-        r = subprocess.run(
-            [sys.executable, "-m", "service.cli", *args, *extra],
+    def eval_(*extra: str) -> subprocess.CompletedProcess:
+        args = ["eval", "--scenarios", "straight-iso-c", "--estimators", "kf", "--quick"]
+        return subprocess.run(
+            [sys.executable, "-m", "service.cli", *args, "--json", *extra],
             capture_output=True,
             text=True,
-            timeout=600,
+            timeout=900,
         )
+
+    def worst(*extra: str) -> tuple[float, list]:
+        r = eval_(*extra)
         assert r.returncode == 0, r.stderr
         out = json.loads(r.stdout)
         return out["scenarios"][0]["fn_nrmse_max"], out["robustness"]
 
-    model, _ = worst("--no-robustness")
-    noise_aware, robust = worst("--vehicle", str(aware))
-    assert noise_aware < 0.7 * model, (noise_aware, model)
-    assert len(robust) == 30 and all("ltr_band_axle_rmse_high_max" in r for r in robust)
+    preview, _ = worst("--no-robustness")
+    without, robust = worst("--vehicle", str(plain))
+    assert preview < 0.9 * without, (preview, without)
+    assert len(robust) == 3 * len(MISMATCHES)
+    assert all("ltr_band_axle_rmse_high_max" in r for r in robust)
     assert any(r["ltr_band_axle_rmse_high_max"] is not None for r in robust)
     # the mismatch table's true vehicle is the file's too: its rows are not the default's
-    default = robustness(scenarios=("lane-change",), quick=True)
-    aware_rows = [r for r in robust if r["name"] == "lane-change"]
-    assert [r["case"] for r in aware_rows] == [r["case"] for r in default]
-    better = [
-        a["fn_nrmse_max"] < d["fn_nrmse_max"] for a, d in zip(aware_rows, default, strict=True)
-    ]
-    assert sum(better) >= 8, better  # (the model form diverges on "Ms -20%": NaN)
+    default = robustness(scenarios=("lane-change",), estimators=("kf",), quick=True)
+    rows = [r for r in robust if r["name"] == "lane-change"]
+    assert [r["case"] for r in rows] == [r["case"] for r in default]
+    assert all(a["fn_nrmse_max"] != d["fn_nrmse_max"] for a, d in zip(rows, default, strict=True))
+    old = tmp_path / "old.toml"
+    old.write_text(text.replace("\n[observer]\n", '\n[observer]\nform = "noise-aware"\n'))
+    r = eval_("--no-robustness", "--vehicle", str(old))
+    assert r.returncode == 2 and "'observer.form' is gone" in r.stderr, r.stderr
+    assert "--estimator kf" in r.stderr and str(old) in r.stderr
 
 
 def test_a_dropped_frame_does_not_flicker_the_warning(vehicle, j_turn):

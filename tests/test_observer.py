@@ -1,50 +1,52 @@
 """The sliding mode observer: fast kernel vs reference, finite-time convergence,
 bounded errors under noise, road reconstruction, wheel loads against the plant; the
-noise-aware form: its kernel vs its reference, its design from the sensor figures,
-its convergence and accuracy, the compiled pipeline running it."""
+road-state Kalman filter (``kf``, on the same cycle): its kernel vs its reference, its
+design from the sensor figures, its convergence and accuracy, the compiled pipeline
+running it."""
 
 import itertools
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.linalg
-from observer_reference import na_cycle_reference, smo_cycle_reference
-from vehicles import noise_aware, with_observer
+from observer_reference import kf_cycle_reference, smo_cycle_reference
 
 from service.chain.pipeline import RolloverPipeline
 from service.errors import ConfigError, EstimationError
 from service.estimation.estimator import Measurement, make_estimator
-from service.estimation.observer.cycle import SlidingModeObserver
+from service.estimation.observer.cycle import RoadStateKalmanFilter, SlidingModeObserver
 from service.estimation.observer.design import (
     _linear_model,
     corner_frequency,
-    na_gain_table,
-    noise_aware_design,
+    kf_design,
+    kf_gain_table,
     road_inputs,
     start_gains,
 )
 from service.estimation.observer.gains import ObserverGains
 from service.estimation.observer.identification import onboard_table
+from service.estimation.observer.kalman import _interpolate_design, kf_cycle
 from service.estimation.observer.layout import (
+    KF_BLOCK,
+    KF_COLS,
+    KF_EPS,
+    KF_KNP,
+    KF_S2,
+    KF_START,
     N_GRID,
-    N_NA,
-    N_NA_PV,
+    N_KF,
+    N_KF_PV,
     N_ST,
     N_START,
-    NA_BLOCK,
-    NA_COLS,
-    NA_EPS,
-    NA_KNP,
-    NA_S2,
-    NA_START,
     WM,
     YP,
 )
 from service.estimation.observer.model_form import smo_cycle
-from service.estimation.observer.noise_aware import _interpolate_design, na_cycle
 from service.vehicle.model import GEO, Q0, ltr, model_arrays
+from service.vehicle_file import load_vehicle_file
 from sim.evaluation import CONVERGED_FRACTION, WRONG_START, mismatched
 from sim.metrics import ltr_band
 from sim.rate_study import gains_for_rate, smo_fn_nrmse
@@ -52,13 +54,6 @@ from sim.sensed import fn_nrmse, ltr_rmse, run_estimator, simulate
 from sim.sensors import SensorSpec
 
 NOISELESS = SensorSpec.noiseless()
-
-
-@pytest.fixture(scope="module")
-def vehicle(vehicle):
-    """The default vehicle with MODEL.md's form of the observer whatever the file's
-    default: this module names the form it tests (the noise-aware one below)."""
-    return with_observer(vehicle, form="model")
 
 
 @pytest.mark.parametrize("road_bw", [0.0, 2.0])
@@ -174,11 +169,11 @@ def test_wheel_loads_meet_the_2_percent_goal_in_the_papers_setting(vehicle, name
     assert nrmse.max() <= 0.02
 
 
-def test_the_noise_aware_form_meets_the_2_percent_goal_in_the_papers_setting(vehicle):
-    """The same in the noise-aware form, its gains designed for the 1 ms sample period
+def test_the_kalman_filter_meets_the_2_percent_goal_in_the_papers_setting(vehicle):
+    """The same for the road-state Kalman filter, its gains designed for the 1 ms sample period
     and ideal sensors (gains_for_rate): straight-iso-c, the roughest of the four
     (measured 1.21 %; with the bus's 10 ms designs it was 11.7 %)."""
-    nrmse = smo_fn_nrmse(noise_aware(vehicle), "straight-iso-c", 1000.0, refined=False, seed=1)
+    nrmse = smo_fn_nrmse(vehicle, "straight-iso-c", 1000.0, refined=False, seed=1, kalman=True)
     assert nrmse.max() <= 0.02
 
 
@@ -273,18 +268,19 @@ def test_gain_table_validation():
     assert ObserverGains.from_table({"road_bw": 0}).road_bw == 0.0
 
 
-NOISE_AWARE = ObserverGains(form="noise-aware")
+KF = ObserverGains()
+"""The file's defaults, run by the road-state Kalman filter below."""
 
 
-def test_noise_aware_cycle_matches_the_reference(vehicle):
+def test_kf_cycle_matches_the_reference(vehicle):
     """Random states, innovations inside and outside the boundary layer, missing entries."""
-    obs = SlidingModeObserver(vehicle, NOISE_AWARE)
+    obs = RoadStateKalmanFilter(vehicle, KF)
     w, sc = obs.m.wheel, obs.m.scalar
     rng = np.random.default_rng(5)
     outside = 0
     for k in range(24):
-        block = k % N_GRID * NA_BLOCK
-        g = obs.gain_table[block : block + NA_BLOCK]
+        block = k % N_GRID * KF_BLOCK
+        g = obs.gain_table[block : block + KF_BLOCK]
         sizes = ((0.01, 8), (0.1, 8), (0.01, 12), (0.5, 2), (0.002, 4))
         x = np.concatenate([rng.normal(0, s, n) for s, n in sizes])
         y = x[:8] + rng.normal(0, 0.003, 8)
@@ -298,56 +294,56 @@ def test_noise_aware_cycle_matches_the_reference(vehicle):
         d, b = np.r_[np.zeros(6), x[28:30]], x[30:].copy()
         f, fn, phi = np.zeros(8), np.zeros(6), np.zeros(8)
         start = k % 4 == 2  # with a complete preview (odd k have a NaN in it)
-        ms = na_cycle(x1, x2, ur, sr, d, b, y, yp, start, am0, am1, 0.01, 2, g, w, sc, f, fn, phi)
-        x_ref, fn_ref, ms_ref = na_cycle_reference(x, y, yp, start, am0, am1, 0.01, 2, g, obs.m)
+        ms = kf_cycle(x1, x2, ur, sr, d, b, y, yp, start, am0, am1, 0.01, 2, g, w, sc, f, fn, phi)
+        x_ref, fn_ref, ms_ref = kf_cycle_reference(x, y, yp, start, am0, am1, 0.01, 2, g, obs.m)
         got = np.concatenate([x1, x2, ur, sr, d[6:], b])
         np.testing.assert_allclose(got, x_ref, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(fn, fn_ref, rtol=1e-9, atol=1e-6)
         assert ms == pytest.approx(ms_ref, rel=1e-9, nan_ok=True)
         assert (d[:6] == 0).all()
-        outside += int((np.abs(y - x[:8]) > g[NA_EPS, :8]).sum())
+        outside += int((np.abs(y - x[:8]) > g[KF_EPS, :8]).sum())
     assert outside > 0, "the sign injection was exercised"
 
 
-def test_noise_aware_gains_come_from_the_sensor_figures_and_the_vehicle(vehicle):
+def test_kf_gains_come_from_the_sensor_figures_and_the_vehicle(vehicle):
     """A stable steady-state design; noisier levels get a smaller level gain, a stiffer
     tyre another gain, a rougher design road a faster road state."""
     m = model_arrays(vehicle)
     road = 128e-6 * 22.0  # class B/C at 80 km/h [m³/s]
-    k, sigma = noise_aware_design(m, NOISE_AWARE, road)
-    assert k.shape == (N_NA, 8)
-    assert (sigma[:6] > NOISE_AWARE.level_noise_m).all()  # the innovation: noise + prediction
-    noisy, _ = noise_aware_design(m, replace(NOISE_AWARE, level_noise_m=0.8e-3), road)
+    k, sigma = kf_design(m, KF, road)
+    assert k.shape == (N_KF, 8)
+    assert (sigma[:6] > KF.level_noise_m).all()  # the innovation: noise + prediction
+    noisy, _ = kf_design(m, replace(KF, level_noise_m=0.8e-3), road)
     assert (np.diag(noisy)[:6] < 0.9 * np.diag(k)[:6]).all()
-    rough, _ = noise_aware_design(m, NOISE_AWARE, 8 * road)
+    rough, _ = kf_design(m, KF, 8 * road)
     assert np.abs(rough[16:22, :6]).max() > 1.5 * np.abs(k[16:22, :6]).max()
     axles = [replace(a, kt=2 * a.kt) for a in vehicle.axles]
-    stiff, _ = noise_aware_design(model_arrays(replace(vehicle, axles=axles)), NOISE_AWARE, road)
+    stiff, _ = kf_design(model_arrays(replace(vehicle, axles=axles)), KF, road)
     assert np.abs(stiff - k).max() > 0.01 * np.abs(k).max()
     # the table: one design per road input, their innovation variances rising with it
-    table = na_gain_table(m, NOISE_AWARE, np.repeat([0.0, 3.8, 11.0], 2))
-    roads = road_inputs(NOISE_AWARE)
+    table = kf_gain_table(m, KF, np.repeat([0.0, 3.8, 11.0], 2))
+    roads = road_inputs(KF)
     assert roads[0] == pytest.approx(16e-6 * 8.0) and roads[-1] == pytest.approx(1024e-6 * 30.0)
-    k3, sigma3 = noise_aware_design(m, NOISE_AWARE, float(roads[3]))
-    knp = 3 * NA_BLOCK + NA_KNP
-    np.testing.assert_array_equal(table[knp : knp + N_NA, :8], k3)
-    eps = table[3 * NA_BLOCK + NA_EPS, :8]
-    np.testing.assert_allclose(eps, NOISE_AWARE.layer_sigmas * sigma3)
-    assert (np.diff(table[NA_S2, :N_GRID]) > 0).all()
+    k3, sigma3 = kf_design(m, KF, float(roads[3]))
+    knp = 3 * KF_BLOCK + KF_KNP
+    np.testing.assert_array_equal(table[knp : knp + N_KF, :8], k3)
+    eps = table[3 * KF_BLOCK + KF_EPS, :8]
+    np.testing.assert_allclose(eps, KF.layer_sigmas * sigma3)
+    assert (np.diff(table[KF_S2, :N_GRID]) > 0).all()
 
 
-def test_noise_aware_converges_in_finite_time_from_a_wrong_start(vehicle, sensed):
+def test_kf_converges_in_finite_time_from_a_wrong_start(vehicle, sensed):
     """Velocities 5 cm/s wrong and levels 2 cm wrong (far outside the layer): by
     converge_s the rates and the wheel loads are those of a run started right (the
     eval's criterion: loads within 1 % of Fc), and the rates track the plant's."""
     data = sensed("lane-change", 2, noiseless=True)
-    right = run_estimator(SlidingModeObserver(vehicle, NOISE_AWARE), data)
-    obs = SlidingModeObserver(vehicle, NOISE_AWARE)
+    right = run_estimator(RoadStateKalmanFilter(vehicle, KF), data)
+    obs = RoadStateKalmanFilter(vehicle, KF)
     q0 = data.measurements[0].q + np.r_[np.full(6, 0.02), 0.0, 0.0]
     obs.reset(np.concatenate([q0, np.full(8, 0.05)]))
     wrong = run_estimator(obs, data)
     t = data.truth.t
-    late = t > t[0] + NOISE_AWARE.converge_s
+    late = t > t[0] + KF.converge_s
     assert np.abs(wrong.qd - right.qd)[0, 6:].min() > 0.02, "starts wrong"
     assert np.abs(wrong.qd - right.qd)[late].max() < 0.01
     assert (np.abs(wrong.fn - right.fn)[late] < 0.01 * data.fc).all()
@@ -363,8 +359,8 @@ def test_the_sign_injection_reaches_the_layer_sooner(vehicle):
     with the linear (Kalman) correction alone (outer_gain = 0)."""
 
     def cycles_to_layer(gains: ObserverGains) -> int:
-        obs = SlidingModeObserver(vehicle, gains)
-        eps = obs.gain_table[NA_EPS::NA_BLOCK][:N_GRID, :8]
+        obs = RoadStateKalmanFilter(vehicle, gains)
+        eps = obs.gain_table[KF_EPS::KF_BLOCK][:N_GRID, :8]
         q = np.zeros(8)
         for k in range(20):
             obs.step(Measurement(k * 0.01, q, 0.0), 0.01)
@@ -376,8 +372,8 @@ def test_the_sign_injection_reaches_the_layer_sooner(vehicle):
                 return k
         return 200
 
-    linear = cycles_to_layer(replace(NOISE_AWARE, outer_gain=0.0))
-    sliding = cycles_to_layer(NOISE_AWARE)
+    linear = cycles_to_layer(replace(KF, outer_gain=0.0))
+    sliding = cycles_to_layer(KF)
     assert sliding < linear < 200, (sliding, linear)
 
 
@@ -390,14 +386,14 @@ def test_the_sign_injection_reaches_the_layer_sooner(vehicle):
         ("payload-offset", 0.012),
     ],
 )
-def test_noise_aware_wheel_loads_beat_the_model_form_and_the_naive_estimate(vehicle, name, bound):
-    """Seed 1, CAN.md noise: the noise-aware form is more accurate than the model form
+def test_kf_wheel_loads_beat_the_smo_and_the_naive_estimate(vehicle, name, bound):
+    """Seed 1, CAN.md noise: the road-state Kalman filter is more accurate than the SMO
     (9.65 / 9.28 / 3.80 / 3.13 %) and than the naive estimate (14.1 / 9.28 / 3.26 /
     1.37 %), and meets its regression bound (measured 9.31 / 8.41 / 2.64 / 1.08 %)."""
     data = simulate(name, seed=1)
     model = fn_nrmse(run_estimator(SlidingModeObserver(vehicle), data), data).max()
     naive = fn_nrmse(run_estimator(make_estimator("naive", vehicle), data), data).max()
-    aware = fn_nrmse(run_estimator(SlidingModeObserver(vehicle, NOISE_AWARE), data), data).max()
+    aware = fn_nrmse(run_estimator(RoadStateKalmanFilter(vehicle, KF), data), data).max()
     assert aware < model
     assert aware < naive
     assert aware < bound, "regression bound"
@@ -409,34 +405,33 @@ def test_the_design_follows_the_road(vehicle):
     neighbours on the grid is stable (spectral radius of the closed loop < 1)."""
     chosen = {}
     for name in ("steady-turn", "straight-iso-c"):
-        obs = SlidingModeObserver(vehicle, NOISE_AWARE)
+        obs = RoadStateKalmanFilter(vehicle, KF)
         run_estimator(obs, simulate(name, seed=1, duration_s=10.0))
         chosen[name] = float(obs.v2[1])
     assert 0 < chosen["steady-turn"] < chosen["straight-iso-c"] - 1 < N_GRID - 2, chosen
     table = obs.gain_table
-    phi = scipy.linalg.expm(_linear_model(obs.m, corner_frequency(NOISE_AWARE)) * 0.01)
-    c = np.zeros((8, N_NA))
+    phi = scipy.linalg.expm(_linear_model(obs.m, corner_frequency(KF)) * 0.01)
+    c = np.zeros((8, N_KF))
     c[:, :8] = np.eye(8)
     phi_pv = scipy.linalg.block_diag(phi, np.eye(4))  # with the preview and its offsets
-    c_pv = np.zeros((NA_COLS, N_NA_PV))
+    c_pv = np.zeros((KF_COLS, N_KF_PV))
     c_pv[:8, :8] = np.eye(8)
     c_pv[8:, 18:22] = np.eye(4)
-    c_pv[8:, N_NA:] = -np.eye(4)
+    c_pv[8:, N_KF:] = -np.eye(4)
     for k in range(N_GRID - 1):
         for a in (0.0, 0.5):
-            block = np.empty((NA_BLOCK, NA_COLS))
-            s2 = table[NA_S2, k] ** (1 - a) * table[NA_S2, k + 1] ** a
+            block = np.empty((KF_BLOCK, KF_COLS))
+            s2 = table[KF_S2, k] ** (1 - a) * table[KF_S2, k + 1] ** a
             assert _interpolate_design(table, s2, block) == pytest.approx(k + a)
-            loop = (np.eye(N_NA) - block[NA_KNP : NA_KNP + N_NA, :8] @ c) @ phi
+            loop = (np.eye(N_KF) - block[KF_KNP : KF_KNP + N_KF, :8] @ c) @ phi
             assert np.abs(np.linalg.eigvals(loop)).max() < 1.0
-            loop = (np.eye(N_NA_PV) - block[:N_NA_PV] @ c_pv) @ phi_pv
+            loop = (np.eye(N_KF_PV) - block[:N_KF_PV] @ c_pv) @ phi_pv
             assert np.abs(np.linalg.eigvals(loop)).max() < 1.0
 
 
-def test_a_block_runs_the_noise_aware_form_as_its_steps(vehicle, sensed):
-    """The pipeline over a block equals its steps bit for bit with form = "noise-aware", through
-    missing entries, a stale stretch and a gap (restart)."""
-    other = noise_aware(vehicle)
+def test_a_block_runs_the_kf_as_its_steps(vehicle, sensed):
+    """The pipeline over a block equals its steps bit for bit with the road-state Kalman
+    filter, through missing entries, a stale stretch and a gap (restart)."""
     data = sensed("lane-change", 1)
     ms = data.measurements[:900]
     t = np.array([m.t for m in ms])
@@ -451,12 +446,12 @@ def test_a_block_runs_the_noise_aware_form_as_its_steps(vehicle, sensed):
     speed = np.array([m.speed for m in ms])
     speed[400:405] = np.nan  # the preview's distances lost: it starts over
     assert np.nanmin(speed) > 15.0
-    pipe = RolloverPipeline(other, "smo")
+    pipe = RolloverPipeline(vehicle, "kf")
     want = [
         pipe.step(Measurement(t[i], q[i], am[i], speed[i], bool(fresh[i])), dt[i]).estimate
         for i in range(len(ms))
     ]
-    fast = RolloverPipeline(other)
+    fast = RolloverPipeline(vehicle, "kf")
     got = fast.run(t, q, am, speed, fresh, dt)
     assert pipe.estimator.restarts == fast.estimator.restarts == 1
     for name in ("qd", "qdd", "fn", "u", "ltr_axles", "q"):
@@ -465,17 +460,29 @@ def test_a_block_runs_the_noise_aware_form_as_its_steps(vehicle, sensed):
         )
     np.testing.assert_array_equal(got.valid, [e.valid for e in want])
     model = RolloverPipeline(vehicle).run(t, q, am, speed, fresh, dt)
-    assert not np.array_equal(model.fn, got.fn), "the form matters"
+    assert not np.array_equal(model.fn, got.fn), "the estimator matters"
 
 
-def test_form_validation():
-    assert ObserverGains.from_table({"form": "noise-aware"}).noise_aware
-    assert ObserverGains.from_table({}).form == "model"
-    with pytest.raises(ConfigError, match=r"observer\.form' must be one of model, noise-aware"):
-        ObserverGains.from_table({"form": "kalman"})
+@pytest.mark.parametrize("form", ["model", "noise-aware"])
+def test_the_former_form_key_is_refused_naming_the_kf(form, vehicle, tmp_path):
+    """Issue 20: ``[observer] form`` is gone (the noise-aware form is the estimator kf):
+    a table or a vehicle file that still has it is refused, naming the key, the file and
+    what to run instead."""
+    with pytest.raises(ConfigError, match=r"\[observer\]: key 'observer\.form' is gone"):
+        ObserverGains.from_table({"form": form})
+    text = (Path(__file__).parents[1] / "service" / "vehicle.toml").read_text()
+    old = tmp_path / "old.toml"
+    old.write_text(text.replace("\n[observer]\n", f'\n[observer]\nform = "{form}"\n'))
+    gone = r"old\.toml: key 'observer\.form' is gone.*--estimator kf"
+    with pytest.raises(ConfigError, match=gone):
+        load_vehicle_file(str(old))
+
+
+def test_gain_validation_and_substeps():
     with pytest.raises(ConfigError, match=r"observer\.level_noise_m' must be > 0"):
         ObserverGains.from_table({"level_noise_m": 0.0})
-    assert ObserverGains(form="noise-aware").substeps_for(0.02) == 4
+    assert ObserverGains().substeps_for(0.02, kalman=True) == 4
+    assert ObserverGains().substeps_for(0.02) == 20
 
 
 def test_the_start_up_gains_are_the_kalman_transient(vehicle):
@@ -483,14 +490,14 @@ def test_the_start_up_gains_are_the_kalman_transient(vehicle):
     gain of the same design: the motion and road rows within the N_START cycles, the
     unknown heave and roll accelerations (random walks) on their way down."""
     m = model_arrays(vehicle)
-    road = float(road_inputs(NOISE_AWARE)[N_GRID // 2])
-    k_ss, _ = noise_aware_design(m, NOISE_AWARE, road)
-    k = start_gains(m, NOISE_AWARE, road)
-    assert k.shape == (N_START, N_NA, 8)
-    table = SlidingModeObserver(vehicle, NOISE_AWARE).gain_table  # where na_step reads them
+    road = float(road_inputs(KF)[N_GRID // 2])
+    k_ss, _ = kf_design(m, KF, road)
+    k = start_gains(m, KF, road)
+    assert k.shape == (N_START, N_KF, 8)
+    table = RoadStateKalmanFilter(vehicle, KF).gain_table  # where kf_step reads them
     for c in (0, 7, N_START - 1):
         np.testing.assert_array_equal(
-            table[NA_START + c * N_NA : NA_START + (c + 1) * N_NA, :8], k[c]
+            table[KF_START + c * N_KF : KF_START + (c + 1) * N_KF, :8], k[c]
         )
     assert (np.diag(k[0][:8]) > np.diag(k_ss[:8])).all()
     np.testing.assert_allclose(k[-1][:28], k_ss[:28], atol=0.01 * np.abs(k_ss).max())
@@ -499,15 +506,15 @@ def test_the_start_up_gains_are_the_kalman_transient(vehicle):
 
 
 @pytest.mark.parametrize(("factor", "fast"), [(10.0, True), (1.0, False)])
-def test_a_wrong_start_converges_as_fast_as_the_model_form(vehicle, sensed, factor, fast):
+def test_a_wrong_start_converges_as_fast_as_the_smo(vehicle, sensed, factor, fast):
     """eval's criterion (loads within 1 % of Fc of a run started right, from eval's
-    wrong start): the start-up gains bring the noise-aware form there within the model
-    form's 0.10 s (measured 0.08 s); with the steady-state gain from the first cycle
+    wrong start): the start-up gains bring the road-state Kalman filter there within
+    the SMO's 0.10 s (measured 0.08 s); with the steady-state gain from the first cycle
     (start_sigma_factor = 1) it takes longer (0.15 s)."""
     data = sensed("lane-change", 1, 3.0)
-    gains = replace(NOISE_AWARE, start_sigma_factor=factor)
-    right = run_estimator(SlidingModeObserver(vehicle, gains), data)
-    obs = SlidingModeObserver(vehicle, gains)
+    gains = replace(KF, start_sigma_factor=factor)
+    right = run_estimator(RoadStateKalmanFilter(vehicle, gains), data)
+    obs = RoadStateKalmanFilter(vehicle, gains)
     obs.reset(np.concatenate([data.measurements[0].q, np.zeros(8)]) + WRONG_START)
     wrong = run_estimator(obs, data)
     off = (np.abs(wrong.fn - right.fn) > CONVERGED_FRACTION * data.fc).any(axis=1)
@@ -524,7 +531,7 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     """A trailer group 2 cm low on both sides carries 2·ks·0.02/g more sprung mass: its
     roll-centre coefficient grows by that share of its sprung part, the other groups
     keep theirs; the ratio is held within 0.5 … 2; with weigh_s = 0 nothing changes."""
-    obs = SlidingModeObserver(vehicle, NOISE_AWARE)
+    obs = RoadStateKalmanFilter(vehicle, KF)
     g, w = obs.gain_table, obs.m.wheel
     st = np.zeros((N_ST, 8))
     st[YP, 4:6] = -0.02
@@ -539,12 +546,12 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     assert st[WM, 3] == 1.0 and st[WM, 2] == pytest.approx(-0.02)  # started at the level
     st[YP, 4:6] = 0.0  # then a first-order filter of weigh_s: one 10 ms step of 1/1000
     onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
-    assert st[WM, 2] == pytest.approx(-0.02 * (1 - 0.01 / NOISE_AWARE.weigh_s))
+    assert st[WM, 2] == pytest.approx(-0.02 * (1 - 0.01 / KF.weigh_s))
     st[:] = 0.0
     st[YP, 4:6] = -1.0  # a metre low: absurd, held at twice the sprung mass
     out = onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
     assert out[4, GEO] == pytest.approx(w[4, GEO] + ax.sprung_kg * vehicle.h_rc / ax.track_m)
-    off = SlidingModeObserver(vehicle, replace(NOISE_AWARE, weigh_s=0.0)).gain_table
+    off = RoadStateKalmanFilter(vehicle, replace(KF, weigh_s=0.0)).gain_table
     assert onboard_table(st, off, w, NO_Y, 0.0, 0.01, math.nan) is w
 
 
@@ -560,13 +567,12 @@ def test_the_onboard_identification_keeps_the_rollover_band_under_a_wrong_file(
     resp. the spring identification, the worst axle group's band error while |LTR| ≥
     0.5 is within the issue's 0.05 (measured 0.039 and 0.034), without it not (0.073
     and 0.055)."""
-    true = noise_aware(vehicle)
-    wrong = mismatched(true, **case)
-    data = simulate("double-lane-change", seed=1, vehicle=true, estimator_vehicle=wrong)
+    wrong = mismatched(vehicle, **case)
+    data = simulate("double-lane-change", seed=1, vehicle=vehicle, estimator_vehicle=wrong)
     gains = ObserverGains.from_table(wrong.sections["observer"])
 
     def worst(g: ObserverGains) -> float:
-        band = ltr_band(run_estimator(SlidingModeObserver(wrong, g), data), data)
+        band = ltr_band(run_estimator(RoadStateKalmanFilter(wrong, g), data), data)
         return max(x for x in band.axle_rmse_high if x is not None)
 
     assert worst(gains) < 0.045 and worst(replace(gains, **{off: 0.0})) > without

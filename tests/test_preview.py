@@ -1,4 +1,4 @@
-"""The wheelbase preview of the noise-aware observer: the Riccati solver against
+"""The wheelbase preview of the road-state Kalman filter: the Riccati solver against
 scipy's, the distance ring against numpy's interpolation, what happens without a
 speed or at standstill, and the accuracy it buys the rear groups against the truth."""
 
@@ -9,16 +9,16 @@ import pytest
 import scipy.linalg
 
 from service.estimation.inputs import SPEED_INPUT
-from service.estimation.observer.cycle import SlidingModeObserver
+from service.estimation.observer.cycle import RoadStateKalmanFilter
 from service.estimation.observer.design import (
     _design_model,
     filter_riccati,
-    noise_aware_design,
+    kf_design,
     preview_design,
     road_inputs,
 )
 from service.estimation.observer.gains import ObserverGains
-from service.estimation.observer.layout import N_NA
+from service.estimation.observer.layout import N_KF
 from service.estimation.preview import (
     PV_COUNT,
     PV_LAG,
@@ -33,8 +33,8 @@ from service.estimation.preview import (
 from service.vehicle.model import model_arrays
 from sim.sensed import fn_nrmse, run_estimator, simulate
 
-NOISE_AWARE = ObserverGains(form="noise-aware")
-NO_PREVIEW = replace(NOISE_AWARE, preview=False)
+KF = ObserverGains()
+NO_PREVIEW = replace(KF, preview=False)
 X_M = np.repeat([0.0, 3.8, 11.0], 2)
 
 
@@ -42,8 +42,8 @@ def test_the_riccati_solver_equals_scipys(vehicle):
     """On the 30-state design (which scipy's QZ solver handles) the doubling algorithm
     gives scipy's covariance, on the smoothest and the roughest design road."""
     m = model_arrays(vehicle)
-    for road in road_inputs(NOISE_AWARE)[[0, -1]]:
-        phi, q, c, r = _design_model(m, NOISE_AWARE, float(road), 0.01)
+    for road in road_inputs(KF)[[0, -1]]:
+        phi, q, c, r = _design_model(m, KF, float(road), 0.01)
         want = scipy.linalg.solve_discrete_are(phi.T, c.T, q, r)
         got = filter_riccati(phi, c, q, r)
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
@@ -54,16 +54,16 @@ def test_the_preview_design_trusts_the_smoothed_steer_road(vehicle):
     one, so the preview's σ is below the filter's own road uncertainty; a noisier
     track difference gives the preview less weight."""
     m = model_arrays(vehicle)
-    road = float(road_inputs(NOISE_AWARE)[5])
-    k_lag, k_pv, sigma_p = preview_design(m, NOISE_AWARE, road)
-    assert k_lag.shape == (2 * PV_LAG, 8) and k_pv.shape == (N_NA + 4, 12)
-    phi, q, c, r = _design_model(m, NOISE_AWARE, road, 0.01)
+    road = float(road_inputs(KF)[5])
+    k_lag, k_pv, sigma_p = preview_design(m, KF, road)
+    assert k_lag.shape == (2 * PV_LAG, 8) and k_pv.shape == (N_KF + 4, 12)
+    phi, q, c, r = _design_model(m, KF, road, 0.01)
     p = filter_riccati(phi, c, q, r)
-    k, _ = noise_aware_design(m, NOISE_AWARE, road)
+    k, _ = kf_design(m, KF, road)
     post = p - k @ (c @ p @ c.T + r) @ k.T
     filtered = np.sqrt(post[16, 16])  # the steer road's filtered σ
     assert sigma_p < 0.6 * filtered
-    _, loose, sigma_loose = preview_design(m, replace(NOISE_AWARE, preview_track_m=5e-3), road)
+    _, loose, sigma_loose = preview_design(m, replace(KF, preview_track_m=5e-3), road)
     assert sigma_loose > sigma_p
     assert np.abs(loose[18:22, 8:]).max() < np.abs(k_pv[18:22, 8:]).max()
 
@@ -144,12 +144,12 @@ def test_without_a_speed_the_observer_is_the_one_without_preview(vehicle, how):
         ms = [replace(m, speed=float("nan")) for m in data.measurements]
     else:
         ms = [replace(m, inputs_fresh=stale) for m in data.measurements]
-    off = run_estimator(SlidingModeObserver(vehicle, NO_PREVIEW), data)
-    with_speed = run_estimator(SlidingModeObserver(vehicle, NOISE_AWARE), data)
+    off = run_estimator(RoadStateKalmanFilter(vehicle, NO_PREVIEW), data)
+    with_speed = run_estimator(RoadStateKalmanFilter(vehicle, KF), data)
     assert not np.array_equal(with_speed.fn, off.fn)
     data = replace(data, measurements=ms)
-    off = run_estimator(SlidingModeObserver(vehicle, NO_PREVIEW), data)
-    on = run_estimator(SlidingModeObserver(vehicle, NOISE_AWARE), data)
+    off = run_estimator(RoadStateKalmanFilter(vehicle, NO_PREVIEW), data)
+    on = run_estimator(RoadStateKalmanFilter(vehicle, KF), data)
     np.testing.assert_array_equal(on.fn, off.fn)
 
 
@@ -160,7 +160,7 @@ def test_the_preview_lowers_the_rear_groups_error(vehicle, name, ratio):
     7.2 → 3.5 %; pothole 5.0 → 3.4 %, 3.9 → 2.3 %) and leaves the steer axle's as it
     was."""
     data = simulate(name, seed=1)
-    off = fn_nrmse(run_estimator(SlidingModeObserver(vehicle, NO_PREVIEW), data), data)
-    on = fn_nrmse(run_estimator(SlidingModeObserver(vehicle, NOISE_AWARE), data), data)
+    off = fn_nrmse(run_estimator(RoadStateKalmanFilter(vehicle, NO_PREVIEW), data), data)
+    on = fn_nrmse(run_estimator(RoadStateKalmanFilter(vehicle, KF), data), data)
     assert (on[2:] < ratio * off[2:]).all(), (on, off)
     np.testing.assert_allclose(on[:2], off[:2], rtol=0.01)

@@ -10,11 +10,11 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from vehicles import noise_aware
+from vehicles import with_observer
 
 from service.chain.pipeline import RolloverPipeline
 from service.estimation.estimator import Measurement
-from service.estimation.observer.cycle import SlidingModeObserver
+from service.estimation.observer.cycle import RoadStateKalmanFilter, SlidingModeObserver
 from service.estimation.observer.gains import ObserverGains
 from service.estimation.observer.identification import onboard_table, weighed_mass
 from service.estimation.observer.layout import N_ST, SID, WM, YP
@@ -227,18 +227,17 @@ def test_the_observer_identifies_the_plant_spring_rate_on_a_rough_road(vehicle, 
     sensor noise: after 20 s of class C road at 80 km/h the scale in use is the
     plant's over the file's less the dead band, within 3 % (measured 1.21, 1.00,
     0.87)."""
-    true = noise_aware(vehicle)
-    wrong = mismatched(true, ks=scale)
+    wrong = mismatched(vehicle, ks=scale)
     data = simulate(
-        "straight-iso-c", seed=2, duration_s=20.0, vehicle=true, estimator_vehicle=wrong
+        "straight-iso-c", seed=2, duration_s=20.0, vehicle=vehicle, estimator_vehicle=wrong
     )
-    obs = SlidingModeObserver(wrong)
+    obs = RoadStateKalmanFilter(wrong)
     run_estimator(obs, data)
     sid = np.zeros(SID_SIZE)
     sid[DC] = want - 1.0
     assert obs.spring_scale == pytest.approx(spring_scale(sid), rel=0.03)
-    assert SlidingModeObserver(vehicle).spring_scale == 1.0  # the model form: the file's
-    unweighed = SlidingModeObserver(mismatched(noise_aware(vehicle, weigh_s=0.0), ks=scale))
+    assert SlidingModeObserver(vehicle).spring_scale == 1.0  # the smo: the file's
+    unweighed = RoadStateKalmanFilter(mismatched(with_observer(vehicle, weigh_s=0.0), ks=scale))
     run_estimator(unweighed, data)  # no weighing, no mass: no identification
     assert unweighed.spring_scale == 1.0 and unweighed.spring_cubic == 0.0
 
@@ -249,7 +248,7 @@ def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate
     (as identified) about each group's mean level, the weighing's mass change per
     metre of mean level is 1.25 × −2·ks/g (in the regression's mass and in the
     roll-centre coefficient); the other columns are the file's."""
-    obs = SlidingModeObserver(noise_aware(vehicle))
+    obs = RoadStateKalmanFilter(vehicle)
     g, w = obs.gain_table, obs.m.wheel
     st = np.zeros((N_ST, 8))
     st[SID + DC // 8, DC % 8] = 0.25 + DEADBAND
@@ -286,12 +285,11 @@ def test_a_gap_restart_keeps_the_identified_rate_and_the_weighing_a_reset_does_n
     vehicle has not changed: the spring rate in use and the weighing's mean levels are
     kept (the weighing's filter takes one cycle's step: a gap is not integrated);
     reset() starts them over."""
-    true = noise_aware(vehicle)
-    wrong = mismatched(true, ks=0.8)
+    wrong = mismatched(vehicle, ks=0.8)
     data = simulate(
-        "straight-iso-c", seed=2, duration_s=20.0, vehicle=true, estimator_vehicle=wrong
+        "straight-iso-c", seed=2, duration_s=20.0, vehicle=vehicle, estimator_vehicle=wrong
     )
-    obs = SlidingModeObserver(wrong)
+    obs = RoadStateKalmanFilter(wrong)
     run_estimator(obs, data)
     used, levels = obs.spring_scale, obs._st[WM].copy()
     assert used > 1.15 and levels[3] == 1.0
@@ -339,10 +337,9 @@ def test_the_compiled_chain_keeps_and_restarts_the_identification_as_the_live_on
     """The pipeline over a block against its steps, bit for bit, with the file's springs 20 %
     soft (so the identified rate is in use), through a gap whose first cycle lacks a
     level (the observer cannot start on it) and a divergence-free run after it."""
-    true = noise_aware(vehicle)
-    wrong = mismatched(true, ks=0.8)
+    wrong = mismatched(vehicle, ks=0.8)
     data = simulate(
-        "straight-iso-c", seed=2, duration_s=16.0, vehicle=true, estimator_vehicle=wrong
+        "straight-iso-c", seed=2, duration_s=16.0, vehicle=vehicle, estimator_vehicle=wrong
     )
     ms = data.measurements
     t = np.array([m.t for m in ms])
@@ -353,11 +350,11 @@ def test_the_compiled_chain_keeps_and_restarts_the_identification_as_the_live_on
     q[1200, 2] = math.nan  # whose first cycle cannot start the observer
     dt = np.diff(t, prepend=t[0] - DT)
     fresh = np.ones(len(ms), bool)
-    pipe = RolloverPipeline(wrong, "smo")
+    pipe = RolloverPipeline(wrong, "kf")
     want = [
         pipe.step(Measurement(t[i], q[i], am[i], speed[i], True), dt[i]).estimate
         for i in range(len(ms))
     ]
     assert pipe.estimator.spring_scale > 1.1 and pipe.estimator.restarts == 1
-    got = RolloverPipeline(wrong).run(t, q, am, speed, fresh, dt)
+    got = RolloverPipeline(wrong, "kf").run(t, q, am, speed, fresh, dt)
     np.testing.assert_array_equal(got.fn, np.array([e.fn for e in want]))

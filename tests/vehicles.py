@@ -12,8 +12,3 @@ def with_observer(vehicle: Vehicle, **keys: object) -> Vehicle:
     return replace(
         vehicle, sections={**vehicle.sections, "observer": {**vehicle.sections["observer"], **keys}}
     )
-
-
-def noise_aware(vehicle: Vehicle, **keys: object) -> Vehicle:
-    """``vehicle`` with the noise-aware form of the observer (and other keys) configured."""
-    return with_observer(vehicle, form="noise-aware", **keys)

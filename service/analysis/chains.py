@@ -3,7 +3,8 @@
 Two implementations of one chain (parser with its E2E, counter and timeout
 checks, cycle assembler, estimator, TTR, warning state machine):
 
-* :class:`CompiledChain`, for the onboard estimator (``smo``): the compiled
+* :class:`CompiledChain`, for the estimators on the observer's cycle (``smo``, the
+  onboard one, and the ``kf`` baseline): the compiled
   frame stage :class:`~service.analysis.cycle_blocks.BlockCycles` (the service's own
   parser and cycle assembler, their compiled rules in one loop over a block of frames)
   and the pipeline's own block loop (:meth:`service.chain.pipeline.RolloverPipeline.run`):
@@ -48,7 +49,7 @@ BLOCK_CYCLES = 4096
 """Cycles handed out at a time (41 s of drive) [-]."""
 T = TypeVar("T", bound=Any)
 """A dataclass of per-cycle arrays (:class:`CycleArrays`, :class:`PipelineArrays`)."""
-COMPILED_ESTIMATORS = frozenset({"smo"})
+COMPILED_ESTIMATORS = frozenset({"smo", "kf"})
 """The estimators :class:`CompiledChain` runs."""
 
 
@@ -152,7 +153,9 @@ def make_chain(
     the Python one; input_addresses: the service's ``--input-address``. Raises
     :class:`~service.errors.ConfigError` for an unknown estimator."""
     if compiled and estimator in COMPILED_ESTIMATORS:
-        return CompiledChain(vehicle, deadline_s=deadline_s, input_addresses=input_addresses)
+        return CompiledChain(
+            vehicle, deadline_s=deadline_s, input_addresses=input_addresses, estimator=estimator
+        )
     return PythonChain(vehicle, estimator, deadline_s=deadline_s, input_addresses=input_addresses)
 
 
@@ -212,7 +215,8 @@ def _rebatch(parts: Iterator[ChainBlock]) -> Iterator[ChainBlock]:
 
 class CompiledChain:
     """The compiled stages (module docstring); vehicle: the nominal parameter set;
-    deadline_s: the cycle deadline [s]; input_addresses: as :func:`make_chain`'s."""
+    deadline_s: the cycle deadline [s]; input_addresses: as :func:`make_chain`'s;
+    estimator: one of :data:`COMPILED_ESTIMATORS`."""
 
     def __init__(
         self,
@@ -220,12 +224,13 @@ class CompiledChain:
         *,
         deadline_s: float,
         input_addresses: Mapping[str, int] | None = None,
+        estimator: str = "smo",
     ) -> None:
         self._cycles = BlockCycles(deadline_s=deadline_s, input_addresses=input_addresses)
         horizon = warning_horizon_s(  # analyze reports no TTR
             TtrConfig.from_vehicle(vehicle), WarningConfig.from_vehicle(vehicle)
         )
-        self._pipeline = RolloverPipeline(vehicle, "smo", ttr_horizon_s=horizon)
+        self._pipeline = RolloverPipeline(vehicle, estimator, ttr_horizon_s=horizon)
         self.frames = 0
         self.times = FrameTimes()
         self._parse_s = 0.0

@@ -28,7 +28,7 @@ from service.estimation.estimator import Estimate, Estimator, Measurement, make_
 from service.estimation.observer.cycle import (
     FAILED_DIVERGED,
     FAILED_DT,
-    SlidingModeObserver,
+    ObserverCycle,
     failure_message,
     observer_cycle,
     observer_reset,
@@ -259,7 +259,7 @@ def run_block(
     Inputs (n,): t [s], ay_meas [m/s²], speed [m/s] (NaN: none or stale), fresh, dt [s],
     kind (KIND_*: a silent row is :func:`silent_decision`, a restart resets the observer
     and :func:`decision_reset` first); q (n, 8) [m, m, rad]. State and settings: the
-    observer's (st … oc: ``SlidingModeObserver.arrays``, ``.settings``), the pipeline's
+    observer's (st … oc: ``ObserverCycle.arrays``, ``.settings``), the pipeline's
     ps, then :func:`decide`'s and p0 (``TtrPredictor.p0``). Out (n rows): est (n, N_OUT)
     the packed estimate, veh the vehicle LTR, valid, ttr [s] (NaN: none), level, axle,
     flags (FAILED_* | FLAG_TTR_DIVERGED), div_x1 (n, 8) q̂ at a divergence (other rows untouched).
@@ -432,11 +432,11 @@ class RolloverPipeline:
     ) -> PipelineArrays:
         """:meth:`step` over a block of n cycles in one compiled call (:func:`run_block`),
         on this pipeline's own state: a drive may be cut into blocks anywhere, and
-        blocks and single steps may follow one another. Only with the sliding mode
-        observer.
+        blocks and single steps may follow one another. Only with the estimators on
+        the observer's cycle (the sliding mode observer, the road-state Kalman filter).
 
         t (n,) [s]; q (n, 8) [m, m, rad] (NaN: missing); ay_meas (n,) the IMU's lateral
-        specific force [m/s²]; speed (n,) [m/s] (the noise-aware form's wheelbase
+        specific force [m/s²]; speed (n,) [m/s] (the road-state Kalman filter's wheelbase
         preview reads it; NaN: none, or stale: ``service.estimation.inputs.fresh_speed``); fresh
         (n,) bool; dt (n,) [s]; kind (n,) KIND_* (default: every row a cycle). Raises
         :class:`EstimationError` for arrays of the wrong shape or another estimator; a
@@ -444,8 +444,10 @@ class RolloverPipeline:
         :meth:`step` does.
         """
         obs = self.estimator
-        if not isinstance(obs, SlidingModeObserver):
-            raise EstimationError(f"pipeline block: only the smo runs in blocks, not {obs.name}")
+        if not isinstance(obs, ObserverCycle):
+            raise EstimationError(
+                f"pipeline block: only the smo and the kf run in blocks, not {obs.name}"
+            )
         t0 = time.perf_counter()
         t = np.ascontiguousarray(t, dtype=float)
         if t.ndim != 1:
@@ -473,7 +475,7 @@ class RolloverPipeline:
             ti, f = float(t[i]), int(flags[i])
             failed = f & (FAILED_DT | FAILED_DIVERGED)
             if failed:
-                self._failed(ti, failure_message(failed, ti, float(dt[i]), div_x1[i]))
+                self._failed(ti, failure_message(failed, ti, float(dt[i]), div_x1[i], obs.name))
             if f & FLAG_TTR_DIVERGED:
                 self.ttr.diverged_at(ti)
         self.cycles += int(np.count_nonzero(kind != KIND_SILENT))

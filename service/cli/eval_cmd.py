@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--estimators",
         "--estimator",
         dest="estimators",
-        help="comma-separated: smo,ukf,naive (default: all)",
+        help="comma-separated: smo,kf,ukf,naive (default: all)",
     )
     p.add_argument("--seed", type=options.seed, default=1, help="road and sensor seed")
     p.add_argument("--quick", action="store_true", help="cap every run at 60 s")
@@ -53,7 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--vehicle",
-        help="vehicle TOML file, with its [observer] form (default: the packaged 40 t vehicle)",
+        help="vehicle TOML file, with its [observer] table (default: the packaged 40 t vehicle)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 

@@ -1,5 +1,6 @@
-"""The one estimator protocol: the sliding mode observer, the UKF baseline and the
-naive estimate are interchangeable behind it (in the service, ``eval`` and ``analyze``).
+"""The one estimator protocol: the sliding mode observer, the road-state Kalman filter,
+the UKF baseline and the naive estimate are interchangeable behind it (in the service,
+``eval`` and ``analyze``).
 
 Like filterpy's filters, an estimator keeps its state on the object; one call of
 :meth:`Estimator.step` consumes one sensor cycle (10 ms) and returns the estimate.
@@ -144,6 +145,7 @@ class Estimator(Protocol):
 
 ESTIMATORS: dict[str, tuple[str, str]] = {
     "smo": ("service.estimation.observer.cycle", "SlidingModeObserver"),
+    "kf": ("service.estimation.observer.cycle", "RoadStateKalmanFilter"),
     "ukf": ("service.estimation.ukf", "UkfEstimator"),
     "naive": ("service.estimation.naive", "NaiveEstimator"),
 }
@@ -151,7 +153,7 @@ ESTIMATORS: dict[str, tuple[str, str]] = {
 
 
 def make_estimator(kind: str, vehicle: Vehicle) -> Estimator:
-    """The estimator registered as ``kind`` (smo, ukf, naive), built for ``vehicle``."""
+    """The estimator registered as ``kind`` (smo, kf, ukf, naive), built for ``vehicle``."""
     try:
         module, cls = ESTIMATORS[kind]
     except KeyError:

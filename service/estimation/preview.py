@@ -5,7 +5,7 @@ under the drive axle now is the road the steer axle met x_m = 3.8 m earlier (0.1
 at 80 km/h), under the trailer group 11 m earlier (0.5 s). That is exactly what a
 causal estimate from the rear axles' own 100 Hz levels lacks: the road a wheel met
 since the last frame reaches its level signal only through the wheel's double
-integral. The noise-aware observer (:mod:`service.estimation.observer`) therefore keeps a
+integral. The road-state Kalman filter (:mod:`service.estimation.observer.kalman`) therefore keeps a
 **fixed-lag smoothed** estimate of the steer road, û_steer(k − L | k) with L =
 :data:`PV_LAG` cycles (the lagged states of its own Kalman design: the steer road
 estimated from L more cycles of levels, about a third of the filtered error), in a
@@ -17,7 +17,7 @@ state per rear wheel (a slow random walk) that takes up what the level sensors' 
 offsets make differ.
 
 This module holds the preview state and its per-cycle kernels; the design is the
-observer's (:func:`service.estimation.observer.noise_aware_designs`).
+observer's (:func:`service.estimation.observer.kf_design`).
 
 The preview state pv (:data:`PV_SIZE`,) float64: distance s [m], the last speed
 [m/s], lag entries filled, ring head and count, whether the offsets were set since

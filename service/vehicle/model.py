@@ -72,7 +72,7 @@ def model_arrays(v: Vehicle) -> ModelArrays:
     The plant-only columns (progressive spring K3 and its level Q0, bump/rebound
     stops, tyre damping CT) stay zero and the damper is symmetric; the simulator fills
     them in (:func:`sim.plant.plant_arrays`), so the service's model never reads
-    :class:`~service.vehicle.params.PlantExtras` (the noise-aware observer writes K3 and Q0 of
+    :class:`~service.vehicle.params.PlantExtras` (the road-state Kalman filter writes K3 and Q0 of
     its own copy from what it identifies: :mod:`service.estimation.stiffness`).
     """
     w = np.zeros((N_WHEELS, N_COLS))

@@ -56,11 +56,15 @@ The whole cycle runs in one compiled call (:func:`smo_cycle`); the tests hold it
 to a plain numpy reference (``tests/observer_reference.py``, one operation per line
 of the equations) to 1e-12.
 
-**The noise-aware form** (``[observer] form = "noise-aware"``, :func:`na_cycle`).
-Inside its boundary layer the form above is a fixed-gain second-order
+**The road-state Kalman filter** (estimator ``kf``, :class:`~.cycle.RoadStateKalmanFilter`,
+:func:`kf_cycle` in :mod:`.kalman`; issue 20: once this package's "noise-aware form",
+``[observer] form = "noise-aware"``, a key that is gone). It runs on the same cycle
+(start, gap restart, divergence, validity, packed state: :mod:`.cycle`) but it is no
+sliding mode observer: a gain-scheduled steady-state Kalman filter, kept as a baseline.
+Inside its boundary layer the sliding mode observer above is a fixed-gain second-order
 observer on a linear interpolation of y: its wheel acceleration is a backward second
-difference, a cycle late, with gains not set against the sensor noise. This form
-keeps the sliding mode structure and changes the linear part:
+difference, a cycle late, with gains not set against the sensor noise. This filter
+has a prediction and a steady-state Kalman correction:
 
     prediction   x̂⁻ = the nominal model over the cycle (RK4, tyre springs on û_r,
                  lift-off), the road states moving along their slopes
@@ -71,19 +75,19 @@ on the state [q, q̇, û_r, u̇_r, d_z, d_θ] (30): the measurement enters at it
 instant; K is the steady-state Kalman gain of the nominal model linearised at rest
 with Gauss–Markov road slopes (ISO 8608 spectrum of the road input Gd(n0)·V),
 unknown heave and roll accelerations (random walks), the sensors' noise and the
-unmodelled accelerations (:func:`noise_aware_design`, scipy's DARE); ε is
+unmodelled accelerations (:func:`kf_design`, scipy's DARE); ε is
 ``layer_sigmas`` σ of each steady-state innovation, ρ = ``outer_gain``·ε.
 :data:`N_GRID` designs, from a class A road at 8 m/s to a class D road at 30 m/s,
-are computed once at construction (:func:`na_gain_table`); each cycle uses the one,
+are computed once at construction (:func:`kf_gain_table`); each cycle uses the one,
 interpolated between neighbours, whose predicted level innovation variance matches
 the measured one (a 2 s filter of the innovations inside the layer): the gains
 follow the road and the speed without being told either (one design for all roads
-left the form worse than the naive estimate on smooth roads: docs/studies.md).
+left the filter worse than the naive estimate on smooth roads: docs/studies.md).
 Outside the layer the discontinuous injection adds a correction
 of at least K·ρ per cycle whatever the error, so a wrong start or a matched
 disturbance (an unknown force on a wheel row: a pothole's step, a lift-off) is
 brought into the layer in finitely many cycles, sooner than by the linear part alone
-(tests/test_observer.py); inside, the observer is the noise-optimal linear filter of
+(tests/test_observer.py); inside, it is the noise-optimal linear filter of
 its design model. The wheel loads are the model's, F̂n_i = max(0, Fc_i + s_i·ΔFgeo_j
 + kt_i·(û_r,i − ẑ_w,i)) at the corrected state, and û = û_r. ρ is kept small (0.25
 ε): a discrete sign injection as large as the layer makes the levels chatter beyond

@@ -1,5 +1,8 @@
-"""The observer's cycle around its form: start, restart after a gap, divergence,
-validity; :class:`SlidingModeObserver`, the holder of its state."""
+"""The cycle shared by the two estimators on the observer's state (one definition):
+start, restart after a gap, divergence, validity, the packed state; around it the
+sliding mode observer (:class:`SlidingModeObserver`, ``smo``, MODEL.md §5,
+:func:`smo_step`) and the road-state Kalman filter (:class:`RoadStateKalmanFilter`,
+``kf``, :func:`kf_step`), both holders of :class:`ObserverCycle`'s state."""
 
 from __future__ import annotations
 
@@ -17,7 +20,7 @@ from service.estimation.estimator import (
     substeps_for,
 )
 from service.estimation.inputs import fresh_speed
-from service.estimation.observer.design import na_gain_table
+from service.estimation.observer.design import kf_gain_table
 from service.estimation.observer.gains import ObserverGains
 from service.estimation.observer.identification import (
     identifier,
@@ -25,10 +28,11 @@ from service.estimation.observer.identification import (
     weighing_table,
     wheel_offsets,
 )
+from service.estimation.observer.kalman import kf_step
 from service.estimation.observer.layout import (
+    KF_COLS,
     N_OUT,
     N_ST,
-    NA_COLS,
     Q_BOUNDS,
     S_FN,
     S_LTR,
@@ -43,7 +47,6 @@ from service.estimation.observer.layout import (
     YP,
 )
 from service.estimation.observer.model_form import smo_step
-from service.estimation.observer.noise_aware import na_step
 from service.estimation.preview import preview_state
 from service.estimation.stiffness import spring_cubic, spring_scale, stiffness_table
 from service.jit import all_finite
@@ -68,32 +71,36 @@ measurement), measurement entries missing since the reset, restarts after a gap 
 construction, the last finite lateral specific force [m/s²], the time of the first
 started cycle [s] (NaN: none)."""
 N_OB = 5
-OC_FORM, OC_ROAD_BW, OC_MAX_GAP, OC_CONVERGE, OC_SUBSTEPS = range(5)
-"""Fields of the packed settings (N_OC,) float64 (:func:`observer_settings`): the form
-(0 the model form, :func:`smo_step`; 1 the noise-aware form, :func:`na_step`),
-``road_bw`` [rad/s], ``max_gap_s`` [s], ``converge_s`` [s], sub-steps per cycle."""
+OC_KIND, OC_ROAD_BW, OC_MAX_GAP, OC_CONVERGE, OC_SUBSTEPS = range(5)
+"""Fields of the packed settings (N_OC,) float64 (:func:`observer_settings`): the
+estimator (KIND_SMO: :func:`smo_step`; KIND_KF: :func:`kf_step`), ``road_bw`` [rad/s],
+``max_gap_s`` [s], ``converge_s`` [s], sub-steps per cycle."""
+KIND_SMO, KIND_KF = 0.0, 1.0
+"""Values of the settings' OC_KIND: the sliding mode observer, the road-state Kalman
+filter."""
 N_OC = 5
 FAILED_DT, FAILED_DIVERGED = 1, 2
 """:func:`observer_cycle`'s failures: a dt that is not a positive number, a diverged
 state (the service raises :class:`~service.errors.EstimationError` for either)."""
 
 
-def failure_message(failed: int, t: float, dt: float, x1: np.ndarray) -> str:
+def failure_message(failed: int, t: float, dt: float, x1: np.ndarray, name: str = "smo") -> str:
     """The message of a failure of :func:`observer_cycle` (FAILED_*) at t [s] in a cycle
-    of dt [s], with q̂ (8,) at the divergence."""
+    of dt [s], with q̂ (8,) at the divergence, of the estimator ``name``."""
     if failed == FAILED_DT:
-        return f"smo: dt must be a positive number of seconds, got {dt!r}"
-    return f"smo: state diverged at t = {t:.3f} s (q̂ = {np.array2string(x1, precision=3)})"
+        return f"{name}: dt must be a positive number of seconds, got {dt!r}"
+    return f"{name}: state diverged at t = {t:.3f} s (q̂ = {np.array2string(x1, precision=3)})"
 
 
-def observer_settings(gains: ObserverGains) -> np.ndarray:
-    """The settings of ``gains`` packed for :func:`observer_cycle` (fields OC_*)."""
+def observer_settings(gains: ObserverGains, kalman: bool = False) -> np.ndarray:
+    """The settings of ``gains`` packed for :func:`observer_cycle` (fields OC_*), for
+    the road-state Kalman filter (``kalman``) or the sliding mode observer."""
     out = np.empty(N_OC)
-    out[OC_FORM] = 1.0 if gains.noise_aware else 0.0
+    out[OC_KIND] = KIND_KF if kalman else KIND_SMO
     out[OC_ROAD_BW] = gains.road_bw
     out[OC_MAX_GAP] = gains.max_gap_s
     out[OC_CONVERGE] = gains.converge_s
-    out[OC_SUBSTEPS] = gains.cycle_substeps
+    out[OC_SUBSTEPS] = gains.cycle_substeps(kalman)
     return out
 
 
@@ -131,15 +138,15 @@ def observer_cycle(
     oc: np.ndarray,
     out: np.ndarray,
 ) -> tuple[int, float, bool]:
-    """One sensor cycle of dt [s] of :class:`SlidingModeObserver` (its ``step``): the
+    """One sensor cycle of dt [s] of :class:`ObserverCycle` (its ``step``): the
     restart after a gap (:func:`~service.estimation.estimator.gap_rule`), the start from the first
-    complete measurement (the road under a static tyre), the sub-stepped form of
-    ``oc``, the divergence check (:func:`sane` on :data:`Q_BOUNDS`), the missing count
-    and the validity.
+    complete measurement (the road under a static tyre), the sub-stepped estimator of
+    ``oc`` (:func:`smo_step` or :func:`kf_step`), the divergence check (:func:`sane`
+    on :data:`Q_BOUNDS`), the missing count and the validity.
 
     t [s]; y (8,) the measurement [m, m, rad] (NaN: missing, held); am: the IMU's
     lateral specific force [m/s²] (NaN: missing); speed: the vehicle speed [m/s] (NaN:
-    none or stale; the noise-aware form's preview); fresh: the inputs the estimate
+    none or stale; the Kalman filter's preview); fresh: the inputs the estimate
     needs are valid; st, pv, ob: the packed state, preview state and scalar state
     (OB_*); g, w, sc: the gain table and the model; oc: :func:`observer_settings`;
     out (N_OUT,): the packed estimate, written.
@@ -165,8 +172,8 @@ def observer_cycle(
     if ob[OB_STARTED] and math.isnan(ob[OB_T_START]):
         ob[OB_T_START] = t
     n_sub = substeps_for(dt, int(oc[OC_SUBSTEPS])) if ob[OB_STARTED] else 0
-    if oc[OC_FORM] == 1.0:
-        veh, complete = na_step(st, pv, y, ob[OB_AM], am, speed, dt, n_sub, g, w, sc, out)
+    if oc[OC_KIND] == KIND_KF:
+        veh, complete = kf_step(st, pv, y, ob[OB_AM], am, speed, dt, n_sub, g, w, sc, out)
     else:
         veh, complete = smo_step(st, y, ob[OB_AM], am, dt, n_sub, g, oc[OC_ROAD_BW], w, sc, out)
     if not sane(st, Q_BOUNDS):
@@ -189,11 +196,15 @@ def observer_cycle(
     return 0, veh, valid
 
 
-class SlidingModeObserver:
-    """The onboard estimator (protocol :class:`service.estimation.estimator.Estimator`): the
-    holder of :func:`observer_cycle`'s state, gain table and settings."""
+class ObserverCycle:
+    """The holder of :func:`observer_cycle`'s state, gain table and settings, the
+    protocol :class:`service.estimation.estimator.Estimator` around it: what the two
+    estimators on it share. Subclasses: :class:`SlidingModeObserver`,
+    :class:`RoadStateKalmanFilter` (``kalman``: which cycle runs; ``_gain_table``: how
+    its gain table is built)."""
 
-    name = "smo"
+    name = "observer"
+    kalman = False
     needs = MOTION_INPUTS
     """The input messages the estimate depends on (levels, body motion, VDC2)."""
 
@@ -203,30 +214,18 @@ class SlidingModeObserver:
             gains = ObserverGains.from_table(vehicle.sections.get("observer", {}), vehicle.source)
         self.gains = gains
         self.m = model_arrays(vehicle)
-        self.gain_table = (  # smo_step's g (6, 8) or na_step's (N_NA_ROWS, 12)
-            na_gain_table(
-                self.m,
-                gains,
-                wheel_offsets(vehicle),
-                weighing_table(vehicle, gains),
-                stiffness_table(
-                    vehicle,
-                    gains.stiffness_s,
-                    gains.design_cycle_s,
-                    gains.heave_noise_m**2,
-                    NA_COLS,
-                ),
-            )
-            if gains.noise_aware
-            else np.stack([gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
-        )
-        self.settings = observer_settings(gains)
+        self.gain_table = self._gain_table()
+        """:func:`smo_step`'s g (6, 8) or :func:`kf_step`'s (N_KF_ROWS, 12)."""
+        self.settings = observer_settings(gains, self.kalman)
         """The packed settings (:func:`observer_settings`)."""
         self._st = np.zeros((N_ST, N_DOF))
         self._pv = preview_state()
         self.scalars = np.zeros(N_OB)
         """The scalar state (fields OB_*), updated in place by :func:`observer_cycle`."""
         self.reset()
+
+    def _gain_table(self) -> np.ndarray:
+        raise NotImplementedError
 
     @property
     def arrays(self) -> tuple[np.ndarray, ...]:
@@ -251,23 +250,24 @@ class SlidingModeObserver:
 
     @property
     def v2(self) -> np.ndarray:
-        """Model form: the equivalent output injection of step 2 (8,) [m/s², rad/s²].
-        Noise-aware form: the steer level innovation mean square [m²], the design in
-        use, the time since the start [s], the cycles since the start and, in entries
-        6 and 7, the unknown heave and roll accelerations (:func:`na_step`)."""
+        """Sliding mode observer: the equivalent output injection of step 2 (8,) [m/s²,
+        rad/s²]. Kalman filter: the steer level innovation mean square [m²], the design
+        in use, the time since the start [s], the cycles since the start and, in entries
+        6 and 7, the unknown heave and roll accelerations (:func:`kf_step`)."""
         return self._st[V2]
 
     @property
     def spring_scale(self) -> float:
-        """Noise-aware form: the scale in use on the file's spring rates [-]
-        (:mod:`service.estimation.stiffness`; 1 until identified and in the model form)."""
+        """The scale in use on the file's spring rates [-]
+        (:mod:`service.estimation.stiffness`; 1 until identified, and in the sliding
+        mode observer, which does not identify them)."""
         return float(spring_scale(identifier(self._st)))
 
     @property
     def spring_cubic(self) -> float:
-        """Noise-aware form: the identified cubic term c·β on the file's spring rates
-        [1/m²] (the springs' cubic coefficient is this times ks; 0 until identified
-        and in the model form)."""
+        """The identified cubic term c·β on the file's spring rates [1/m²] (the springs'
+        cubic coefficient is this times ks; 0 until identified, and in the sliding mode
+        observer)."""
         return float(spring_cubic(identifier(self._st)))
 
     def reset(self, x0: np.ndarray | None = None) -> None:
@@ -276,15 +276,15 @@ class SlidingModeObserver:
         if x0 is not None:
             x0 = np.asarray(x0, float)
             if x0.shape != (2 * N_DOF,) or not np.isfinite(x0).all():
-                raise EstimationError(f"smo: x0 must be 16 finite numbers, got {x0!r}")
+                raise EstimationError(f"{self.name}: x0 must be 16 finite numbers, got {x0!r}")
             self._st[X1] = self._st[YP] = x0[:N_DOF]
             self._st[UR, :N_WHEELS] = wheel_positions(x0[:N_DOF], self.m)
             self._st[X2] = x0[N_DOF:]
             self.scalars[OB_STARTED] = 1.0
 
     def step(self, m: Measurement, dt: float) -> Estimate:
-        """One sensor cycle of dt [s] (:func:`observer_cycle`): sub-stepped SMO (the
-        configured form), then F̂n, LTR and û.
+        """One sensor cycle of dt [s] (:func:`observer_cycle`): the sub-stepped
+        estimator, then F̂n, LTR and û.
 
         Raises :class:`~service.errors.EstimationError` for a dt that is not a
         positive number and when the state diverged (non-finite or beyond
@@ -307,9 +307,46 @@ class SlidingModeObserver:
             out,
         )
         if failed:
-            raise EstimationError(failure_message(failed, m.t, dt, self.x1))
+            raise EstimationError(failure_message(failed, m.t, dt, self.x1, self.name))
         # positional, in Estimate's field order (t, q, qd, qdd, fn, ltr_axles, ltr_vehicle, u,
         # valid)
         return Estimate(
             m.t, out[S_Q], out[S_QD], out[S_QDD], out[S_FN], out[S_LTR], veh, out[S_U], valid
+        )
+
+
+class SlidingModeObserver(ObserverCycle):
+    """The onboard estimator ``smo``: the sliding mode observer of MODEL.md §5
+    (:func:`smo_step`; the gains h1 … tau2 of ``[observer]``)."""
+
+    name = "smo"
+
+    def _gain_table(self) -> np.ndarray:
+        return np.stack([self.gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
+
+
+class RoadStateKalmanFilter(ObserverCycle):
+    """The baseline ``kf``, the road-state Kalman filter (issue 20; until then the
+    observer's "noise-aware form"): a gain-scheduled steady-state Kalman filter on the
+    nominal model with road, road-slope and unknown heave and roll acceleration
+    states, the wheelbase preview, the onboard weighing and the spring identification
+    (:func:`kf_step`, its gains from :func:`kf_gain_table`)."""
+
+    name = "kf"
+    kalman = True
+
+    def _gain_table(self) -> np.ndarray:
+        vehicle, gains = self.vehicle, self.gains
+        return kf_gain_table(
+            self.m,
+            gains,
+            wheel_offsets(vehicle),
+            weighing_table(vehicle, gains),
+            stiffness_table(
+                vehicle,
+                gains.stiffness_s,
+                gains.design_cycle_s,
+                gains.heave_noise_m**2,
+                KF_COLS,
+            ),
         )

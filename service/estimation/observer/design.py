@@ -1,4 +1,4 @@
-"""The noise-aware form's design: the linearised model, the steady-state Kalman gains
+"""The road-state Kalman filter's design: the linearised model, the steady-state Kalman gains
 per road and speed, the wheelbase preview's gains, the start-up gains, the gain table."""
 
 from __future__ import annotations
@@ -12,27 +12,27 @@ from service.errors import ConfigError
 from service.estimation.estimator import NOMINAL_CYCLE_S
 from service.estimation.observer.gains import ROW_KIND, ObserverGains
 from service.estimation.observer.layout import (
-    _NA_D,
-    _NA_S,
-    _NA_U,
+    _KF_D,
+    _KF_S,
+    _KF_U,
+    KF_ADAPT,
+    KF_BLOCK,
+    KF_COLS,
+    KF_EPS,
+    KF_KLAG,
+    KF_KNP,
+    KF_KS,
+    KF_RHO,
+    KF_S2,
+    KF_START,
+    KF_W,
+    KF_WC,
+    KF_X,
     N_GRID,
-    N_NA,
-    N_NA_PV,
-    N_NA_ROWS,
+    N_KF,
+    N_KF_PV,
+    N_KF_ROWS,
     N_START,
-    NA_ADAPT,
-    NA_BLOCK,
-    NA_COLS,
-    NA_EPS,
-    NA_KLAG,
-    NA_KNP,
-    NA_KS,
-    NA_RHO,
-    NA_S2,
-    NA_START,
-    NA_W,
-    NA_WC,
-    NA_X,
 )
 from service.estimation.preview import N_PREVIEW, PV_LAG
 from service.estimation.stiffness import N_TABLE_ROWS
@@ -51,22 +51,22 @@ def _linear_model(m: ModelArrays, wc: float) -> np.ndarray:
     0): the nominal accelerations linearised by central differences of
     :func:`service.vehicle.model.accelerations_reference`, the body accelerations d entering
     as in :func:`_add_body_accel`, u_r' = u̇_r, u̇_r' = −ω_c·u̇_r, d' = 0."""
-    a = np.zeros((N_NA, N_NA))
-    a[:N_DOF, N_DOF:_NA_U] = np.eye(N_DOF)
-    a[_NA_U:_NA_S, _NA_S:_NA_D] = np.eye(N_WHEELS)
-    a[_NA_S:_NA_D, _NA_S:_NA_D] = -wc * np.eye(N_WHEELS)
+    a = np.zeros((N_KF, N_KF))
+    a[:N_DOF, N_DOF:_KF_U] = np.eye(N_DOF)
+    a[_KF_U:_KF_S, _KF_S:_KF_D] = np.eye(N_WHEELS)
+    a[_KF_S:_KF_D, _KF_S:_KF_D] = -wc * np.eye(N_WHEELS)
     zero_ud = np.zeros(N_WHEELS)
     h = 1e-6
-    for c in range(_NA_S):
-        d = np.zeros(_NA_S)
+    for c in range(_KF_S):
+        d = np.zeros(_KF_S)
         d[c] = h
         fp, _ = accelerations_reference(d[:8], d[8:16], d[16:], zero_ud, 0.0, m)
         fm, _ = accelerations_reference(-d[:8], -d[8:16], -d[16:], zero_ud, 0.0, m)
-        a[N_DOF:_NA_U, c] = (fp - fm) / (2 * h)
-    a[N_DOF : N_DOF + N_WHEELS, _NA_D] = 1.0
-    a[N_DOF : N_DOF + N_WHEELS, _NA_D + 1] = m.wheel[:, Y]
-    a[N_DOF + IZ, _NA_D] = 1.0
-    a[N_DOF + ITH, _NA_D + 1] = 1.0
+        a[N_DOF:_KF_U, c] = (fp - fm) / (2 * h)
+    a[N_DOF : N_DOF + N_WHEELS, _KF_D] = 1.0
+    a[N_DOF : N_DOF + N_WHEELS, _KF_D + 1] = m.wheel[:, Y]
+    a[N_DOF + IZ, _KF_D] = 1.0
+    a[N_DOF + ITH, _KF_D + 1] = 1.0
     return a
 
 
@@ -86,21 +86,21 @@ def corner_frequency(gains: ObserverGains) -> float:
 def _design_model(
     m: ModelArrays, gains: ObserverGains, road_input: float, dt: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The discrete design model of :func:`noise_aware_design` over dt [s]: Φ (30, 30),
+    """The discrete design model of :func:`kf_design` over dt [s]: Φ (30, 30),
     the process noise Qd (30, 30) (Van Loan), C (8, 30) and the measurement noise R
     (8, 8)."""
     wc = corner_frequency(gains)
     a = _linear_model(m, wc)
-    qc = np.zeros((N_NA, N_NA))
+    qc = np.zeros((N_KF, N_KF))
     sa = np.asarray(gains.accel_noise, float)[ROW_KIND]
-    qc[N_DOF:_NA_U, N_DOF:_NA_U] = np.diag(sa**2 * NOMINAL_CYCLE_S)
+    qc[N_DOF:_KF_U, N_DOF:_KF_U] = np.diag(sa**2 * NOMINAL_CYCLE_S)
     slope_psd = (2 * math.pi * _N0) ** 2 * road_input  # one-sided [m²/s]
-    qc[_NA_S:_NA_D, _NA_S:_NA_D] = wc**2 * slope_psd / 2 * np.eye(N_WHEELS)
-    qc[_NA_D:, _NA_D:] = np.diag([gains.heave_walk**2, gains.roll_walk**2])
+    qc[_KF_S:_KF_D, _KF_S:_KF_D] = wc**2 * slope_psd / 2 * np.eye(N_WHEELS)
+    qc[_KF_D:, _KF_D:] = np.diag([gains.heave_walk**2, gains.roll_walk**2])
     vl = scipy.linalg.expm(np.block([[-a, qc], [np.zeros_like(a), a.T]]) * dt)
-    phi = vl[N_NA:, N_NA:].T
-    qd = phi @ vl[:N_NA, N_NA:]
-    c = np.zeros((N_DOF, N_NA))
+    phi = vl[N_KF:, N_KF:].T
+    qd = phi @ vl[:N_KF, N_KF:]
+    c = np.zeros((N_DOF, N_KF))
     c[:, :N_DOF] = np.eye(N_DOF)
     r = np.diag([gains.level_var_m2] * N_WHEELS + [gains.heave_noise_m**2, gains.roll_noise_rad**2])
     return phi, (qd + qd.T) / 2, c, r
@@ -136,10 +136,10 @@ def filter_riccati(
     return p
 
 
-def noise_aware_design(
+def kf_design(
     m: ModelArrays, gains: ObserverGains, road_input: float, dt: float = NOMINAL_CYCLE_S
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The steady-state Kalman gain of the noise-aware form for one road input, from
+    """The steady-state Kalman gain of the road-state Kalman filter for one road input, from
     the parameters and the sensor figures of ``gains`` (no tuning per scenario).
 
     The design model: the nominal model linearised at rest (:func:`_linear_model`)
@@ -173,7 +173,7 @@ def preview_design(
     m: ModelArrays, gains: ObserverGains, road_input: float, dt: float = NOMINAL_CYCLE_S
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """The wheelbase preview's part of the design for one road input
-    (:mod:`service.estimation.preview`), on :func:`noise_aware_design`'s model.
+    (:mod:`service.estimation.preview`), on :func:`kf_design`'s model.
 
     The steer road's fixed-lag smoother: the state augmented by PV_LAG delayed copies
     of the two steer road states (lag_1(k+1) = û_r(k), lag_j(k+1) = lag_j−1(k)); its
@@ -187,49 +187,49 @@ def preview_design(
     """
     phi, qd, c, r = _design_model(m, gains, road_input, dt)
     n_lag = 2 * PV_LAG
-    n1 = N_NA + n_lag
+    n1 = N_KF + n_lag
     f1 = np.zeros((n1, n1))
-    f1[:N_NA, :N_NA] = phi
-    f1[N_NA : N_NA + 2, _NA_U : _NA_U + 2] = np.eye(2)
+    f1[:N_KF, :N_KF] = phi
+    f1[N_KF : N_KF + 2, _KF_U : _KF_U + 2] = np.eye(2)
     for j in range(1, PV_LAG):
-        f1[N_NA + 2 * j : N_NA + 2 * j + 2, N_NA + 2 * j - 2 : N_NA + 2 * j] = np.eye(2)
+        f1[N_KF + 2 * j : N_KF + 2 * j + 2, N_KF + 2 * j - 2 : N_KF + 2 * j] = np.eye(2)
     q1 = np.zeros((n1, n1))
-    q1[:N_NA, :N_NA] = qd
+    q1[:N_KF, :N_KF] = qd
     c1 = np.zeros((N_DOF, n1))
-    c1[:, :N_NA] = c
+    c1[:, :N_KF] = c
     p1 = filter_riccati(f1, c1, q1, r)
     s1 = c1 @ p1 @ c1.T + r
     k1 = p1 @ c1.T @ np.linalg.inv(s1)
     post = np.diag(p1 - k1 @ s1 @ k1.T)
     sigma_p = math.sqrt(float(np.mean(post[n1 - 2 :])) + gains.preview_track_m**2)
-    f2 = np.eye(N_NA_PV)
-    f2[:N_NA, :N_NA] = phi
-    q2 = np.zeros((N_NA_PV, N_NA_PV))
-    q2[:N_NA, :N_NA] = qd
-    q2[N_NA:, N_NA:] = gains.preview_offset_walk**2 * dt * np.eye(N_PREVIEW)
-    c2 = np.zeros((NA_COLS, N_NA_PV))
-    c2[:N_DOF, :N_NA] = c
+    f2 = np.eye(N_KF_PV)
+    f2[:N_KF, :N_KF] = phi
+    q2 = np.zeros((N_KF_PV, N_KF_PV))
+    q2[:N_KF, :N_KF] = qd
+    q2[N_KF:, N_KF:] = gains.preview_offset_walk**2 * dt * np.eye(N_PREVIEW)
+    c2 = np.zeros((KF_COLS, N_KF_PV))
+    c2[:N_DOF, :N_KF] = c
     for j in range(N_PREVIEW):
-        c2[N_DOF + j, _NA_U + 2 + j] = 1.0
-        c2[N_DOF + j, N_NA + j] = -1.0
+        c2[N_DOF + j, _KF_U + 2 + j] = 1.0
+        c2[N_DOF + j, N_KF + j] = -1.0
     r2 = scipy.linalg.block_diag(r, sigma_p**2 * np.eye(N_PREVIEW))
     p2 = filter_riccati(f2, c2, q2, r2)
     k2 = p2 @ c2.T @ np.linalg.inv(c2 @ p2 @ c2.T + r2)
-    return k1[N_NA:], k2, sigma_p
+    return k1[N_KF:], k2, sigma_p
 
 
 def start_gains(
     m: ModelArrays, gains: ObserverGains, road_input: float, dt: float = NOMINAL_CYCLE_S
 ) -> np.ndarray:
     """The gains K_k (N_START, 30, 8) of the first cycles after a start, for one road
-    input: the time-varying Kalman filter of :func:`noise_aware_design`'s model from
+    input: the time-varying Kalman filter of :func:`kf_design`'s model from
     an a priori covariance start_sigma_factor² × the steady state's (a state known
     only as well as a measurement and a guess of the rates), P_k+1 = Φ(P_k −
     K_k·C·P_k)Φᵀ + Q; they fall to the steady-state gain as P_k does, so a wrong start
     converges at the transient's rate instead of the steady filter's."""
     phi, qd, c, r = _design_model(m, gains, road_input, dt)
     p = gains.start_sigma_factor**2 * filter_riccati(phi, c, qd, r)
-    out = np.empty((N_START, N_NA, N_DOF))
+    out = np.empty((N_START, N_KF, N_DOF))
     for k in range(N_START):
         s = c @ p @ c.T + r
         out[k] = p @ c.T @ np.linalg.inv(s)
@@ -238,48 +238,48 @@ def start_gains(
     return out
 
 
-def na_gain_table(
+def kf_gain_table(
     m: ModelArrays,
     gains: ObserverGains,
     x_m: np.ndarray,
     weighing: np.ndarray | None = None,
     stiffness: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The packed gain table (N_NA_ROWS, 12) of :func:`na_step` for wheels x_m (6,) [m]
+    """The packed gain table (N_KF_ROWS, 12) of :func:`kf_step` for wheels x_m (6,) [m]
     behind the steer axle (:func:`wheel_offsets`): per design of
-    :func:`road_inputs` a block of :data:`NA_BLOCK` rows, K with the preview (rows
-    0..33), K without it (:data:`NA_KNP`), the steer smoother's lag rows
-    (:data:`NA_KLAG`), the layer half-widths ε = layer_sigmas·σ_innovation, the outer
-    amplitudes ρ = outer_gain·ε, ω_c [rad/s] (:data:`NA_EPS`, :data:`NA_RHO`,
-    :data:`NA_WC` within the block); then the innovation variance of the steer levels
-    per design (:data:`NA_S2`), adapt_s, converge_s and the preview switch
-    (:data:`NA_ADAPT`), the wheels' x_m (:data:`NA_X`), the weighing rows
+    :func:`road_inputs` a block of :data:`KF_BLOCK` rows, K with the preview (rows
+    0..33), K without it (:data:`KF_KNP`), the steer smoother's lag rows
+    (:data:`KF_KLAG`), the layer half-widths ε = layer_sigmas·σ_innovation, the outer
+    amplitudes ρ = outer_gain·ε, ω_c [rad/s] (:data:`KF_EPS`, :data:`KF_RHO`,
+    :data:`KF_WC` within the block); then the innovation variance of the steer levels
+    per design (:data:`KF_S2`), adapt_s, converge_s and the preview switch
+    (:data:`KF_ADAPT`), the wheels' x_m (:data:`KF_X`), the weighing rows
     (:func:`weighing_table`, zero: none), the spring rate's identification
-    (:func:`service.estimation.stiffness.stiffness_table`, :data:`NA_KS`, zero: none) and the
+    (:func:`service.estimation.stiffness.stiffness_table`, :data:`KF_KS`, zero: none) and the
     start-up gains of the middle design, the one of the first cycles
-    (:data:`NA_START`)."""
-    g = np.zeros((N_NA_ROWS, NA_COLS))
+    (:data:`KF_START`)."""
+    g = np.zeros((N_KF_ROWS, KF_COLS))
     for b, road in enumerate(road_inputs(gains)):
-        k, sigma = noise_aware_design(m, gains, float(road), gains.design_cycle_s)
-        block = g[b * NA_BLOCK : (b + 1) * NA_BLOCK]
-        block[NA_KNP : NA_KNP + N_NA, :N_DOF] = k
+        k, sigma = kf_design(m, gains, float(road), gains.design_cycle_s)
+        block = g[b * KF_BLOCK : (b + 1) * KF_BLOCK]
+        block[KF_KNP : KF_KNP + N_KF, :N_DOF] = k
         if gains.preview:
             k_lag, k_pv, _ = preview_design(m, gains, float(road), gains.design_cycle_s)
-            block[:N_NA_PV] = k_pv
-            block[NA_KLAG : NA_KLAG + 2 * PV_LAG, :N_DOF] = k_lag
-        block[NA_EPS, :N_DOF] = gains.layer_sigmas * sigma
-        block[NA_RHO, :N_DOF] = gains.outer_gain * block[NA_EPS, :N_DOF]
-        block[NA_WC, 0] = corner_frequency(gains)
-        g[NA_S2, b] = np.mean(sigma[_STEER] ** 2)
-    g[NA_ADAPT, 0] = gains.adapt_s
-    g[NA_ADAPT, 1] = gains.converge_s
-    g[NA_ADAPT, 2] = 1.0 if gains.preview else 0.0
-    g[NA_X, :N_WHEELS] = x_m
+            block[:N_KF_PV] = k_pv
+            block[KF_KLAG : KF_KLAG + 2 * PV_LAG, :N_DOF] = k_lag
+        block[KF_EPS, :N_DOF] = gains.layer_sigmas * sigma
+        block[KF_RHO, :N_DOF] = gains.outer_gain * block[KF_EPS, :N_DOF]
+        block[KF_WC, 0] = corner_frequency(gains)
+        g[KF_S2, b] = np.mean(sigma[_STEER] ** 2)
+    g[KF_ADAPT, 0] = gains.adapt_s
+    g[KF_ADAPT, 1] = gains.converge_s
+    g[KF_ADAPT, 2] = 1.0 if gains.preview else 0.0
+    g[KF_X, :N_WHEELS] = x_m
     if weighing is not None:
-        g[NA_W : NA_W + 2] = weighing
+        g[KF_W : KF_W + 2] = weighing
     if stiffness is not None:
-        g[NA_KS : NA_KS + N_TABLE_ROWS] = stiffness
+        g[KF_KS : KF_KS + N_TABLE_ROWS] = stiffness
     middle = float(road_inputs(gains)[N_GRID // 2])  # the design of the first cycles
     start = start_gains(m, gains, middle, gains.design_cycle_s)
-    g[NA_START:, :N_DOF] = start.reshape(N_START * N_NA, N_DOF)
+    g[KF_START:, :N_DOF] = start.reshape(N_START * N_KF, N_DOF)
     return g

@@ -19,7 +19,7 @@ _GAIN_RULES: dict[str, Rule] = {
     "substeps": Bounds(1, 100),
     "converge_s": NONNEG,
     "road_bw": NONNEG,
-    "na_substeps": Bounds(1, 100),
+    "kf_substeps": Bounds(1, 100),
     "level_resolution_m": NONNEG,
     "outer_gain": NONNEG,
     "preview_track_m": NONNEG,
@@ -30,24 +30,28 @@ _GAIN_RULES: dict[str, Rule] = {
 }
 """Rules of the ``[observer]`` keys (:func:`service.vehicle.params.check_fields`); the gain
 triples, the noise figures and ``max_gap_s`` must be > 0."""
-FORMS = ("model", "noise-aware")
-"""Values of ``observer.form``: MODEL.md §5's observer, or the noise-aware one."""
+FORM_GONE = (
+    "key 'observer.form' is gone: the sliding mode observer is MODEL.md's form (estimator "
+    "smo) and the former noise-aware form is its own estimator, the road-state Kalman "
+    "filter: remove the key and run it with --estimator kf (eval: --estimators kf)"
+)
+"""The error for a vehicle file that still has ``[observer] form`` (issue 20)."""
 
 
 @dataclass(frozen=True)
 class ObserverGains:
-    """Gains and filter constants per kind of coordinate (wheel, heave, roll).
+    """The settings of the two estimators on the observer's cycle
+    (:mod:`service.estimation.observer.cycle`): the sliding mode observer ``smo``
+    (MODEL.md §5, :func:`smo_cycle`) and the road-state Kalman filter ``kf``
+    (:func:`kf_cycle`, gains from :func:`kf_design`), and what both use.
 
-    form: ``"model"`` (MODEL.md §5, :func:`smo_cycle`) or ``"noise-aware"``
-    (:func:`na_cycle`, gains from :func:`noise_aware_design`).
-
-    Model form: h1 [m/s | rad/s], eps1 [m | rad], tau1 [s]; h2 [m/s² | rad/s²],
+    Sliding mode observer: h1 [m/s | rad/s], eps1 [m | rad], tau1 [s]; h2 [m/s² | rad/s²],
     eps2 [m/s | rad/s], tau2 [s]; substeps per nominal 10 ms sensor cycle [-] (a
     longer cycle gets proportionally more, so a sub-step is never longer than
     10 ms / substeps); road_bw: bandwidth of the road states [rad/s] (0: no road
     model, f without tyre terms as in MODEL.md).
 
-    Noise-aware form (the design of :func:`noise_aware_design`): na_substeps, RK4
+    Road-state Kalman filter (the design of :func:`kf_design`): kf_substeps, RK4
     sub-steps of the prediction per nominal cycle [-]; level_noise_m,
     heave_noise_m [m], roll_noise_rad [rad]: white-noise σ of the measurements
     (CAN.md / sim's SensorSpec: 0.2 mm, 0.5 mm, 0.02°); level_resolution_m: the
@@ -97,7 +101,7 @@ class ObserverGains:
     converge_s: float = 0.5
     road_bw: float = 2.0
     max_gap_s: float = 0.25
-    na_substeps: int = 2
+    kf_substeps: int = 2
     level_noise_m: float = 0.2e-3
     heave_noise_m: float = 0.5e-3
     roll_noise_rad: float = 3.4907e-4
@@ -120,13 +124,8 @@ class ObserverGains:
     weigh_s: float = 10.0
     stiffness_s: float = 30.0
     preview: bool = True
-    form: str = "model"
 
     def __post_init__(self) -> None:
-        if self.form not in FORMS:
-            raise ConfigError(
-                f"key 'observer.form' must be one of {', '.join(FORMS)}, got {self.form!r}"
-            )
         if not isinstance(self.preview, bool):
             raise ConfigError(f"key 'observer.preview' must be true or false, got {self.preview!r}")
         numbers = _ObserverNumbers(
@@ -136,28 +135,26 @@ class ObserverGains:
 
     @classmethod
     def from_table(cls, table: dict[str, Any], src: str = "[observer]") -> ObserverGains:
-        """Gains from the vehicle TOML's ``[observer]`` table (missing keys: defaults)."""
+        """Gains from the vehicle TOML's ``[observer]`` table (missing keys: defaults;
+        the former ``form`` key: :data:`FORM_GONE`, naming ``src``)."""
+        if isinstance(table, dict) and "form" in table:
+            raise ConfigError(f"{src}: {FORM_GONE}")
         return table_to_dataclass(cls, table, "observer.", src)
-
-    @property
-    def noise_aware(self) -> bool:
-        """The noise-aware form is configured."""
-        return self.form == "noise-aware"
 
     @property
     def level_var_m2(self) -> float:
         """Variance of a level reading: white noise and quantisation (step²/12) [m²]."""
         return self.level_noise_m**2 + self.level_resolution_m**2 / 12
 
-    @property
-    def cycle_substeps(self) -> int:
-        """Sub-steps per nominal cycle of the configured form [-]."""
-        return self.na_substeps if self.noise_aware else self.substeps
+    def cycle_substeps(self, kalman: bool) -> int:
+        """Sub-steps per nominal cycle [-] of the road-state Kalman filter (``kalman``)
+        or the sliding mode observer."""
+        return self.kf_substeps if kalman else self.substeps
 
-    def substeps_for(self, dt: float) -> int:
-        """Sub-steps for a cycle of dt [s]: :attr:`cycle_substeps` per nominal cycle, at
+    def substeps_for(self, dt: float, kalman: bool = False) -> int:
+        """Sub-steps for a cycle of dt [s]: :meth:`cycle_substeps` per nominal cycle, at
         least that many (so a sub-step is at most 10 ms / cycle_substeps long)."""
-        return int(substeps_for(dt, self.cycle_substeps))
+        return int(substeps_for(dt, self.cycle_substeps(kalman)))
 
     def rows(self, name: str) -> np.ndarray:
         """The gain ``name`` expanded to the eight coordinates (8,)."""
@@ -169,7 +166,7 @@ _ObserverNumbers = make_dataclass(
     [
         (f.name, f.type, field(default=f.default))
         for f in fields(ObserverGains)
-        if f.name not in ("form", "preview")
+        if f.name != "preview"
     ],
     frozen=True,
 )

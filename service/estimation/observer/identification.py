@@ -7,7 +7,7 @@ import numpy as np
 from numba import njit
 
 from service.estimation.observer.gains import ObserverGains
-from service.estimation.observer.layout import NA_COLS, NA_KS, NA_W, SID, WM, YP
+from service.estimation.observer.layout import KF_COLS, KF_KS, KF_W, SID, WM, YP
 from service.estimation.stiffness import (
     N_TABLE_ROWS,
     SID_SIZE,
@@ -26,7 +26,7 @@ def wheel_offsets(vehicle: Vehicle) -> np.ndarray:
 
 
 def weighing_table(vehicle: Vehicle, gains: ObserverGains) -> np.ndarray:
-    """The onboard weighing's rows (2, 12) of the gain table (:data:`NA_W`).
+    """The onboard weighing's rows (2, 12) of the gain table (:data:`KF_W`).
 
     The level sensors read the suspension relative to the parameter file's ride height,
     so an axle group's static mean level δ_j [m] is a sprung mass change ΔMs_j =
@@ -36,7 +36,7 @@ def weighing_table(vehicle: Vehicle, gains: ObserverGains) -> np.ndarray:
     sprung mass off, it is off by as much (the mismatch table's sprung-mass rows). So
     its sprung part is scaled by (Ms_j + ΔMs_j)/Ms_j. Rows: per wheel Ms_j·h_rc/T_j
     [kg], −2·ks_j/g [kg/m]; then per wheel Ms_j [kg] and 1/weigh_s [1/s] (0: off)."""
-    t = np.zeros((2, NA_COLS))
+    t = np.zeros((2, KF_COLS))
     for j, ax in enumerate(vehicle.axles):
         for i in (2 * j, 2 * j + 1):
             t[0, i] = ax.sprung_kg * vehicle.h_rc / ax.track_m
@@ -50,7 +50,7 @@ def weighing_table(vehicle: Vehicle, gains: ObserverGains) -> np.ndarray:
 def _group_mass(st: np.ndarray, g: np.ndarray, c: float, i: int) -> float:
     """The sprung mass of wheel i's axle group that the onboard weighing shows [kg]
     (:func:`weighing_table`): the file's plus c·(−2·ks/g) per metre of mean level."""
-    return g[NA_W + 1, i] + c * g[NA_W, N_WHEELS + i] * st[WM, i // 2]
+    return g[KF_W + 1, i] + c * g[KF_W, N_WHEELS + i] * st[WM, i // 2]
 
 
 @njit(cache=True)
@@ -61,7 +61,7 @@ def weighed_mass(st: np.ndarray, g: np.ndarray, c: float) -> float:
     ms, ms_file = 0.0, 0.0
     for i in range(N_WHEELS):  # both wheels of a group carry its mass: halves
         ms += 0.5 * _group_mass(st, g, c, i)
-        ms_file += 0.5 * g[NA_W + 1, i]
+        ms_file += 0.5 * g[KF_W + 1, i]
     return min(2.0 * ms_file, max(0.5 * ms_file, ms))
 
 
@@ -103,12 +103,12 @@ def onboard_table(
     level shows (a mass change of c·(−2·ks/g) per metre), the ratio held within
     0.5 … 2. w itself when the weighing is off (the identification is then off too:
     it needs the mass)."""
-    rate = g[NA_W + 1, N_WHEELS]
+    rate = g[KF_W + 1, N_WHEELS]
     if rate <= 0.0:
         return w
     sid = identifier(st)
     ms = weighed_mass(st, g, spring_scale(sid))
-    c = stiffness_update(sid, g[NA_KS : NA_KS + N_TABLE_ROWS], y, st[WM, :3], am, dt, speed, ms)
+    c = stiffness_update(sid, g[KF_KS : KF_KS + N_TABLE_ROWS], y, st[WM, :3], am, dt, speed, ms)
     cubic = spring_cubic(sid)
     out = w.copy()
     for i in range(N_WHEELS):
@@ -120,7 +120,7 @@ def onboard_table(
         st[WM, j] += a * (level - st[WM, j])
     st[WM, 3] = 1.0
     for i in range(N_WHEELS):
-        ratio = min(2.0, max(0.5, _group_mass(st, g, c, i) / g[NA_W + 1, i]))
-        out[i, GEO] = w[i, GEO] + (ratio - 1.0) * g[NA_W, i]
+        ratio = min(2.0, max(0.5, _group_mass(st, g, c, i) / g[KF_W + 1, i]))
+        out[i, GEO] = w[i, GEO] + (ratio - 1.0) * g[KF_W, i]
         out[i, Q0] = st[WM, i // 2]
     return out

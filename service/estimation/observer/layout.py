@@ -1,5 +1,5 @@
 """The observer's packed arrays: the rows of its state, the offsets of the estimate
-it writes each cycle, the layout of the noise-aware form's gain table, the state's
+it writes each cycle, the layout of the road-state Kalman filter's gain table, the state's
 physical bounds."""
 
 from __future__ import annotations
@@ -17,52 +17,52 @@ Q_BOUNDS = np.array([1.0] * N_WHEELS + [1.0, math.pi / 2])
 """|q̂| or a held |q| beyond these (8,) [m, m, rad] is no vehicle: the observer
 diverged (or was fed an impossible measurement)."""
 
-# The noise-aware form: its linear state [q (8), q̇ (8), u_r (6), u̇_r (6), d (2)] (d: the
+# The road-state Kalman filter: its linear state [q (8), q̇ (8), u_r (6), u̇_r (6), d (2)] (d: the
 # unknown accelerations of heave and roll), with the wheelbase preview four offsets b
-# more, and the rows of its gain table (na_cycle's g).
-_NA_U, _NA_S, _NA_D = 2 * N_DOF, 2 * N_DOF + N_WHEELS, 2 * N_DOF + 2 * N_WHEELS
-N_NA = _NA_D + 2
-N_NA_PV = N_NA + N_PREVIEW
-"""States of the preview design: the 30 of the form and the offsets b (4,) [m]."""
-NA_COLS = N_DOF + N_PREVIEW
+# more, and the rows of its gain table (kf_cycle's g).
+_KF_U, _KF_S, _KF_D = 2 * N_DOF, 2 * N_DOF + N_WHEELS, 2 * N_DOF + 2 * N_WHEELS
+N_KF = _KF_D + 2
+N_KF_PV = N_KF + N_PREVIEW
+"""States of the preview design: the 30 of the filter and the offsets b (4,) [m]."""
+KF_COLS = N_DOF + N_PREVIEW
 """Columns of the gain table: the eight measured coordinates, then the four previewed
 roads (:mod:`service.estimation.preview`)."""
-NA_KNP = N_NA_PV
-NA_KLAG = NA_KNP + N_NA
-NA_EPS = NA_KLAG + 2 * PV_LAG
-NA_RHO, NA_WC = NA_EPS + 1, NA_EPS + 2
+KF_KNP = N_KF_PV
+KF_KLAG = KF_KNP + N_KF
+KF_EPS = KF_KLAG + 2 * PV_LAG
+KF_RHO, KF_WC = KF_EPS + 1, KF_EPS + 2
 """Rows of one design in the gain table: K with the preview (rows 0..33, 12 columns),
-K without it (:data:`NA_KNP`, 30 rows, 8 columns), the steer road smoother's lag rows
-(:data:`NA_KLAG`, 2·PV_LAG rows, 8 columns), the layer half-widths ε (8,) [m, m, rad],
+K without it (:data:`KF_KNP`, 30 rows, 8 columns), the steer road smoother's lag rows
+(:data:`KF_KLAG`, 2·PV_LAG rows, 8 columns), the layer half-widths ε (8,) [m, m, rad],
 the outer sign amplitudes ρ (8,) (same units) and, in its first entry, the road slope's
 corner frequency ω_c [rad/s]."""
-NA_BLOCK = NA_WC + 1
+KF_BLOCK = KF_WC + 1
 """Rows of one design in the gain table."""
 N_GRID = N_DOF
 """Designs per gain table (road input Gd(n0)·V log-spaced over its range)."""
-NA_S2, NA_ADAPT, NA_X = N_GRID * NA_BLOCK, N_GRID * NA_BLOCK + 1, N_GRID * NA_BLOCK + 2
+KF_S2, KF_ADAPT, KF_X = N_GRID * KF_BLOCK, N_GRID * KF_BLOCK + 1, N_GRID * KF_BLOCK + 2
 """Rows of the gain table after the designs: the innovation variance of the steer
 levels per design (N_GRID,) [m²]; adapt_s, converge_s [s] and the preview switch (1/0)
 in its first three entries; each wheel's distance behind the steer axle x_m (6,) [m]."""
 N_START = 50
 """Cycles of the start-up gains (the Kalman filter's own transient from an uncertain
 start, :func:`start_gains`), at most converge_s."""
-NA_W = N_GRID * NA_BLOCK + 3
+KF_W = N_GRID * KF_BLOCK + 3
 """Row of the onboard weighing (:func:`weighing_table`, :func:`onboard_table`): per
 wheel the sprung part of the roll-centre transfer coefficient Ms_j·h_rc/T_j [kg]
 (columns 0..5), the sprung mass change per metre of the axle group's mean level,
-−2·ks_j/g [kg/m] (columns 6..11); the sprung mass Ms_j [kg] in NA_W + 1 (columns
+−2·ks_j/g [kg/m] (columns 6..11); the sprung mass Ms_j [kg] in KF_W + 1 (columns
 0..5) and, in its column 6, 1/weigh_s [1/s] (0: no weighing)."""
-NA_KS = N_GRID * NA_BLOCK + 5
+KF_KS = N_GRID * KF_BLOCK + 5
 """Rows of the spring rate's identification
 (:func:`service.estimation.stiffness.stiffness_table`)."""
-NA_START = NA_KS + N_TABLE_ROWS
-"""First row of the start-up gains: N_START blocks of N_NA rows (8 columns)."""
-N_NA_ROWS = NA_START + N_START * N_NA
+KF_START = KF_KS + N_TABLE_ROWS
+"""First row of the start-up gains: N_START blocks of N_KF rows (8 columns)."""
+N_KF_ROWS = KF_START + N_START * N_KF
 # Rows of the packed observer state and slices of the packed outputs.
 X1, X2, S1, V2, YP, UR, WM, SID = range(8)
 N_ST = SID + -(-SID_SIZE // N_DOF)
-"""Rows of the packed observer state (the last ones only the noise-aware form's: WM
+"""Rows of the packed observer state (the last ones only the Kalman filter's: WM
 the slow mean level of each axle group, entries 0..2 [m], and in entry 3 whether it
 has started; from SID on the spring rate's identifier, :mod:`service.estimation.stiffness`)."""
 OUT_QD, OUT_QDD, OUT_FN, OUT_U, OUT_LTR, OUT_Q = 0, 8, 16, 22, 28, 31

@@ -1,5 +1,5 @@
-"""The noise-aware form's cycle: prediction on the nominal model, correction at the
-sample instants, the design chosen by the innovations."""
+"""The road-state Kalman filter's cycle (estimator ``kf``): prediction on the nominal
+model, correction at the sample instants, the design chosen by the innovations."""
 
 from __future__ import annotations
 
@@ -10,24 +10,24 @@ from numba import njit
 
 from service.estimation.observer.identification import onboard_table
 from service.estimation.observer.layout import (
-    _NA_D,
-    _NA_S,
-    _NA_U,
+    _KF_D,
+    _KF_S,
+    _KF_U,
+    KF_ADAPT,
+    KF_BLOCK,
+    KF_COLS,
+    KF_EPS,
+    KF_KLAG,
+    KF_KNP,
+    KF_RHO,
+    KF_S2,
+    KF_START,
+    KF_WC,
+    KF_X,
     N_GRID,
-    N_NA,
-    N_NA_PV,
+    N_KF,
+    N_KF_PV,
     N_START,
-    NA_ADAPT,
-    NA_BLOCK,
-    NA_COLS,
-    NA_EPS,
-    NA_KLAG,
-    NA_KNP,
-    NA_RHO,
-    NA_S2,
-    NA_START,
-    NA_WC,
-    NA_X,
     OUT_Q,
     OUT_QD,
     OUT_QDD,
@@ -79,14 +79,14 @@ def _na_accel(
     qdd: np.ndarray,
     fn: np.ndarray,
 ) -> None:
-    """The noise-aware form's accelerations: :func:`service.vehicle.model.derivatives` plus the
+    """The Kalman filter's accelerations: :func:`service.vehicle.model.derivatives` plus the
     body accelerations d (:func:`_add_body_accel`); writes qdd (8,) and fn (6,) [N]."""
     derivatives(q, qd, u, ud, ay, w, sc, qdd, fn)
     _add_body_accel(qdd, d, q[ITH], w)
 
 
 @njit(cache=True)
-def na_cycle(
+def kf_cycle(
     x1: np.ndarray,
     x2: np.ndarray,
     ur: np.ndarray,
@@ -107,7 +107,7 @@ def na_cycle(
     fn: np.ndarray,
     phi: np.ndarray,
 ) -> float:
-    """One sensor cycle of the noise-aware form, state updated in place.
+    """One sensor cycle of the road-state Kalman filter, state updated in place.
 
     x1, x2 (8,): q̂, q̂̇; ur, sr (≥ 6,): road states û_r [m] and their slopes [m/s];
     d (8,): entries 6, 7 the unknown heave and roll accelerations [m/s², rad/s²]
@@ -115,7 +115,7 @@ def na_cycle(
     the measurement at the end of the cycle (a non-finite entry: no correction from
     it); yp (4,): the previewed road under wheels 2..5 [m] (:mod:`service.estimation.preview`;
     any NaN: no preview this cycle); am0, am1: lateral specific force at the start
-    and end [m/s²]; g (NA_BLOCK, 12): one design's block of :func:`na_gain_table`.
+    and end [m/s²]; g (KF_BLOCK, 12): one design's block of :func:`kf_gain_table`.
     Prediction: the nominal model (:func:`_na_accel`: tyre springs on û_r,
     lift-off) in n_sub RK4 sub-steps with the road moving along its Gauss–Markov
     slope and a_y from the specific force interpolated across the cycle (θ of the
@@ -130,7 +130,7 @@ def na_cycle(
     noise and the road).
     """
     ts = dt / n_sub
-    wc = g[NA_WC, 0]
+    wc = g[KF_WC, 0]
     decay = math.exp(-wc * ts)
     decay_mid = math.exp(-wc * ts / 2)
     ks = np.empty((4, N_DOF))
@@ -172,7 +172,7 @@ def na_cycle(
         phi[j] = 0.0
         if np.isfinite(y[j]):
             e = y[j] - x1[j]
-            eps, rho = g[NA_EPS, j], g[NA_RHO, j]
+            eps, rho = g[KF_EPS, j], g[KF_RHO, j]
             phi[j] = e if abs(e) <= eps else e + (rho if e > 0.0 else -rho)
             if j < 2 and abs(e) <= eps:  # the steer levels: the design's selector
                 sq += e * e
@@ -181,32 +181,32 @@ def na_cycle(
     for r in range(N_PREVIEW):
         if not np.isfinite(yp[r]):
             use_pv = False
-    inn = np.empty(NA_COLS)
+    inn = np.empty(KF_COLS)
     for j in range(N_DOF):
         inn[j] = phi[j]
-    n_rows, n_cols, row0 = N_NA, N_DOF, NA_KNP
+    n_rows, n_cols, row0 = N_KF, N_DOF, KF_KNP
     if use_pv:
         for r in range(N_PREVIEW):  # both corrections from the predicted state
             if start:
                 b[r] = ur[2 + r] - yp[r]
             inn[N_DOF + r] = yp[r] - (ur[2 + r] - b[r])
-        n_rows, n_cols, row0 = N_NA_PV, NA_COLS, 0
+        n_rows, n_cols, row0 = N_KF_PV, KF_COLS, 0
     for r in range(n_rows):
         dx = 0.0
         for j in range(n_cols):
             dx += g[row0 + r, j] * inn[j]
         if r < N_DOF:
             x1[r] += dx
-        elif r < _NA_U:
+        elif r < _KF_U:
             x2[r - N_DOF] += dx
-        elif r < _NA_S:
-            ur[r - _NA_U] += dx
-        elif r < _NA_D:
-            sr[r - _NA_S] += dx
-        elif r < N_NA:
-            d[IZ + r - _NA_D] += dx
+        elif r < _KF_S:
+            ur[r - _KF_U] += dx
+        elif r < _KF_D:
+            sr[r - _KF_S] += dx
+        elif r < N_KF:
+            d[IZ + r - _KF_D] += dx
         else:
-            b[r - N_NA] += dx
+            b[r - N_KF] += dx
     _na_accel(x1, x2, ur, sr, centripetal_ay(am1, x1[ITH], sc[G]), d, w, sc, f, fn)
     return sq / n_sq if n_sq > 0 else np.nan
 
@@ -216,23 +216,23 @@ def _interpolate_design(g: np.ndarray, ms: float, block: np.ndarray) -> float:
     """The design for a level innovation mean square ms [m²]: the two neighbouring
     designs of the gain table g whose predicted variances bracket it, interpolated
     linearly in log(variance) (the ends held beyond the range), written into block
-    (NA_BLOCK, 12); returns its position on the grid [-] (0 … N_GRID − 1)."""
+    (KF_BLOCK, 12); returns its position on the grid [-] (0 … N_GRID − 1)."""
     k, a = 0, 0.0
-    if ms >= g[NA_S2, N_GRID - 1]:
+    if ms >= g[KF_S2, N_GRID - 1]:
         k, a = N_GRID - 2, 1.0
-    elif ms > g[NA_S2, 0]:
-        while ms >= g[NA_S2, k + 1]:
+    elif ms > g[KF_S2, 0]:
+        while ms >= g[KF_S2, k + 1]:
             k += 1
-        a = math.log(ms / g[NA_S2, k]) / math.log(g[NA_S2, k + 1] / g[NA_S2, k])
-    lo, hi = k * NA_BLOCK, (k + 1) * NA_BLOCK
-    for r in range(NA_BLOCK):
-        for j in range(NA_COLS):
+        a = math.log(ms / g[KF_S2, k]) / math.log(g[KF_S2, k + 1] / g[KF_S2, k])
+    lo, hi = k * KF_BLOCK, (k + 1) * KF_BLOCK
+    for r in range(KF_BLOCK):
+        for j in range(KF_COLS):
             block[r, j] = (1.0 - a) * g[lo + r, j] + a * g[hi + r, j]
     return k + a
 
 
 @njit(cache=True)
-def na_step(
+def kf_step(
     st: np.ndarray,
     pv: np.ndarray,
     y: np.ndarray,
@@ -246,9 +246,9 @@ def na_step(
     sc: np.ndarray,
     out: np.ndarray,
 ) -> tuple[float, bool]:
-    """:func:`smo_step` of the noise-aware form, same arguments but pv, the preview
-    state (:mod:`service.estimation.preview`), the vehicle speed [m/s], g (N_NA_ROWS, 12), the
-    table of :func:`na_gain_table`, and no road_bw; st's rows are x̂1 = q̂, x̂2 = q̂̇, the
+    """:func:`smo_step` of the road-state Kalman filter, same arguments but pv, the preview
+    state (:mod:`service.estimation.preview`), the vehicle speed [m/s], g (N_KF_ROWS, 12), the
+    table of :func:`kf_gain_table`, and no road_bw; st's rows are x̂1 = q̂, x̂2 = q̂̇, the
     road slopes (row S1, first six entries), row V2: the mean square steer level
     innovation [m²] (entry 0; 0: not yet), the position of the design in use on the
     grid (entry 1), the time since the start [s] (entry 2), the cycles since the
@@ -257,7 +257,7 @@ def na_step(
     spring rate's identifier (the wheel table w goes to the cycle with its spring
     rates identified and its roll-centre coefficient weighed: :func:`onboard_table`).
 
-    Runs :func:`na_cycle` (0 sub-steps skips it: not started yet) with the design
+    Runs :func:`kf_cycle` (0 sub-steps skips it: not started yet) with the design
     that the innovation mean square selects (:func:`_interpolate_design`: the gains
     follow the road's roughness and the speed), the missing entries of y left out
     of the correction (held in the state's measurement row) and, when the preview is
@@ -285,22 +285,22 @@ def na_step(
     if n_sub > 0:
         w = onboard_table(st, g, w, y, am_use, dt, speed)
         if st[V2, 0] <= 0.0:  # first cycle: the middle design
-            st[V2, 0] = g[NA_S2, N_GRID // 2]
-        block = np.empty((NA_BLOCK, NA_COLS))
+            st[V2, 0] = g[KF_S2, N_GRID // 2]
+        block = np.empty((KF_BLOCK, KF_COLS))
         st[V2, 1] = _interpolate_design(g, st[V2, 0], block)
         cycle = int(st[V2, 3])
-        if cycle < N_START and st[V2, 2] < g[NA_ADAPT, 1]:  # the start-up transient
-            row = NA_START + cycle * N_NA
-            block[NA_KNP : NA_KNP + N_NA, :N_DOF] = g[row : row + N_NA, :N_DOF]
+        if cycle < N_START and st[V2, 2] < g[KF_ADAPT, 1]:  # the start-up transient
+            row = KF_START + cycle * N_KF
+            block[KF_KNP : KF_KNP + N_KF, :N_DOF] = g[row : row + N_KF, :N_DOF]
         st[V2, 3] = cycle + 1
         yp = np.full(N_PREVIEW, np.nan)
         phi = np.empty(N_DOF)
-        preview = g[NA_ADAPT, 2] > 0.0
+        preview = g[KF_ADAPT, 2] > 0.0
         start = False
         if preview:
             preview_advance(pv, st[UR], speed, dt)
-            start = preview_starts(pv, preview_lookup(pv, g[NA_X], yp))
-        ms = na_cycle(
+            start = preview_starts(pv, preview_lookup(pv, g[KF_X], yp))
+        ms = kf_cycle(
             st[X1],
             st[X2],
             st[UR],
@@ -323,11 +323,11 @@ def na_step(
         )
         st[V2, 2] += dt
         if preview:
-            converged = st[V2, 2] > g[NA_ADAPT, 1]
-            lag = block[NA_KLAG : NA_KLAG + 2 * PV_LAG]
+            converged = st[V2, 2] > g[KF_ADAPT, 1]
+            lag = block[KF_KLAG : KF_KLAG + 2 * PV_LAG]
             preview_smooth(pv, lag, phi, converged, fn, w[:, FC])
-        if np.isfinite(ms) and st[V2, 2] > g[NA_ADAPT, 1]:
-            st[V2, 0] += min(1.0, dt / g[NA_ADAPT, 0]) * (ms - st[V2, 0])
+        if np.isfinite(ms) and st[V2, 2] > g[KF_ADAPT, 1]:
+            st[V2, 0] += min(1.0, dt / g[KF_ADAPT, 0]) * (ms - st[V2, 0])
     else:
         ay = centripetal_ay(am_use, st[X1, ITH], sc[G])
         _na_accel(st[X1], st[X2], st[UR], st[S1], ay, st[V2], w, sc, f, fn)
