@@ -52,6 +52,7 @@ def smo_cycle_reference(
     g: np.ndarray,
     road_bw: float,
     m: ModelArrays,
+    zdd0: float = 0.0,
 ) -> np.ndarray:
     """:func:`service.estimation.observer.model_form.smo_cycle` written with numpy vectors and the
     M(θ)
@@ -64,7 +65,7 @@ def smo_cycle_reference(
     ΔFt = 0) and no geometric transfer. Returns f at the last sub-step; updates the
     state in place.
     """
-    h1, eps1, tau1, h2, eps2, tau2 = g
+    h1, eps1, tau1, h2, eps2, tau2 = g[:6, :N_DOF]
     on = road_bw > 0.0
     arrays = m
     if not on:
@@ -86,6 +87,8 @@ def smo_cycle_reference(
         zwd = jac @ x2t
         ay = centripetal_ay(am, th, m.scalar[G])
         f, _ = accelerations_reference(y, x2t, ur[:N_WHEELS] if on else zw, zwd, ay, arrays)
+        f[:N_WHEELS] -= zdd0  # the weighed static load: z̈ and q̈_i = z̈ + … less it
+        f[N_WHEELS] -= zdd0
         inj = h2 * np.clip((x2t - x2) / eps2, -1, 1)
         v2 += ts / tau2 * (inj - v2)
         x1 += ts * (x2 + h1 * sat1)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 from observer_reference import kf_cycle_reference, smo_cycle_reference
+from vehicles import with_observer
 
 from service.chain.pipeline import RolloverPipeline
 from service.errors import ConfigError, EstimationError
@@ -36,11 +37,15 @@ from service.estimation.observer.layout import (
     KF_KNP,
     KF_S2,
     KF_START,
+    KF_W,
     N_GRID,
+    N_ID,
     N_KF,
     N_KF_PV,
+    N_SMO_ROWS,
     N_ST,
     N_START,
+    SMO_ID,
     WM,
     YP,
 )
@@ -56,9 +61,10 @@ from sim.sensors import SensorSpec
 NOISELESS = SensorSpec.noiseless()
 
 
-@pytest.mark.parametrize("road_bw", [0.0, 2.0])
-def test_compiled_cycle_matches_the_reference(vehicle, road_bw):
-    """With the road model and without it (the paper's f without tyre terms)."""
+@pytest.mark.parametrize(("road_bw", "zdd0"), [(0.0, 0.0), (2.0, 0.0), (2.0, 1.5)])
+def test_compiled_cycle_matches_the_reference(vehicle, road_bw, zdd0):
+    """With the road model and without it (the paper's f without tyre terms), and with a
+    weighed static heave acceleration taken out (zdd0, smo_weighing)."""
     obs = SlidingModeObserver(vehicle)
     w, sc = obs.m.wheel, obs.m.scalar
     rng = np.random.default_rng(4)
@@ -69,10 +75,9 @@ def test_compiled_cycle_matches_the_reference(vehicle, road_bw):
         fast = [x.copy() for x in state]
         ref = [x.copy() for x in state]
         f, fs = np.zeros(8), np.zeros(6)
-        smo_cycle(*fast, y0, y1, am0, am1, 0.01, 10, obs.gain_table, road_bw, w, sc, f, fs)
-        f_ref = smo_cycle_reference(
-            *ref, y0, y1, am0, am1, 0.01, 10, obs.gain_table, road_bw, obs.m
-        )
+        g = obs.gain_table
+        smo_cycle(*fast, y0, y1, am0, am1, 0.01, 10, g, road_bw, w, sc, f, fs, zdd0)
+        f_ref = smo_cycle_reference(*ref, y0, y1, am0, am1, 0.01, 10, g, road_bw, obs.m, zdd0)
         for a, b in zip(fast, ref, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(f, f_ref, rtol=1e-9, atol=1e-9)
@@ -532,7 +537,7 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     roll-centre coefficient grows by that share of its sprung part, the other groups
     keep theirs; the ratio is held within 0.5 … 2; with weigh_s = 0 nothing changes."""
     obs = RoadStateKalmanFilter(vehicle, KF)
-    g, w = obs.gain_table, obs.m.wheel
+    g, w = obs.gain_table[KF_W : KF_W + N_ID], obs.m.wheel  # the identification table
     st = np.zeros((N_ST, 8))
     st[YP, 4:6] = -0.02
     out = onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
@@ -551,7 +556,7 @@ def test_the_weighing_scales_the_roll_centre_transfer_by_the_levels(vehicle):
     st[YP, 4:6] = -1.0  # a metre low: absurd, held at twice the sprung mass
     out = onboard_table(st, g, w, NO_Y, 0.0, 0.01, math.nan)
     assert out[4, GEO] == pytest.approx(w[4, GEO] + ax.sprung_kg * vehicle.h_rc / ax.track_m)
-    off = RoadStateKalmanFilter(vehicle, replace(KF, weigh_s=0.0)).gain_table
+    off = RoadStateKalmanFilter(vehicle, replace(KF, weigh_s=0.0)).gain_table[KF_W:]
     assert onboard_table(st, off, w, NO_Y, 0.0, 0.01, math.nan) is w
 
 
@@ -576,3 +581,65 @@ def test_the_onboard_identification_keeps_the_rollover_band_under_a_wrong_file(
         return max(x for x in band.axle_rmse_high if x is not None)
 
     assert worst(gains) < 0.045 and worst(replace(gains, **{off: 0.0})) > without
+
+
+OLD_BODY_GAINS = {
+    "h1": [1.2, 0.16, 0.08],
+    "eps1": [0.002, 0.002, 0.001],
+    "h2": [180.0, 1.6, 0.8],
+    "eps2": [1.2, 0.08, 0.04],
+}
+"""The body rows' gains before issue 20 (h2 below a 20 % payload's unexplained weight)."""
+
+
+def _invalid_and_diverged(estimator_vehicle, plant) -> tuple[float, int]:
+    data = simulate("lane-change", seed=1, vehicle=plant, estimator_vehicle=estimator_vehicle)
+    pipe = RolloverPipeline(estimator_vehicle, "smo")
+    valid, diverged = [], 0
+    for m, dt in data.steps():
+        r = pipe.step(m, dt)
+        valid.append(r.estimate.valid)
+        diverged += int(r.diverged)
+    late = np.array([m.t for m in data.measurements]) >= data.measurements[0].t + 1.0
+    return float(1.0 - np.mean(np.array(valid)[late])), diverged
+
+
+@pytest.mark.parametrize(
+    ("file_scale", "plant_scale"), [(0.8, 1.0), (1.2, 1.0), (1.0, 0.35)], ids=str
+)
+def test_the_smo_injections_dominate_the_bounded_unknown_inputs(vehicle, file_scale, plant_scale):
+    """Issue 20: with the file's sprung mass 20 % light or heavy, or an empty plant (× 0.35)
+    against the full-load file, the SMO is valid on every cycle after the first second and
+    never diverges on lane-change (its body rows' h2 above the unknown heave and roll
+    accelerations, their layers holding the linear part's steady error); with the old
+    body gains the file 20 % light was invalid a third of the time (12 divergences)."""
+    wrong = mismatched(vehicle, sprung=file_scale)
+    plant = mismatched(vehicle, sprung=plant_scale)
+    invalid, diverged = _invalid_and_diverged(wrong, plant)
+    assert invalid == 0.0 and diverged == 0, (invalid, diverged)
+    if file_scale == 0.8:
+        old, old_diverged = _invalid_and_diverged(with_observer(wrong, **OLD_BODY_GAINS), plant)
+        assert old > 0.2 and old_diverged > 5, (old, old_diverged)
+
+
+def test_the_weighing_takes_a_payload_out_of_the_smo_heave_row(vehicle):
+    """smo_weighing: a truck at rest 2 cm low on every spring (a payload the file does not
+    have): without the weighing the heave row's equivalent injection carries the springs'
+    extra load, Σ 2·ks_j·0.02/Ms ≈ 2.4 m/s², as an unknown input; with it (the static
+    spring load of the weighed payload out of the model) almost nothing, and the mass
+    the weighing shows scales the body's mass in the model."""
+    q = np.zeros(8)
+    q[:7] = -0.02  # levels and heave 2 cm low, the wheels where they were
+
+    def heave_injection(weighing: bool) -> float:
+        obs = SlidingModeObserver(with_observer(vehicle, smo_weighing=weighing))
+        for k in range(300):
+            obs.step(Measurement(k * 0.01, q, 0.0, 20.0), 0.01)
+        return float(obs.v2[6])
+
+    extra = sum(2 * ax.ks * 0.02 for ax in vehicle.axles) / sum(a.sprung_kg for a in vehicle.axles)
+    assert heave_injection(False) == pytest.approx(-extra, rel=0.05)
+    assert abs(heave_injection(True)) < 0.05 * extra
+    table = SlidingModeObserver(with_observer(vehicle, smo_weighing=True)).gain_table
+    assert table.shape == (N_SMO_ROWS, 12) and table[SMO_ID + 1, 6] == 1.0 / KF.weigh_s
+    assert not SlidingModeObserver(vehicle).gain_table[SMO_ID:].any()

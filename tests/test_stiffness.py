@@ -17,7 +17,7 @@ from service.estimation.estimator import Measurement
 from service.estimation.observer.cycle import RoadStateKalmanFilter, SlidingModeObserver
 from service.estimation.observer.gains import ObserverGains
 from service.estimation.observer.identification import onboard_table, weighed_mass
-from service.estimation.observer.layout import N_ST, SID, WM, YP
+from service.estimation.observer.layout import KF_W, N_ID, N_ST, SID, WM, YP
 from service.estimation.stiffness import (
     BETA,
     DC,
@@ -249,7 +249,7 @@ def test_the_observer_scales_its_springs_and_the_weighing_by_the_identified_rate
     metre of mean level is 1.25 × −2·ks/g (in the regression's mass and in the
     roll-centre coefficient); the other columns are the file's."""
     obs = RoadStateKalmanFilter(vehicle)
-    g, w = obs.gain_table, obs.m.wheel
+    g, w = obs.gain_table[KF_W : KF_W + N_ID], obs.m.wheel  # the identification table
     st = np.zeros((N_ST, 8))
     st[SID + DC // 8, DC % 8] = 0.25 + DEADBAND
     st[SID + BETA // 8, BETA % 8] = 30.0

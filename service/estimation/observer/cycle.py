@@ -23,15 +23,18 @@ from service.estimation.inputs import fresh_speed
 from service.estimation.observer.design import kf_gain_table
 from service.estimation.observer.gains import ObserverGains
 from service.estimation.observer.identification import (
+    identification_table,
     identifier,
     restart_keeping_vehicle,
-    weighing_table,
     wheel_offsets,
 )
 from service.estimation.observer.kalman import kf_step
 from service.estimation.observer.layout import (
+    ID_KS,
+    ID_W,
     KF_COLS,
     N_OUT,
+    N_SMO_ROWS,
     N_ST,
     Q_BOUNDS,
     S_FN,
@@ -40,6 +43,7 @@ from service.estimation.observer.layout import (
     S_QD,
     S_QDD,
     S_U,
+    SMO_ID,
     UR,
     V2,
     X1,
@@ -48,7 +52,7 @@ from service.estimation.observer.layout import (
 )
 from service.estimation.observer.model_form import smo_step
 from service.estimation.preview import preview_state
-from service.estimation.stiffness import spring_cubic, spring_scale, stiffness_table
+from service.estimation.stiffness import spring_cubic, spring_scale
 from service.jit import all_finite
 from service.vehicle.model import ITH, N_DOF, model_arrays, wheel_height, wheel_positions
 from service.vehicle.params import N_WHEELS, Vehicle
@@ -175,7 +179,9 @@ def observer_cycle(
     if oc[OC_KIND] == KIND_KF:
         veh, complete = kf_step(st, pv, y, ob[OB_AM], am, speed, dt, n_sub, g, w, sc, out)
     else:
-        veh, complete = smo_step(st, y, ob[OB_AM], am, dt, n_sub, g, oc[OC_ROAD_BW], w, sc, out)
+        veh, complete = smo_step(
+            st, y, ob[OB_AM], am, speed, dt, n_sub, g, oc[OC_ROAD_BW], w, sc, out
+        )
     if not sane(st, Q_BOUNDS):
         return FAILED_DIVERGED, veh, False
     if ob[OB_STARTED] and finite_am:
@@ -317,12 +323,18 @@ class ObserverCycle:
 
 class SlidingModeObserver(ObserverCycle):
     """The onboard estimator ``smo``: the sliding mode observer of MODEL.md §5
-    (:func:`smo_step`; the gains h1 … tau2 of ``[observer]``)."""
+    (:func:`smo_step`; the gains h1 … tau2 of ``[observer]``; with ``smo_weighing`` the
+    onboard weighing and the spring identification in its model)."""
 
     name = "smo"
 
     def _gain_table(self) -> np.ndarray:
-        return np.stack([self.gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")])
+        gains = self.gains
+        g = np.zeros((N_SMO_ROWS, KF_COLS))
+        g[:SMO_ID, :N_DOF] = [gains.rows(k) for k in ("h1", "eps1", "tau1", "h2", "eps2", "tau2")]
+        if gains.smo_weighing:
+            g[SMO_ID:] = identification_table(self.vehicle, gains, gains.design_cycle_s)
+        return g
 
 
 class RoadStateKalmanFilter(ObserverCycle):
@@ -337,16 +349,7 @@ class RoadStateKalmanFilter(ObserverCycle):
 
     def _gain_table(self) -> np.ndarray:
         vehicle, gains = self.vehicle, self.gains
+        ident = identification_table(vehicle, gains, gains.design_cycle_s)
         return kf_gain_table(
-            self.m,
-            gains,
-            wheel_offsets(vehicle),
-            weighing_table(vehicle, gains),
-            stiffness_table(
-                vehicle,
-                gains.stiffness_s,
-                gains.design_cycle_s,
-                gains.heave_noise_m**2,
-                KF_COLS,
-            ),
+            self.m, gains, wheel_offsets(vehicle), ident[ID_W : ID_W + 2], ident[ID_KS:]
         )

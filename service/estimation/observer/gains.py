@@ -49,7 +49,11 @@ class ObserverGains:
     eps2 [m/s | rad/s], tau2 [s]; substeps per nominal 10 ms sensor cycle [-] (a
     longer cycle gets proportionally more, so a sub-step is never longer than
     10 ms / substeps); road_bw: bandwidth of the road states [rad/s] (0: no road
-    model, f without tyre terms as in MODEL.md).
+    model, f without tyre terms as in MODEL.md); smo_weighing: the SMO's model takes
+    the onboard weighing (weigh_s) and the spring identification (stiffness_s): the
+    body's mass, roll inertia and roll moment scaled by the weighed mass, the static
+    spring load of the weighed payload out of the heave row, the roll-centre transfer
+    weighed, the springs as identified (off: the file's, as MODEL.md).
 
     Road-state Kalman filter (the design of :func:`kf_design`): kf_substeps, RK4
     sub-steps of the prediction per nominal cycle [-]; level_noise_m,
@@ -91,11 +95,11 @@ class ObserverGains:
     measurement (> 0).
     """
 
-    h1: tuple[float, float, float] = (1.2, 0.16, 0.08)
-    eps1: tuple[float, float, float] = (0.002, 0.002, 0.001)
+    h1: tuple[float, float, float] = (1.2, 0.4, 0.2)
+    eps1: tuple[float, float, float] = (0.002, 0.005, 0.0025)
     tau1: tuple[float, float, float] = (0.004, 0.002, 0.002)
-    h2: tuple[float, float, float] = (180.0, 1.6, 0.8)
-    eps2: tuple[float, float, float] = (1.2, 0.08, 0.04)
+    h2: tuple[float, float, float] = (180.0, 8.0, 4.0)
+    eps2: tuple[float, float, float] = (1.2, 0.4, 0.2)
     tau2: tuple[float, float, float] = (0.004, 0.002, 0.002)
     substeps: int = 10
     converge_s: float = 0.5
@@ -124,10 +128,14 @@ class ObserverGains:
     weigh_s: float = 10.0
     stiffness_s: float = 30.0
     preview: bool = True
+    smo_weighing: bool = False
 
     def __post_init__(self) -> None:
-        if not isinstance(self.preview, bool):
-            raise ConfigError(f"key 'observer.preview' must be true or false, got {self.preview!r}")
+        for key in ("preview", "smo_weighing"):
+            if not isinstance(getattr(self, key), bool):
+                raise ConfigError(
+                    f"key 'observer.{key}' must be true or false, got {getattr(self, key)!r}"
+                )
         numbers = _ObserverNumbers(
             **{f.name: getattr(self, f.name) for f in fields(_ObserverNumbers)}
         )
@@ -166,7 +174,7 @@ _ObserverNumbers = make_dataclass(
     [
         (f.name, f.type, field(default=f.default))
         for f in fields(ObserverGains)
-        if f.name != "preview"
+        if f.name not in ("preview", "smo_weighing")
     ],
     frozen=True,
 )

@@ -7,17 +7,24 @@ import numpy as np
 from numba import njit
 
 from service.estimation.observer.gains import ObserverGains
-from service.estimation.observer.layout import KF_COLS, KF_KS, KF_W, SID, WM, YP
+from service.estimation.observer.layout import ID_KS, ID_W, KF_COLS, N_ID, SID, WM, YP
 from service.estimation.stiffness import (
     N_TABLE_ROWS,
     SID_SIZE,
     restart_chain,
     spring_cubic,
     spring_scale,
+    stiffness_table,
     stiffness_update,
 )
 from service.vehicle.model import GEO, K3, KS, N_DOF, Q0
 from service.vehicle.params import N_WHEELS, Vehicle
+
+MASS_RATIO_MIN = 0.2
+"""The lowest sprung mass the weighing takes, over the file's [-]: the empty semitrailer
+of issue 20's load range (about a third of a full-load file's; it was 0.5, which held
+an empty truck at half the file's mass and so misled the spring identification:
+Fn 48 % on straight-iso-c, the kf and the weighed SMO alike)."""
 
 
 def wheel_offsets(vehicle: Vehicle) -> np.ndarray:
@@ -25,8 +32,22 @@ def wheel_offsets(vehicle: Vehicle) -> np.ndarray:
     return np.array([ax.x_m for ax in vehicle.axles for _ in (0, 1)], float)
 
 
+def identification_table(vehicle: Vehicle, gains: ObserverGains, cycle_s: float) -> np.ndarray:
+    """The identification table (N_ID, 12): the weighing's rows (:func:`weighing_table`)
+    and the spring identification's (:func:`stiffness_table` for a sample period of
+    cycle_s [s])."""
+    t = np.zeros((N_ID, KF_COLS))
+    t[ID_W : ID_W + 2] = weighing_table(vehicle, gains)
+    t[ID_KS:] = stiffness_table(
+        vehicle, gains.stiffness_s, cycle_s, gains.heave_noise_m**2, KF_COLS
+    )
+    return t
+
+
 def weighing_table(vehicle: Vehicle, gains: ObserverGains) -> np.ndarray:
-    """The onboard weighing's rows (2, 12) of the gain table (:data:`KF_W`).
+    """The onboard weighing's rows (2, 12) of the identification table (:data:`ID_W`;
+    in the Kalman filter's gain table from :data:`KF_W`, in the SMO's from
+    :data:`SMO_ID`).
 
     The level sensors read the suspension relative to the parameter file's ride height,
     so an axle group's static mean level δ_j [m] is a sprung mass change ΔMs_j =
@@ -47,22 +68,35 @@ def weighing_table(vehicle: Vehicle, gains: ObserverGains) -> np.ndarray:
 
 
 @njit(cache=True, inline="always")
-def _group_mass(st: np.ndarray, g: np.ndarray, c: float, i: int) -> float:
+def _group_mass(st: np.ndarray, gi: np.ndarray, c: float, i: int) -> float:
     """The sprung mass of wheel i's axle group that the onboard weighing shows [kg]
-    (:func:`weighing_table`): the file's plus c·(−2·ks/g) per metre of mean level."""
-    return g[KF_W + 1, i] + c * g[KF_W, N_WHEELS + i] * st[WM, i // 2]
+    (:func:`weighing_table`; gi: the identification table): the file's plus
+    c·(−2·ks/g) per metre of mean level."""
+    return gi[ID_W + 1, i] + c * gi[ID_W, N_WHEELS + i] * st[WM, i // 2]
 
 
 @njit(cache=True)
-def weighed_mass(st: np.ndarray, g: np.ndarray, c: float) -> float:
+def weighed_mass(st: np.ndarray, gi: np.ndarray, c: float) -> float:
     """The sprung mass the onboard weighing shows [kg] (the file's when it is off),
-    with the spring rates scaled by c [-], held within 0.5 … 2 of the file's (as the
-    roll-centre ratio)."""
+    with the spring rates scaled by c [-], held within MASS_RATIO_MIN … 2 of the file's
+    (as the roll-centre ratio); gi: the identification table (N_ID, 12)."""
     ms, ms_file = 0.0, 0.0
     for i in range(N_WHEELS):  # both wheels of a group carry its mass: halves
-        ms += 0.5 * _group_mass(st, g, c, i)
-        ms_file += 0.5 * g[KF_W + 1, i]
-    return min(2.0 * ms_file, max(0.5 * ms_file, ms))
+        ms += 0.5 * _group_mass(st, gi, c, i)
+        ms_file += 0.5 * gi[ID_W + 1, i]
+    return min(2.0 * ms_file, max(MASS_RATIO_MIN * ms_file, ms))
+
+
+@njit(cache=True)
+def mass_ratio(st: np.ndarray, gi: np.ndarray) -> float:
+    """The weighed sprung mass over the file's [-] (:func:`weighed_mass` with the spring
+    scale in use; 1 while the weighing is off)."""
+    ms_file = 0.0
+    for i in range(N_WHEELS):
+        ms_file += 0.5 * gi[ID_W + 1, i]
+    if gi[ID_W + 1, N_WHEELS] <= 0.0 or ms_file <= 0.0:
+        return 1.0
+    return weighed_mass(st, gi, spring_scale(identifier(st))) / ms_file
 
 
 @njit(cache=True)
@@ -84,7 +118,7 @@ def restart_keeping_vehicle(st: np.ndarray) -> None:
 @njit(cache=True)
 def onboard_table(
     st: np.ndarray,
-    g: np.ndarray,
+    gi: np.ndarray,
     w: np.ndarray,
     y: np.ndarray,
     am: float,
@@ -93,7 +127,9 @@ def onboard_table(
 ) -> np.ndarray:
     """The wheel table w as the onboard weighing sees it, for a cycle of dt [s] with
     the raw measurement y (8,), the lateral specific force am [m/s²] and the speed
-    [m/s]: the springs as identified (:func:`service.estimation.stiffness.stiffness_update`,
+    [m/s], gi the identification table (:data:`N_ID` rows: the weighing's, then the
+    spring identification's): the springs as identified
+    (:func:`service.estimation.stiffness.stiffness_update`,
     state in st's rows from SID, the weighed sprung mass in its regression): rates
     c·ks (c less its dead band), cubic coefficient c·β·ks (as identified) about the
     axle group's mean level; and the weighing of
@@ -101,14 +137,14 @@ def onboard_table(
     row YP) through a first-order filter of weigh_s (started at the first cycle's;
     state in st row WM), the roll-centre coefficient scaled by the sprung mass that
     level shows (a mass change of c·(−2·ks/g) per metre), the ratio held within
-    0.5 … 2. w itself when the weighing is off (the identification is then off too:
+    MASS_RATIO_MIN … 2. w itself when the weighing is off (the identification is then off too:
     it needs the mass)."""
-    rate = g[KF_W + 1, N_WHEELS]
+    rate = gi[ID_W + 1, N_WHEELS]
     if rate <= 0.0:
         return w
     sid = identifier(st)
-    ms = weighed_mass(st, g, spring_scale(sid))
-    c = stiffness_update(sid, g[KF_KS : KF_KS + N_TABLE_ROWS], y, st[WM, :3], am, dt, speed, ms)
+    ms = weighed_mass(st, gi, spring_scale(sid))
+    c = stiffness_update(sid, gi[ID_KS : ID_KS + N_TABLE_ROWS], y, st[WM, :3], am, dt, speed, ms)
     cubic = spring_cubic(sid)
     out = w.copy()
     for i in range(N_WHEELS):
@@ -120,7 +156,7 @@ def onboard_table(
         st[WM, j] += a * (level - st[WM, j])
     st[WM, 3] = 1.0
     for i in range(N_WHEELS):
-        ratio = min(2.0, max(0.5, _group_mass(st, g, c, i) / g[KF_W + 1, i]))
-        out[i, GEO] = w[i, GEO] + (ratio - 1.0) * g[KF_W, i]
+        ratio = min(2.0, max(MASS_RATIO_MIN, _group_mass(st, gi, c, i) / gi[ID_W + 1, i]))
+        out[i, GEO] = w[i, GEO] + (ratio - 1.0) * gi[ID_W, i]
         out[i, Q0] = st[WM, i // 2]
     return out

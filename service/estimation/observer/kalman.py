@@ -22,9 +22,11 @@ from service.estimation.observer.layout import (
     KF_RHO,
     KF_S2,
     KF_START,
+    KF_W,
     KF_WC,
     KF_X,
     N_GRID,
+    N_ID,
     N_KF,
     N_KF_PV,
     N_START,
@@ -283,7 +285,7 @@ def kf_step(
     am_use = am if np.isfinite(am) else am_prev
     fn = out[S_FN]
     if n_sub > 0:
-        w = onboard_table(st, g, w, y, am_use, dt, speed)
+        w = onboard_table(st, g[KF_W : KF_W + N_ID], w, y, am_use, dt, speed)
         if st[V2, 0] <= 0.0:  # first cycle: the middle design
             st[V2, 0] = g[KF_S2, N_GRID // 2]
         block = np.empty((KF_BLOCK, KF_COLS))

@@ -53,9 +53,20 @@ wheel the sprung part of the roll-centre transfer coefficient Ms_j·h_rc/T_j [kg
 (columns 0..5), the sprung mass change per metre of the axle group's mean level,
 −2·ks_j/g [kg/m] (columns 6..11); the sprung mass Ms_j [kg] in KF_W + 1 (columns
 0..5) and, in its column 6, 1/weigh_s [1/s] (0: no weighing)."""
-KF_KS = N_GRID * KF_BLOCK + 5
+ID_W, ID_KS = 0, 2
+"""Rows of the identification table (:func:`identification_table`, the onboard
+weighing and the spring identification, in both estimators' gain tables): the
+weighing (two rows, as at :data:`KF_W`), the spring identification (N_TABLE_ROWS)."""
+N_ID = ID_KS + N_TABLE_ROWS
+"""Rows of the identification table."""
+KF_KS = KF_W + ID_KS
 """Rows of the spring rate's identification
 (:func:`service.estimation.stiffness.stiffness_table`)."""
+SMO_ID = 6
+"""First row of the identification table in the SMO's gain table (after its six gain
+rows h1, eps1, tau1, h2, eps2, tau2)."""
+N_SMO_ROWS = SMO_ID + N_ID
+"""Rows of the SMO's gain table (12 columns, the gains in the first 8)."""
 KF_START = KF_KS + N_TABLE_ROWS
 """First row of the start-up gains: N_START blocks of N_KF rows (8 columns)."""
 N_KF_ROWS = KF_START + N_START * N_KF

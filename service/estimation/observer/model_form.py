@@ -6,7 +6,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from service.estimation.observer.identification import mass_ratio, onboard_table
 from service.estimation.observer.layout import (
+    N_ID,
     OUT_QD,
     OUT_QDD,
     S1,
@@ -14,8 +16,10 @@ from service.estimation.observer.layout import (
     S_LTR,
     S_Q,
     S_U,
+    SMO_ID,
     UR,
     V2,
+    WM,
     X1,
     X2,
     YP,
@@ -24,7 +28,10 @@ from service.vehicle.model import (
     FC,
     GEO,
     ITH,
+    IX,
+    IZ,
     KT,
+    MS,
     MSHR,
     MU,
     N_DOF,
@@ -33,6 +40,7 @@ from service.vehicle.model import (
     assemble_accelerations,
     centripetal_ay,
     ltr_into,
+    suspension_force,
     tyre_force,
     wheel_height,
     wheel_rate,
@@ -79,6 +87,7 @@ def smo_cycle(
     sc: np.ndarray,
     f: np.ndarray,
     fs: np.ndarray,
+    zdd0: float = 0.0,
 ) -> None:
     """One sensor cycle of length dt [s] in n_sub sub-steps, state updated in place.
 
@@ -87,7 +96,10 @@ def smo_cycle(
     ur (≥ 6,): the road states û_r [m]; y0, y1 (8,): measurements at the start and end
     of the cycle; am0, am1: lateral specific force there [m/s²]; g (6, 8): rows h1,
     eps1, tau1, h2, eps2, tau2; road_bw [rad/s] (0: no road model); f (8,): out, the
-    known accelerations at the end; fs (6,): out, F̂s [N].
+    known accelerations at the end; fs (6,): out, F̂s [N]; zdd0: the body's heave
+    acceleration at the weighed static levels [m/s²] (the springs' share of a payload
+    the file does not have: :func:`smo_step`'s weighing), taken out of f's heave and
+    wheel rows (the body's weight is not an unknown input once weighed; 0: none).
     """
     ts = dt / n_sub
     on = road_bw > 0.0
@@ -106,6 +118,10 @@ def smo_cycle(
         sth, cth = np.sin(y[ITH]), np.cos(y[ITH])
         _tyre_springs(y, sth, ur, (am - sc[G] * sth) / cth, on, w, dft)
         assemble_accelerations(y, x2t, dft, sc[MSHR] * am, w, sc, f, fs)
+        if zdd0 != 0.0:  # the weighed payload: z̈ and each q̈_i = z̈ + … less it
+            for j in range(N_WHEELS):
+                f[j] -= zdd0
+            f[IZ] -= zdd0
         for j in range(N_DOF):
             inj = g[3, j] * _sat((x2t[j] - x2[j]) / g[4, j])
             v2[j] += ts / g[5, j] * (inj - v2[j])
@@ -141,11 +157,33 @@ def smo_outputs(
 
 
 @njit(cache=True)
+def _weighed(
+    st: np.ndarray, gi: np.ndarray, w: np.ndarray, sc: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """The model's scalars sc with the sprung mass, the roll inertia and the roll
+    moment's Ms·h scaled by the weighed mass ratio r (:func:`mass_ratio`), and the
+    body's heave acceleration at the weighed static levels zdd0 = −Σ Fs_i(δ_j)/(r·Ms)
+    [m/s²] (δ_j: the weighing's mean level of wheel i's axle group, both sides alike:
+    the anti-roll bars carry nothing; w: the wheel table as identified)."""
+    r = mass_ratio(st, gi)
+    out = sc.copy()
+    out[MS] = r * sc[MS]
+    out[IX] = r * sc[IX]
+    out[MSHR] = r * sc[MSHR]
+    sum_fs = 0.0
+    for i in range(N_WHEELS):
+        level = st[WM, i // 2]
+        sum_fs += suspension_force(w, i, level, 0.0, level)
+    return out, -sum_fs / out[MS]
+
+
+@njit(cache=True)
 def smo_step(
     st: np.ndarray,
     y: np.ndarray,
     am_prev: float,
     am: float,
+    speed: float,
     dt: float,
     n_sub: int,
     g: np.ndarray,
@@ -160,11 +198,15 @@ def smo_step(
     û_r (first six entries); road_bw [rad/s]; y (8,): this
     cycle's measurement, a missing (non-finite) entry held at its last value;
     am_prev, am: lateral specific force [m/s²] at the start and end of the cycle (a
-    missing am is held too). Runs :func:`smo_cycle` (n_sub sub-steps; 0 skips it:
-    not started yet; stale inputs are held and run through, only ``valid`` reflects
-    them) and writes out (39,): q̂̇ = x̃2, q̂̈ = f + v2, F̂n, û, LTR per group, the
-    measured q in force. Returns the vehicle LTR [-] and
-    whether y and am were complete.
+    missing am is held too); speed [m/s] (NaN: none; the spring identification's
+    gate); g (6 or N_SMO_ROWS, ≥ 8): the gains and, from row SMO_ID, the
+    identification table (the weighing on when its rate is: then the wheel table is
+    the identified one, :func:`onboard_table`, the body's mass, inertia and static
+    spring load the weighed ones, :func:`_weighed`). Runs :func:`smo_cycle` (n_sub
+    sub-steps; 0 skips it: not started yet; stale inputs are held and run through,
+    only ``valid`` reflects them) and writes out (39,): q̂̇ = x̃2, q̂̈ = f + v2, F̂n, û,
+    LTR per group, the measured q in force. Returns the vehicle LTR [-] and whether y
+    and am were complete.
     """
     f = np.zeros(N_DOF)
     complete = np.isfinite(am)
@@ -174,6 +216,11 @@ def smo_step(
             y_use[j] = st[YP, j]
             complete = False
     am_use = am if np.isfinite(am) else am_prev
+    scw, zdd0 = sc, 0.0
+    if n_sub > 0 and g.shape[0] >= SMO_ID + N_ID and g[SMO_ID + 1, N_WHEELS] > 0.0:
+        gi = g[SMO_ID : SMO_ID + N_ID]  # the weighing (and the spring identification)
+        w = onboard_table(st, gi, w, y, am_use, dt, speed)
+        scw, zdd0 = _weighed(st, gi, w, sc)
     if n_sub > 0:
         fs = np.empty(N_WHEELS)
         smo_cycle(
@@ -191,9 +238,10 @@ def smo_step(
             g,
             road_bw,
             w,
-            sc,
+            scw,
             f,
             fs,
+            zdd0,
         )
         st[YP] = y_use
     for j in range(N_DOF):
@@ -202,7 +250,7 @@ def smo_step(
     out[S_Q] = st[YP]
     th = st[YP, ITH]
     # the centripetal a_y from the specific force (Measurement.lateral_acceleration)
-    ay = centripetal_ay(am_use, th, sc[G])
+    ay = centripetal_ay(am_use, th, scw[G])
     dft = np.empty(N_WHEELS)  # the road model's tyre forces at the end of the cycle
     _tyre_springs(st[YP], np.sin(th), st[UR], ay, road_bw > 0.0, w, dft)
     veh = smo_outputs(st[YP], st[V2], dft, ay, w, out[S_FN], out[S_U], out[S_LTR])
