@@ -43,7 +43,12 @@ natural frequency √(H1·H2/(ε1·ε2)) and damping ½·√(H1·ε2/(H2·ε1)),
 takes the equivalent values through first-order filters (τ1, τ2). Outside the
 layer the injections are the sign functions of the paper with amplitudes H1
 (larger than any velocity error) and H2 (larger than any unknown acceleration),
-which give finite-time convergence into the layer.
+which give finite-time convergence into the layer. Sized to the bound (issue 20):
+on the body rows H2 exceeds the unknown heave and roll accelerations of a payload
+from empty to overload, springs ±20 % and a CoG ±15 % (8 m/s², 4 rad/s²), and ε1 =
+H2/ω² holds the linear part's steady error d/ω² inside the layer, with H1/ε1 and
+H2/ε2 (so ω and the damping) as before (docs/estimation.md). With ``smo_weighing``
+the onboard weighing and the spring identification enter f (:func:`smo_step`).
 
 Failing loudly: a cycle longer than ``max_gap_s`` (the bus or the service
 stalled) restarts the observer from the measurement (not valid again until
