@@ -433,7 +433,7 @@ def mismatched(
 
 
 EMPTY_GROSS_KG = 15_000.0
-"""Gross mass of the combination with the semitrailer empty [kg] (issue 20: about 15 t;
+"""Gross mass of the combination with the semitrailer empty [kg] (about 15 t:
 a tractor of about 8 t and an empty box semitrailer of about 7 t)."""
 EMPTY_H_CG_M = 1.2
 """Sprung CoG height of the empty combination [m]: the tractor's 1.175 m of MODEL.md §6's

@@ -151,7 +151,7 @@ def lift_off(data: EstimationData, lift_ltr: float, hold: int = 1) -> int | None
 
 LIFT_HOLD_CYCLES = 2
 """The per-level leads count a lift-off only when the true |LTR| stays at 1 for this
-many cycles (issue 20's rule for the warning: a one-cycle unload of a wheel on a bump
+many cycles (the warning's rule too: a one-cycle unload of a wheel on a bump
 of a class C road is not the lift-off a lead is measured to)."""
 
 
@@ -180,7 +180,7 @@ def oracle_leads(
 
 NUISANCE_LTR = 0.6
 """A Warning (or Critical) episode during which the filtered true |LTR| stays below
-this is a nuisance [-] (issue 20: the hard-but-safe drives must not warn)."""
+this is a nuisance [-] (the hard-but-safe drives must not warn)."""
 CAUTION_NUISANCE_LTR = 0.4
 """The same for a Caution (or higher) episode [-]: the Caution threshold (0.5) less the
 0.1 that :data:`NUISANCE_LTR` leaves below the raw rule's Warning threshold (0.7; the

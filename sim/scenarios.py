@@ -181,7 +181,7 @@ STEER_TRACK_M = 2.05
 
 HARD_BUT_SAFE = "hard-but-safe"
 """The family of long hard turns that stay clear of a lift-off (true band |LTR| below
-about 0.8): a warning there is a nuisance (issue 20)."""
+about 0.8): a warning there is a nuisance."""
 HARD_TURN_S = 300.0
 """Length of the hard-but-safe turns [s]."""
 HARD_TURNS = (("B", 0.18, 0.22), ("C", 0.18, 0.20))

@@ -43,7 +43,7 @@ natural frequency √(H1·H2/(ε1·ε2)) and damping ½·√(H1·ε2/(H2·ε1)),
 takes the equivalent values through first-order filters (τ1, τ2). Outside the
 layer the injections are the sign functions of the paper with amplitudes H1
 (larger than any velocity error) and H2 (larger than any unknown acceleration),
-which give finite-time convergence into the layer. Sized to the bound (issue 20):
+which give finite-time convergence into the layer. Sized to the bound:
 on the body rows H2 exceeds the unknown heave and roll accelerations of a payload
 from empty to overload, springs ±20 % and a CoG ±15 % (8 m/s², 4 rad/s²), and ε1 =
 H2/ω² holds the linear part's steady error d/ω² inside the layer, with H1/ε1 and
@@ -62,7 +62,7 @@ to a plain numpy reference (``tests/observer_reference.py``, one operation per l
 of the equations) to 1e-12.
 
 **The road-state Kalman filter** (estimator ``kf``, :class:`~.cycle.RoadStateKalmanFilter`,
-:func:`kf_cycle` in :mod:`.kalman`; issue 20: once this package's "noise-aware form",
+:func:`kf_cycle` in :mod:`.kalman`; once this package's "noise-aware form",
 ``[observer] form = "noise-aware"``, a key that is gone). It runs on the same cycle
 (start, gap restart, divergence, validity, packed state: :mod:`.cycle`) but it is no
 sliding mode observer: a gain-scheduled steady-state Kalman filter, kept as a baseline.

@@ -338,8 +338,8 @@ class SlidingModeObserver(ObserverCycle):
 
 
 class RoadStateKalmanFilter(ObserverCycle):
-    """The baseline ``kf``, the road-state Kalman filter (issue 20; until then the
-    observer's "noise-aware form"): a gain-scheduled steady-state Kalman filter on the
+    """The baseline ``kf``, the road-state Kalman filter (once the observer's
+    "noise-aware form"): a gain-scheduled steady-state Kalman filter on the
     nominal model with road, road-slope and unknown heave and roll acceleration
     states, the wheelbase preview, the onboard weighing and the spring identification
     (:func:`kf_step`, its gains from :func:`kf_gain_table`)."""

@@ -35,7 +35,7 @@ FORM_GONE = (
     "smo) and the former noise-aware form is its own estimator, the road-state Kalman "
     "filter: remove the key and run it with --estimator kf (eval: --estimators kf)"
 )
-"""The error for a vehicle file that still has ``[observer] form`` (issue 20)."""
+"""The error for a vehicle file that still has ``[observer] form``."""
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from service.vehicle.params import N_WHEELS, Vehicle
 
 MASS_RATIO_MIN = 0.2
 """The lowest sprung mass the weighing takes, over the file's [-]: the empty semitrailer
-of issue 20's load range (about a third of a full-load file's; it was 0.5, which held
+of the load range a semitrailer runs (about a third of a full-load file's; it was 0.5, which held
 an empty truck at half the file's mass and so misled the spring identification:
 Fn 48 % on straight-iso-c, the kf and the weighed SMO alike)."""
 
