@@ -47,7 +47,7 @@ ESTIMATOR_NAMES = {"smo": "SMO", "kf": "KF", "ukf": "UKF", "naive": "naive"}
 BENCH_KEYS: dict[str, str] = {
     "observer_step_us": "SMO, one 10 ms cycle of a sensed lane change (median) [µs]",
     "kf_step_us": "road-state Kalman filter baseline (kf), same passes [µs]",
-    "observer_noise_aware_step_us": "the noise-aware SMO form, same passes [µs]",
+    "observer_noise_aware_step_us": "the noise-aware form (now the estimator kf), same passes [µs]",
     "ukf_step_us": "filterpy UKF baseline, same cycles, same run [µs]",
     "naive_step_us": "naive estimate, same cycles [µs]",
     "ukf_vs_observer": "UKF cost over SMO cost, same run [-]",

@@ -91,6 +91,33 @@ def test_the_warnings_band_is_the_one_eval_scores_in():
     rng = np.random.default_rng(11)
     ltr = np.clip(0.3 + np.cumsum(rng.normal(0.0, 0.01, (600, 3)), axis=0), -0.99, 0.99)
     ltr[200:203, 2] = np.nan  # the trailer airborne for three cycles
+    valid = np.ones(len(ltr), bool)
+    valid[400:404] = False  # four cycles not trusted (a burst of lost frames)
     m = WarningStateMachine(BAND)
-    got = np.array([m.update(k * DT, ltr[k], None, True).ltr_band for k in range(len(ltr))])
-    np.testing.assert_allclose(got, band_filter(ltr), rtol=0, atol=1e-12)
+    got = np.array([m.update(k * DT, ltr[k], None, valid[k]).ltr_band for k in range(len(ltr))])
+    assert np.isnan(got[~valid]).all()  # under a sensor fault: no band LTR reported
+    missing = np.where(valid[:, None], ltr, np.nan)  # eval's band holds through them
+    np.testing.assert_allclose(got[valid], band_filter(missing)[valid], rtol=0, atol=1e-12)
+
+
+def test_a_glitch_right_after_a_fault_raises_nothing():
+    """The band runs on through a fault: the first cycle after four invalid ones, at LTR
+    1 (a short cycle after lost frames), is filtered like any other, not the filter's
+    new start (review finding: a restart there took the glitch as its rest value and
+    confirmed Critical)."""
+    m = WarningStateMachine(BAND)
+    levels = []
+    for k in range(300):
+        x, ok = (1.0 if k == 104 else 0.4), not 100 <= k < 104
+        levels.append(m.update(k * DT, [0.1 * x, 0.5 * x, x], None, ok).level)
+    assert max(levels) == WarningLevel.NONE
+
+
+def test_a_group_airborne_at_the_start_starts_its_band_when_it_lands():
+    """A group with no LTR yet has no band LTR; its filter starts at rest at its first
+    finite LTR (not at 0: a real Warning would come late)."""
+    m = WarningStateMachine(BAND)
+    first = m.update(0.0, [0.2, 0.3, math.nan], None, True)
+    assert math.isnan(first.ltr_band[2]) and first.ltr_band[:2] == pytest.approx((0.2, 0.3))
+    landed = m.update(DT, [0.2, 0.3, 0.9], None, True)
+    assert landed.ltr_band[2] == pytest.approx(0.9)

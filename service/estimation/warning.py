@@ -6,7 +6,11 @@ the estimate.
 
 * The rollover band: the levels are decided on each group's LTR through the band
   low-pass (:mod:`service.estimation.band`, ``band_hz`` 2 Hz; 0: on the raw LTR),
-  started at rest at the group's first LTR after a reset. |LTR| is max_j |LTR_j|
+  started at rest at the group's first LTR. The filters run on through the cycles
+  whose estimate is not trusted (a sensor fault, a silence) on each group's last
+  finite LTR, as eval's band treats a missing sample, and no reset of the levels
+  restarts them: the first cycle after a fault is not decided on one raw sample (a
+  glitch there would be the band's value). |LTR| is max_j |LTR_j|
   of the filtered groups; that group is the *critical axle*. A lift-off counts
   only when it persists: a group whose raw |LTR| is 1 (a side unloaded) or that is
   airborne (NaN in a valid estimate) for ``liftoff_cycles`` (2) cycles in a row has
@@ -307,20 +311,20 @@ class WarningState:
         return WarningEvent(self.t, self.level, self.ltr_critical, self.ttr, self.axle)
 
 
-WS_LEVEL, WS_T_ENTERED, WS_UNSUPPORTED, WS_FAULT, WS_BAND_ON = range(5)
-WS_CONFIRM = 5
+WS_LEVEL, WS_T_ENTERED, WS_UNSUPPORTED, WS_FAULT = range(4)
+WS_CONFIRM = 4
 WS_LIFT = WS_CONFIRM + N_LEVELS
-WS_HELD = WS_LIFT + N_GROUPS
+WS_STARTED = WS_LIFT + N_GROUPS
+WS_HELD = WS_STARTED + N_GROUPS
 WS_BAND = WS_HELD + N_GROUPS
+WS_BAND_LTR = WS_BAND + N_GROUPS * BAND_ORDER
 """Fields of the state machine's state (N_WS,) float64: the level (0..3), when it was
 entered [s] (−inf: never), since when it has been unsupported [s] (inf: it is
-supported), the sensor-fault flag (1: the estimate was invalid), whether the band
-filters have started (0: at rest, they start at the next LTR), then the entry
-confirmation's N_LEVELS entries (:func:`confirmed_level`), each group's cycles in a
-row lifted off (N_GROUPS), its last finite LTR (N_GROUPS), its band filter state (N_GROUPS ×
-BAND_ORDER)
-and its latest band LTR (N_GROUPS, at WS_BAND_LTR)."""
-WS_BAND_LTR = WS_BAND + N_GROUPS * BAND_ORDER
+supported), the sensor-fault flag (1: the estimate was invalid), the entry
+confirmation's N_LEVELS entries (:func:`confirmed_level`), then per axle group
+(N_GROUPS each): its cycles in a row lifted off, whether its band filter has started
+(:func:`band_reset`), its last finite LTR, its band filter state (N_GROUPS ×
+BAND_ORDER) and its latest band LTR."""
 N_WS = WS_BAND_LTR + N_GROUPS
 WC_LTR, WC_TTR = 0, N_LEVELS
 (
@@ -361,42 +365,53 @@ def warning_settings(config: WarningConfig) -> np.ndarray:
 
 @njit(cache=True)
 def warning_reset(ws: np.ndarray) -> None:
-    """Level None, no hold running, no credit (``ws``: the state, fields WS_*)."""
+    """Level None, no hold running, no credit, no lift-off run (``ws``: the state, fields
+    WS_*). The band filters run on (:func:`band_reset` starts them over)."""
     ws[WS_LEVEL] = 0.0
     ws[WS_T_ENTERED] = -np.inf
     ws[WS_UNSUPPORTED] = np.inf
     ws[WS_FAULT] = 0.0
-    ws[WS_BAND_ON] = 0.0
     ws[WS_LIFT : WS_LIFT + N_GROUPS] = 0.0
-    ws[WS_HELD : WS_HELD + N_GROUPS] = np.nan
-    ws[WS_BAND_LTR : WS_BAND_LTR + N_GROUPS] = np.nan
     reset_confirmation(ws[WS_CONFIRM : WS_CONFIRM + N_LEVELS])
 
 
 @njit(cache=True)
-def _band_ltr(ltr: np.ndarray, ws: np.ndarray, wc: np.ndarray) -> None:
-    """Each group's LTR through the band filter (the raw LTR where the band is off) into
-    ws[WS_BAND_LTR:], and its lift-off run into ws[WS_LIFT:]. A group with no finite LTR
-    (airborne) feeds its filter the last finite one (ws[WS_HELD:]), as a receiver holds a
-    value; the filters start at rest at the groups' first LTR after a reset (0 for a
-    group with none yet)."""
+def band_reset(ws: np.ndarray) -> None:
+    """The band filters not started: each starts at rest at its group's next finite LTR
+    (a new machine; ``ws``: the state, fields WS_*)."""
+    ws[WS_STARTED : WS_STARTED + N_GROUPS] = 0.0
+    ws[WS_HELD : WS_HELD + N_GROUPS] = np.nan
+    ws[WS_BAND : WS_BAND + N_GROUPS * BAND_ORDER] = 0.0
+    ws[WS_BAND_LTR : WS_BAND_LTR + N_GROUPS] = np.nan
+
+
+@njit(cache=True)
+def _band_ltr(ltr: np.ndarray, trusted: bool, ws: np.ndarray, wc: np.ndarray) -> None:
+    """Each group's LTR through its band filter (the raw LTR where the band is off) into
+    ws[WS_BAND_LTR:], and, from a trusted estimate, its lift-off run into ws[WS_LIFT:].
+    A group with no finite LTR (airborne), or any group of an estimate not trusted (an
+    invalid or a silent cycle), feeds its filter its last finite LTR (ws[WS_HELD:]), as
+    a receiver holds a value and as eval's band treats a missing sample; a filter starts
+    at rest at its group's first finite LTR (until then the group has no band LTR)."""
     b = wc[WC_BAND_B : WC_BAND_B + BAND_ORDER + 1]
     a = wc[WC_BAND_A : WC_BAND_A + BAND_ORDER + 1]
     for j in range(N_GROUPS):
-        x = ltr[j]
+        x = ltr[j] if trusted else np.nan
         finite = np.isfinite(x)
-        ws[WS_LIFT + j] = ws[WS_LIFT + j] + 1.0 if not finite or abs(x) >= 1.0 else 0.0
+        if trusted:
+            ws[WS_LIFT + j] = ws[WS_LIFT + j] + 1.0 if not finite or abs(x) >= 1.0 else 0.0
         if wc[WC_BAND_ON] == 0.0:
             ws[WS_BAND_LTR + j] = x
             continue
         if finite:
             ws[WS_HELD + j] = x
-        held = ws[WS_HELD + j] if np.isfinite(ws[WS_HELD + j]) else 0.0
         z = ws[WS_BAND + j * BAND_ORDER : WS_BAND + (j + 1) * BAND_ORDER]
-        if ws[WS_BAND_ON] == 0.0:
-            z[:] = wc[WC_BAND_ZI : WC_BAND_ZI + BAND_ORDER] * held
-        ws[WS_BAND_LTR + j] = band_step(held, z, b, a)
-    ws[WS_BAND_ON] = 1.0
+        if ws[WS_STARTED + j] == 0.0:
+            if not finite:
+                continue  # no LTR of this group yet: nothing to filter
+            z[:] = wc[WC_BAND_ZI : WC_BAND_ZI + BAND_ORDER] * x
+            ws[WS_STARTED + j] = 1.0
+        ws[WS_BAND_LTR + j] = band_step(ws[WS_HELD + j], z, b, a)
 
 
 @njit(cache=True)
@@ -425,11 +440,12 @@ def warning_update(
     for j in range(N_GROUPS):
         finite_any = finite_any or np.isfinite(ltr[j])
     if not valid or not finite_any:
+        _band_ltr(ltr, False, ws, wc)
         warning_reset(ws)
         ws[WS_FAULT] = 1.0
         return AXLE_NONE
     ws[WS_FAULT] = 0.0
-    _band_ltr(ltr, ws, wc)
+    _band_ltr(ltr, True, ws, wc)
     axle = 0
     mag = -np.inf
     for j in range(N_GROUPS):  # a lift-off (|LTR| 1, or airborne) that persists: |LTR| 1
@@ -483,6 +499,7 @@ class WarningStateMachine:
         self.state = np.empty(N_WS)
         """The state (fields WS_*), updated in place by :func:`warning_update`."""
         warning_reset(self.state)
+        band_reset(self.state)
         self.reported = WarningLevel.NONE
         """The level of the last state handed out: a change against it is an event, so a
         reset (the frames' clock stepped back) that dropped the level shows at the next
@@ -507,7 +524,7 @@ class WarningStateMachine:
 
     def reset(self) -> None:
         """Back to level None, no hold running (no event now: the next state reports the
-        drop)."""
+        drop); the band filters run on."""
         warning_reset(self.state)
 
     def update(
@@ -576,6 +593,7 @@ __all__ = [
     "WarningLevel",
     "WarningState",
     "WarningStateMachine",
+    "band_reset",
     "confirmed_level",
     "reset_confirmation",
     "warning_reset",
