@@ -31,7 +31,11 @@ Between deadlines the sender takes the bus's incoming frames
 (``bus.recv``, one thread): every frame goes to ``/can/rx``; the service's
 outputs (CAN.md, any source address) are decoded by
 :class:`service.can.FrameParser`, and each change of the received
-``RolloverWarning.WarningLevel`` becomes a ``/warning`` event.
+``RolloverWarning.WarningLevel`` becomes a ``/warning`` event. The parser's
+compiled rule is loaded (or compiled) between the two phases (:func:`warm_up`),
+not at the first frame received: there it held up the sender at the start of
+the replay (in the HIL's qemu guest 0.3 s to load it from numba's cache, and
+minutes to compile it, the whole drive then sent late at once).
 
 Time bases. Sim time is ``t = (monotonic - start) * speedup`` [s]. In the
 drive log every MCAP log time is sim time [ns], so a live log lines up with
@@ -96,6 +100,21 @@ FLUSH_S: Final = 0.25
 """Buffered ``/can/tx`` and ``/can/rx`` records are written at least this often [s]."""
 FLUSH_FRAMES: Final = 512
 """... and whenever this many are buffered."""
+
+
+def output_parser(database: CanDatabase) -> FrameParser:
+    """The parser of the service's outputs (the frames of :data:`OUTPUT_NODE`, from any
+    source address)."""
+    outputs = database.sent_by(OUTPUT_NODE)
+    return FrameParser(database, outputs, source_addresses=dict.fromkeys(outputs, None))
+
+
+def warm_up(database: CanDatabase | None = None) -> None:
+    """Load (or compile) the compiled rule the replay calls for every frame received
+    (:meth:`FrameParser.update`: :func:`service.can.parser.parse_frame`), on a parser of
+    its own; nothing is logged."""
+    db = database if database is not None else load_database()
+    output_parser(db).update(0.0, 0, bytes(8))  # a foreign frame: the rule compiles whole
 
 
 class _Stopped(Exception):
@@ -233,8 +252,7 @@ class LiveSimulator:
         self.vehicle = vehicle if vehicle is not None else load_vehicle()
         self.spec = sensors if sensors is not None else SensorSpec()
         self.db = database if database is not None else load_database()
-        outputs = self.db.sent_by(OUTPUT_NODE)
-        self._parser = FrameParser(self.db, outputs, source_addresses=dict.fromkeys(outputs, None))
+        self._parser = output_parser(self.db)
         self._frames = SensorFrameEncoder(self.db)
         self._cycle_s = {
             self._frames.encoder.arbitration_id(m): self.db.message(m).cycle_time_s
@@ -321,6 +339,7 @@ class LiveSimulator:
         except _Stopped:
             self._summary.stopped = True
             return
+        warm_up(self.db)  # before the first deadline (the module docstring)
         self._play(stop)
 
     def _simulate(self, stop: threading.Event) -> None:

@@ -220,6 +220,62 @@ def test_a_peers_warnings_are_recorded_and_give_the_lead_time(tmp_path, vehicle)
     assert [t for _, t, _ in warnings] == [round(w["t"] * 1e9) for w in summary.warnings]
 
 
+def test_the_replay_loads_no_kernel_once_it_has_started():
+    """The sender's deadlines start only after every compiled rule it calls is loaded:
+    in a fresh interpreter, a peer's RolloverWarning frames received during the replay
+    (decoded by the parser's compiled rule) add no signature to any kernel. Found by the
+    HIL guest, where the rule loaded at the first frame received held the sender up for
+    0.3 s, and compiled there, for the whole drive (no Critical before the lift-off)."""
+    code = """
+import sys, threading, time
+import can
+from numba.core.registry import CPUDispatcher
+from service.can import FrameEncoder, load_database
+from sim.live import LiveSimulator
+
+def compiled():
+    return {
+        f"{m.__name__}.{k}": len(v.signatures)
+        for m in list(sys.modules.values())
+        if getattr(m, "__name__", "").startswith(("service", "sim"))
+        for k, v in vars(m).items()
+        if isinstance(v, CPUDispatcher)
+    }
+
+bus = can.Bus(interface="virtual", channel="warm")
+peer = can.Bus(interface="virtual", channel="warm")
+sim = LiveSimulator(bus, "j-turn", duration_s=1.0, speedup=2.0)
+encoder = FrameEncoder(load_database())
+values = {"LtrVehicle": 0.8, "CriticalAxle": 2, "EstimateValid": 1, "SensorFault": 0}
+frames = [  # encoded first: the peer's own CRC rule is not the simulator's
+    encoder.encode_frame("RolloverWarning", {**values, "WarningLevel": level}, fill_missing=True)
+    for level in (1, 2, 3)
+]
+before = {}
+
+def send() -> None:
+    while sim.sim_time_s() is None:  # the replay has started: its first deadline is set
+        time.sleep(0.001)
+    before.update(compiled())
+    for can_id, data in frames:
+        peer.send(can.Message(arbitration_id=can_id, is_extended_id=True, data=data))
+        time.sleep(0.05)
+
+thread = threading.Thread(target=send)
+thread.start()
+summary = sim.run()
+thread.join()
+peer.shutdown()
+bus.shutdown()
+assert [w["level"] for w in summary.warnings] == [1, 2, 3], summary.warnings
+new = {k: n for k, n in compiled().items() if n > before.get(k, 0)}
+print(new)
+sys.exit(1 if new else 0)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr[-2000:]
+
+
 def test_summary_json_has_the_keys(tmp_path):
     sim, bus = _live(_channel(), "j-turn", duration_s=0.5, speedup=10.0)
     try:
