@@ -81,6 +81,12 @@ def warm_up(tmp: Path) -> float:
         log = tmp / "w.log"
         rc = main(["sim", "--scenario", "j-turn", "--candump", str(log)])
         assert rc == 0, "offline sim of the warm-up failed"
+        # the live simulator's receive rule (the offline sim never decodes a frame): so
+        # that the host fills the guest's numba cache with it and forked simulators
+        # start with it loaded (compiled in the guest, it took the drive's warnings)
+        from sim.live import warm_up as sim_live_warm_up
+
+        sim_live_warm_up()
         t2 = time.monotonic()
         # the whole j-turn through the service's chain: service.warmup.warm_up leaves the model-
         # based TTR (service.ttr.predict_ttr) uncompiled, and its first use near rollover
