@@ -6,7 +6,6 @@ import math
 import os
 from pathlib import Path
 
-import pytest
 from hil_support import (
     IFACE,
     IN_GUEST,
@@ -37,14 +36,6 @@ Critical; the j-turn's step steer goes from none to Warning to Critical within 2
 (offline too: Warning at 2.225 s, Critical at 2.245 s), no Caution."""
 
 
-@pytest.mark.xfail(
-    IN_GUEST,
-    reason="open (issue 19): in the qemu TCG guest the j-turn's Critical (0.3 s before its "
-    "lift-off) came too late in 2 of 3 runs of 2026-12-22, the simulator's frames up to "
-    "140 ms late (25-56 ms before the frame half's compiled per-frame calls); natively "
-    "(vcan) the test holds as before",
-    strict=False,
-)
 def test_service_warns_before_liftoff_sim_and_service_as_two_processes(
     spawn: Spawner, tmp_path: Path
 ) -> None:
@@ -80,6 +71,8 @@ def test_service_warns_before_liftoff_sim_and_service_as_two_processes(
     svc = summary_json(rig.service)
     print(health(svc))
     print(f"simulator: max lateness {s['max_lateness_ms']:.1f} ms, late frames {s['late_frames']}")
+    crit_s, warn_s = lead["Critical"], lead["Warning"]
+    print(f"lead before the lift-off: Critical {crit_s:.3f} s, Warning {warn_s:.3f} s")
     clean_run(rig.frames())
     assert svc["e2e_errors"] == 0 and svc["cycles"] > 100 * s["played_s"] * 0.9, svc
     assert {w["level"] for w in svc["warnings"]} >= set(LEVELS), svc["warnings"]
